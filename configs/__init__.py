@@ -1,0 +1,1 @@
+"""Experiment configurations: each module exposes get_config()."""

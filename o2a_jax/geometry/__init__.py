@@ -1,0 +1,1 @@
+"""o2a_jax.geometry"""
