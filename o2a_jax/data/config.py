@@ -1,0 +1,179 @@
+"""`DataConfig`: which pair source to read and how pair records are built, shuffled, augmented.
+
+Frozen dataclasses (o2a_jax.config conventions): `validate()` runs on construction and raises
+ConfigError naming the key. Lengths in metres, image sizes in pixels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Literal
+
+from o2a_jax.config import ConfigError
+from o2a_jax.data.synthetic.config import SyntheticConfig
+
+READER_NAMES = ("bop", "foundationpose", "real275")
+"""Dataset readers (o2a_jax.data.readers registry)."""
+SOURCES = ("synthetic", "shards", *READER_NAMES)
+
+
+def _check(owner: str, checks: list[tuple[str, bool, str]], obj: object) -> None:
+    for name, ok, expected in checks:
+        if not ok:
+            raise ConfigError(f"{owner}.{name}: {getattr(obj, name)!r}, expected {expected}")
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """Training augmentation (o2a_jax.data.augment), deterministic given (seed, epoch, index).
+
+    Colour jitter factors are drawn uniformly in [1 - x, 1 + x] per view (brightness, contrast,
+    saturation). The reference mask is eroded or dilated by 1..`ref_mask_noise_px` pixels with
+    probability `ref_mask_noise_prob` (simulated segmentation error on the network's condition
+    input). Reference depth noise: Gaussian std in metres along the viewing ray, reference ROC
+    recomputed with the unchanged scale S. Crop jitter: with probability `crop_jitter_prob` each
+    crop is re-cut around a centre shifted by up to `crop_shift` of the side and a side scaled by
+    up to 1 +- `crop_scale`.
+    """
+
+    enabled: bool = False
+    brightness: float = 0.2
+    contrast: float = 0.2
+    saturation: float = 0.2
+    ref_mask_noise_prob: float = 0.0
+    ref_mask_noise_px: int = 2
+    ref_depth_noise_std: float = 0.0
+    crop_jitter_prob: float = 0.0
+    crop_shift: float = 0.05
+    crop_scale: float = 0.1
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ConfigError naming the first invalid field."""
+        _check(
+            "AugmentConfig",
+            [
+                ("brightness", 0.0 <= self.brightness < 1.0, "in [0, 1)"),
+                ("contrast", 0.0 <= self.contrast < 1.0, "in [0, 1)"),
+                ("saturation", 0.0 <= self.saturation < 1.0, "in [0, 1)"),
+                ("ref_mask_noise_prob", 0.0 <= self.ref_mask_noise_prob <= 1.0, "in [0, 1]"),
+                ("ref_mask_noise_px", self.ref_mask_noise_px >= 1, ">= 1"),
+                ("ref_depth_noise_std", self.ref_depth_noise_std >= 0.0, ">= 0"),
+                ("crop_jitter_prob", 0.0 <= self.crop_jitter_prob <= 1.0, "in [0, 1]"),
+                ("crop_shift", 0.0 <= self.crop_shift <= 0.5, "in [0, 0.5]"),
+                ("crop_scale", 0.0 <= self.crop_scale < 1.0, "in [0, 1)"),
+            ],
+            self,
+        )
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Pair source and pair-record settings.
+
+    source: "synthetic" (embedded generator, `synthetic` settings), "shards" (shard files under
+      `root`, see o2a_jax.data.shards) or a reader name (`READER_NAMES`, dataset under `root`).
+    split: the reader's split folder ("test", "train", "real_test"...) or the synthetic split
+      ("train" / "heldout").
+    crop_*, roc_rule, max_symmetries, max_sym_disc_step, min_*_pixels, depth_outlier_filter:
+      o2a_jax.data.pairs.make_pair_record arguments (EVALUATION 8).
+    pairing: BOP reader reference rule: "first_view" (LM / YCB-V: first image per (scene,
+      object) is the reference, every view a query), "random_in_scene" (OO3D-9D: a reference
+      drawn per query from the same scene folder, fixed by `seed`), "pair_list" (Oryon
+      `instance_list.txt` at `pair_list`).
+    models_dir: BOP model folder used for model points ("models_eval" or "models").
+    obj_ids: restrict to these object ids (empty = all). max_pairs: use only the first
+      `max_pairs` pairs (0 = all).
+    seed, shuffle, prefetch: loader settings (prefetch = batches queued by the background
+      thread).
+    For source "synthetic" the record settings here (crop_size, crop_ratio, crop_mode, roc_rule,
+    max_symmetries, max_sym_disc_step) replace the copies in `synthetic` (`synthetic_config()`),
+    so one key controls each setting for every source.
+    """
+
+    source: str = "synthetic"
+    root: str = ""
+    split: str = "train"
+    crop_size: int = 192
+    crop_ratio: float = 1.2
+    crop_mode: Literal["train", "test"] = "train"
+    roc_rule: Literal["drop", "clip"] = "drop"
+    max_symmetries: int = 64
+    max_sym_disc_step: float = 0.05
+    min_ref_pixels: int = 1
+    min_query_pixels: int = 50
+    depth_outlier_filter: float | None = None
+    pairing: Literal["first_view", "random_in_scene", "pair_list"] = "first_view"
+    pair_list: str = ""
+    models_dir: str = "models_eval"
+    obj_ids: tuple[int, ...] = ()
+    max_pairs: int = 0
+    seed: int = 0
+    shuffle: bool = True
+    prefetch: int = 2
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ConfigError naming the first invalid field."""
+        outlier = self.depth_outlier_filter
+        _check(
+            "DataConfig",
+            [
+                ("source", self.source in SOURCES, f"one of {SOURCES}"),
+                (
+                    "root",
+                    self.source == "synthetic" or bool(self.root),
+                    f"a dataset / shard folder for source {self.source!r}",
+                ),
+                ("split", bool(self.split), "a non-empty split name"),
+                ("crop_size", self.crop_size >= 8, ">= 8"),
+                ("crop_ratio", self.crop_ratio >= 1.0, ">= 1"),
+                ("max_symmetries", self.max_symmetries >= 1, ">= 1"),
+                ("max_sym_disc_step", 0.0 < self.max_sym_disc_step <= 1.0, "in (0, 1]"),
+                ("min_ref_pixels", self.min_ref_pixels >= 1, ">= 1"),
+                ("min_query_pixels", self.min_query_pixels >= 1, ">= 1"),
+                ("depth_outlier_filter", outlier is None or outlier > 0, "None or > 0 m"),
+                (
+                    "pair_list",
+                    self.pairing != "pair_list" or bool(self.pair_list),
+                    "a path when pairing = 'pair_list'",
+                ),
+                ("obj_ids", all(i >= 0 for i in self.obj_ids), "non-negative ids"),
+                ("max_pairs", self.max_pairs >= 0, ">= 0 (0 = all)"),
+                ("prefetch", self.prefetch >= 0, ">= 0"),
+            ],
+            self,
+        )
+
+    def synthetic_config(self) -> SyntheticConfig:
+        """`synthetic` with this config's record settings (see the class doc)."""
+        return dataclasses.replace(
+            self.synthetic,
+            crop_size=self.crop_size,
+            crop_ratio=self.crop_ratio,
+            crop_mode=self.crop_mode,
+            roc_rule=self.roc_rule,
+            max_symmetries=self.max_symmetries,
+            max_sym_disc_step=self.max_sym_disc_step,
+        )
+
+    def pair_kwargs(self) -> dict:
+        """Keyword arguments of `make_pair_record` taken from this config."""
+        return {
+            "crop_size": self.crop_size,
+            "crop_ratio": self.crop_ratio,
+            "crop_mode": self.crop_mode,
+            "roc_rule": self.roc_rule,
+            "max_symmetries": self.max_symmetries,
+            "max_sym_disc_step": self.max_sym_disc_step,
+            "depth_outlier_filter": self.depth_outlier_filter,
+            "min_ref_pixels": self.min_ref_pixels,
+            "min_query_pixels": self.min_query_pixels,
+        }

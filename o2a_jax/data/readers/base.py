@@ -1,0 +1,56 @@
+"""`PairReader`: the random-access interface every dataset reader implements.
+
+`reader[i]` is the pair record of pair `i` (deterministic: the same index always gives the same
+record) or raises `SampleSkipped`; `len(reader)` is the number of pairs. Problems found while
+indexing the dataset (a broken annotation entry) are counted in `reader.skips`.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from ..skips import SkipCounter
+
+
+class PairReader(ABC):
+    """Base class: pairs list, record building arguments, model access.
+
+    Subclasses fill `self._pairs` (any per-pair key) and implement `_record(pair)`,
+    `model_points(obj_id)` and `models_info()`.
+    """
+
+    name = "reader"
+
+    def __init__(self, *, pair_kwargs: Mapping[str, Any] | None, max_pairs: int = 0) -> None:
+        self.pair_kwargs = dict(pair_kwargs or {})
+        self.max_pairs = max_pairs
+        self.skips = SkipCounter()
+        self._pairs: list = []
+
+    def _finish_index(self) -> None:
+        if self.max_pairs:
+            self._pairs = self._pairs[: self.max_pairs]
+
+    def __len__(self) -> int:
+        return len(self._pairs)
+
+    def __getitem__(self, index: int) -> dict[str, np.ndarray]:
+        if not 0 <= index < len(self._pairs):
+            raise IndexError(f"{self.name}: pair index {index} out of range [0, {len(self)})")
+        return self._record(self._pairs[index])
+
+    @abstractmethod
+    def _record(self, pair) -> dict[str, np.ndarray]:
+        """The pair record of one entry of `self._pairs` (or SampleSkipped)."""
+
+    @abstractmethod
+    def model_points(self, obj_id: int) -> np.ndarray:
+        """(N, 3) float32 model vertices of `obj_id`, metres, model frame."""
+
+    @abstractmethod
+    def models_info(self) -> dict[int, dict]:
+        """BOP-style models_info entries (mm) by object id."""

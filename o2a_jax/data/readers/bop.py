@@ -1,0 +1,305 @@
+"""BOP scene-wise datasets (LM, LM-O, YCB-V, T-LESS, TYO-L, OO3D-9D) -> pair records.
+
+Layout (EVALUATION 10.1): `<root>/<split>/<scene>/scene_camera.json, scene_gt.json,
+[scene_gt_info.json], rgb/<im:06d>.png|jpg, depth/<im:06d>.png, mask_visib/<im:06d>_<k:06d>.png`
+(scene folders may sit one level deeper, as in OO3D-9D `test/<category>/<scene>`), models in
+`<root>/<models_dir>/obj_<id:06d>.ply` + `models_info.json` (mm). Poses: `cam_R_m2c`,
+`cam_t_m2c / 1000` (m); depth m = png x depth_scale / 1000.
+
+Pairing (EVALUATION 7):
+* "first_view" (LM / LM-O / YCB-V): per (scene, object) the first instance in `scene_camera`
+  key order is the reference; every instance of that object in the scene, the reference
+  included, is a query.
+* "random_in_scene" (OO3D-9D): each instance is a query with a reference drawn uniformly from
+  the instances of the same object in the same scene folder, fixed by `seed`.
+* "pair_list" (Oryon TYO-L `instance_list.txt`: `test, <scene_a> <img_a>, <scene_q> <img_q>,
+  <obj_id>`).
+A frame with a broken annotation entry is left out of the index (counted in `skips`); a missing
+or corrupt image, or a depth / mask of the wrong size raises `SampleSkipped` at read time.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import skips
+from ..pairs import ObjectInfo, View, make_pair_record
+from ..skips import SampleSkipped
+from ._io import (
+    DatasetLayoutError,
+    check_shape,
+    load_json,
+    read_lines,
+    read_raw,
+    read_rgb,
+    require_dir,
+)
+from .base import PairReader
+from .ply import read_ply
+
+log = logging.getLogger(__name__)
+
+PAIRINGS = ("first_view", "random_in_scene", "pair_list")
+
+
+@dataclass(frozen=True, eq=False)
+class BopInstance:
+    """One annotated object instance: scene folder, image id, index k in scene_gt, pose (m).
+
+    Equality is by `key` (scene folder, image id, k); the array fields take no part.
+    """
+
+    scene_dir: Path
+    im_id: int
+    k: int
+    obj_id: int
+    K: np.ndarray
+    depth_scale: float
+    pose: np.ndarray
+    bbox_visib: tuple[int, int, int, int] | None
+
+    @property
+    def key(self) -> tuple[Path, int, int]:
+        """(scene folder, image id, index in scene_gt): identifies the instance."""
+        return (self.scene_dir, self.im_id, self.k)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, BopInstance) and self.key == other.key
+
+    def __hash__(self) -> int:
+        return hash(self.key)
+
+
+def _floats(value: Any, n: int, what: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    if arr.size != n or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{what}: expected {n} finite numbers, got {value!r}")
+    return arr
+
+
+def _parse_frame(scene_dir, im_key, cam, gts, infos) -> list[BopInstance]:
+    """Instances of one frame; ValueError / KeyError / TypeError on a broken entry."""
+    im_id = int(im_key)
+    K = _floats(cam["cam_K"], 9, "cam_K").reshape(3, 3)
+    depth_scale = float(cam.get("depth_scale", 1.0))
+    out = []
+    for k, gt in enumerate(gts):
+        pose = np.eye(4)
+        pose[:3, :3] = _floats(gt["cam_R_m2c"], 9, "cam_R_m2c").reshape(3, 3)
+        pose[:3, 3] = _floats(gt["cam_t_m2c"], 3, "cam_t_m2c") / 1000.0
+        bbox = None
+        if infos is not None and k < len(infos) and "bbox_visib" in infos[k]:
+            bbox = tuple(int(v) for v in infos[k]["bbox_visib"])
+        out.append(BopInstance(scene_dir, im_id, k, int(gt["obj_id"]), K, depth_scale, pose, bbox))
+    return out
+
+
+class BopReader(PairReader):
+    """Pair records of a BOP scene-wise split (see module doc).
+
+    Args:
+      root: dataset folder (holding `<split>/` and `<models_dir>/`).
+      split: split folder name ("test", "train", "test_primesense"...).
+      pairing: one of PAIRINGS. pair_list: path of the Oryon pair list (pairing "pair_list").
+      models_dir: "models_eval" (metrics, EVALUATION 1.5) or "models".
+      models_info_path: explicit models_info JSON (OO3D: models_info_with_symmetry.json);
+        default: `<models_dir>/models_info.json`, else `<root>/models_info_with_symmetry.json`,
+        else `<root>/models_info.json`.
+      mask_dir: "mask_visib" (default, official) or "mask".
+      obj_ids: keep only these objects (empty = all).
+      single_object_only: keep only frames with one annotated object (OO3D official).
+      min_bbox_visib: keep instances whose visible bbox w and h are >= this (OO3D: 50).
+      seed: pairing seed ("random_in_scene").
+      pair_kwargs: `make_pair_record` keyword arguments. max_pairs: first N pairs (0 = all).
+    """
+
+    name = "bop"
+
+    def __init__(
+        self,
+        root: str | Path,
+        split: str = "test",
+        *,
+        pairing: str = "first_view",
+        pair_list: str | Path | None = None,
+        models_dir: str = "models_eval",
+        models_info_path: str | Path | None = None,
+        mask_dir: str = "mask_visib",
+        obj_ids: Sequence[int] = (),
+        single_object_only: bool = False,
+        min_bbox_visib: int = 0,
+        seed: int = 0,
+        pair_kwargs: Mapping[str, Any] | None = None,
+        max_pairs: int = 0,
+    ) -> None:
+        super().__init__(pair_kwargs=pair_kwargs, max_pairs=max_pairs)
+        if pairing not in PAIRINGS:
+            raise ValueError(f"pairing: expected one of {PAIRINGS}, got {pairing!r}")
+        self.root = require_dir(Path(root), "a BOP dataset folder")
+        self.split_dir = require_dir(self.root / split, f"the BOP split folder '{split}'")
+        self.models_dir = self.root / models_dir
+        self.mask_dir = mask_dir
+        self._models_info = self._load_models_info(models_info_path)
+        self._points: dict[int, np.ndarray] = {}
+        wanted = set(obj_ids)
+        self.instances = [
+            inst
+            for inst in self._index(single_object_only)
+            if (not wanted or inst.obj_id in wanted) and self._big_enough(inst, min_bbox_visib)
+        ]
+        self._pairs = self._make_pairs(pairing, pair_list, seed)
+        self._finish_index()
+        log.info(
+            "%s: %d instances, %d pairs; %s",
+            self.split_dir,
+            len(self.instances),
+            len(self._pairs),
+            self.skips.summary("frames"),
+        )
+
+    # -- index -------------------------------------------------------------------------------
+    def _load_models_info(self, explicit) -> dict[int, dict]:
+        candidates = (
+            [Path(explicit)]
+            if explicit
+            else [
+                self.models_dir / "models_info.json",
+                self.root / "models_info_with_symmetry.json",
+                self.root / "models_info.json",
+            ]
+        )
+        for path in candidates:
+            if path.is_file():
+                try:
+                    return {int(k): v for k, v in load_json(path).items()}
+                except SampleSkipped as err:
+                    raise DatasetLayoutError(f"{path}: unreadable models_info ({err})") from err
+        raise DatasetLayoutError(
+            f"{self.root}: no models_info JSON; expected one of {[str(c) for c in candidates]}"
+        )
+
+    def _scene_dirs(self) -> list[Path]:
+        patterns = ("*/scene_gt.json", "*/*/scene_gt.json")
+        found = sorted({p.parent for pat in patterns for p in self.split_dir.glob(pat)})
+        if not found:
+            raise DatasetLayoutError(
+                f"{self.split_dir}: no scene folder; expected BOP scene-wise layout "
+                "<split>/<scene>/scene_gt.json (+ scene_camera.json, rgb/, depth/, mask_visib/)"
+            )
+        return found
+
+    def _index(self, single_object_only: bool) -> list[BopInstance]:
+        instances: list[BopInstance] = []
+        for scene_dir in self._scene_dirs():
+            try:
+                cams = load_json(scene_dir / "scene_camera.json")
+                gts = load_json(scene_dir / "scene_gt.json")
+                info_path = scene_dir / "scene_gt_info.json"
+                infos = load_json(info_path) if info_path.is_file() else {}
+            except SampleSkipped as err:
+                self.skips.add(err.reason, err.detail)
+                continue
+            for im_key, cam in cams.items():
+                if im_key not in gts:
+                    continue
+                try:
+                    frame = _parse_frame(scene_dir, im_key, cam, gts[im_key], infos.get(im_key))
+                except (KeyError, TypeError, ValueError) as err:
+                    self.skips.add(skips.ANNOTATION_INVALID, f"{scene_dir} frame {im_key}: {err}")
+                    continue
+                if single_object_only and len(frame) != 1:
+                    continue
+                instances.extend(frame)
+        return instances
+
+    @staticmethod
+    def _big_enough(inst: BopInstance, min_bbox: int) -> bool:
+        if min_bbox <= 0:
+            return True
+        return inst.bbox_visib is not None and min(inst.bbox_visib[2:]) >= min_bbox
+
+    def _make_pairs(self, pairing, pair_list, seed) -> list[tuple[int, int]]:
+        if pairing == "pair_list":
+            if not pair_list:
+                raise ValueError("pair_list: a path is required for pairing 'pair_list'")
+            return self._listed_pairs(Path(pair_list))
+        groups: dict[tuple[Path, int], list[int]] = {}
+        for i, inst in enumerate(self.instances):
+            groups.setdefault((inst.scene_dir, inst.obj_id), []).append(i)
+        pairs = []
+        for g, members in enumerate(groups.values()):
+            if pairing == "first_view":
+                pairs.extend((members[0], q) for q in members)
+            else:
+                rng = np.random.default_rng([seed, g])
+                refs = rng.integers(0, len(members), size=len(members))
+                pairs.extend((members[r], q) for r, q in zip(refs, members, strict=True))
+        return pairs
+
+    def _listed_pairs(self, path: Path) -> list[tuple[int, int]]:
+        lookup: dict[tuple[str, int, int], int] = {}
+        for i, inst in enumerate(self.instances):
+            lookup.setdefault((inst.scene_dir.name, inst.im_id, inst.obj_id), i)
+        pairs = []
+        for line in read_lines(path):
+            try:
+                _, view_a, view_q, obj = (part.strip() for part in line.split(","))
+                (sa, ia), (sq, iq) = view_a.split(), view_q.split()
+                key_a = (f"{int(sa):06d}", int(ia), int(obj))
+                key_q = (f"{int(sq):06d}", int(iq), int(obj))
+                pairs.append((lookup[key_a], lookup[key_q]))
+            except (KeyError, ValueError) as err:
+                self.skips.add(skips.ANNOTATION_INVALID, f"{path}: pair {line!r} ({err})")
+        return pairs
+
+    # -- records -----------------------------------------------------------------------------
+    def view(self, inst: BopInstance) -> View:
+        """Full-resolution view of one instance (SampleSkipped on unreadable / mis-sized files)."""
+        stem = f"{inst.im_id:06d}"
+        rgb_path = inst.scene_dir / "rgb" / f"{stem}.png"
+        if not rgb_path.is_file():
+            rgb_path = rgb_path.with_suffix(".jpg")
+        rgb = read_rgb(rgb_path)
+        depth_path = inst.scene_dir / "depth" / f"{stem}.png"
+        depth_png = check_shape(read_raw(depth_path), rgb.shape[:2], depth_path)
+        if depth_png.ndim != 2:
+            raise SampleSkipped(skips.SHAPE_MISMATCH, f"{depth_path}: expected 1 channel")
+        mask_path = inst.scene_dir / self.mask_dir / f"{stem}_{inst.k:06d}.png"
+        mask = check_shape(read_raw(mask_path), rgb.shape[:2], mask_path)
+        mask = (mask if mask.ndim == 2 else mask[:, :, 0]) > 0
+        depth = (depth_png.astype(np.float64) * inst.depth_scale / 1000.0).astype(np.float32)
+        return View(rgb=rgb, depth=depth, mask=mask, K=inst.K, pose=inst.pose)
+
+    def object_info(self, obj_id: int) -> ObjectInfo:
+        """Id, diameter (m) and models_info entry (mm) of `obj_id`."""
+        entry = self._models_info.get(obj_id)
+        diameter = float(entry["diameter"]) / 1000.0 if entry and "diameter" in entry else 0.0
+        return ObjectInfo(obj_id=obj_id, diameter_m=diameter, models_info=entry)
+
+    def pair_instances(self, index: int) -> tuple[BopInstance, BopInstance]:
+        """(reference, query) instances of pair `index`."""
+        ref, query = self._pairs[index]
+        return self.instances[ref], self.instances[query]
+
+    def _record(self, pair) -> dict[str, np.ndarray]:
+        ref, query = self.instances[pair[0]], self.instances[pair[1]]
+        return make_pair_record(
+            self.view(ref), self.view(query), self.object_info(query.obj_id), **self.pair_kwargs
+        )
+
+    def model_points(self, obj_id: int) -> np.ndarray:
+        if obj_id not in self._points:
+            path = self.models_dir / f"obj_{obj_id:06d}.ply"
+            if not path.is_file():
+                raise DatasetLayoutError(f"{path}: missing model of object {obj_id}")
+            self._points[obj_id] = (read_ply(path).vertices / 1000.0).astype(np.float32)
+        return self._points[obj_id]
+
+    def models_info(self) -> dict[int, dict]:
+        return dict(self._models_info)

@@ -1,0 +1,439 @@
+"""Dataset readers on tiny folders written here from the format specification (EVAL. 10)."""
+
+import json
+import pickle
+
+import cv2
+import numpy as np
+import pytest
+
+from o2a_jax.data import skips
+from o2a_jax.data.config import READER_NAMES, DataConfig
+from o2a_jax.data.readers import READERS, BopReader, DatasetLayoutError, open_reader
+from o2a_jax.data.readers.foundationpose import FoundationPoseReader
+from o2a_jax.data.readers.ply import read_ply, write_ply
+from o2a_jax.data.readers.real275 import REAL275_K, Real275Reader
+from o2a_jax.data.record import validate_pair_record
+from o2a_jax.data.skips import SampleSkipped
+
+H, W = 48, 64
+PAIR_KW = {"crop_size": 16, "max_symmetries": 64, "roc_rule": "clip", "min_query_pixels": 10}
+
+
+def _rot(rx, ry, rz):
+    R, _ = cv2.Rodrigues(np.array([rx, ry, rz], np.float64))
+    return R
+
+
+def _box_mask(y0, x0, y1, x1):
+    m = np.zeros((H, W), np.uint8)
+    m[y0:y1, x0:x1] = 255
+    return m
+
+
+def _depth_png(mm):
+    rows, cols = np.mgrid[0:H, 0:W]
+    return (mm + 3 * cols + 2 * rows).astype(np.uint16)
+
+
+# ------------------------------------------------------------------------------------- PLY
+def test_ply_ascii_and_binary_round_trip(tmp_path):
+    verts = np.random.default_rng(0).normal(size=(7, 3)).astype(np.float32)
+    faces = np.array([[0, 1, 2], [2, 3, 4], [4, 5, 6]])
+    for binary in (True, False):
+        path = tmp_path / f"m{binary}.ply"
+        write_ply(path, verts, faces, binary=binary)
+        mesh = read_ply(path)
+        np.testing.assert_allclose(mesh.vertices, verts, rtol=1e-6)
+        np.testing.assert_array_equal(mesh.faces, faces)
+
+
+def test_ply_reads_extra_vertex_properties_little_endian(tmp_path):
+    """A BOP-like binary PLY (x y z nx ny nz red green blue + faces) written by hand."""
+    path = tmp_path / "obj.ply"
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment test\nelement vertex 2\n"
+        "property float x\nproperty float y\nproperty float z\nproperty float nx\n"
+        "property float ny\nproperty float nz\nproperty uchar red\nproperty uchar green\n"
+        "property uchar blue\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    row = np.dtype([("p", "<f4", (6,)), ("c", "u1", (3,))])
+    verts = np.array([((1, 2, 3, 0, 0, 1), (9, 8, 7)), ((4, 5, 6, 1, 0, 0), (1, 2, 3))], row)
+    face = np.array([(3, (0, 1, 1))], np.dtype([("n", "u1"), ("v", "<i4", (3,))]))
+    path.write_bytes(header.encode() + verts.tobytes() + face.tobytes())
+    mesh = read_ply(path)
+    np.testing.assert_array_equal(mesh.vertices, [[1, 2, 3], [4, 5, 6]])
+    np.testing.assert_array_equal(mesh.vertex_properties["green"], [8, 2])
+    np.testing.assert_array_equal(mesh.faces, [[0, 1, 1]])
+
+
+# ------------------------------------------------------------------------------------- BOP
+K_BOP = [500.0, 0.0, 32.0, 0.0, 510.0, 24.0, 0.0, 0.0, 1.0]
+# (scene, im_id) -> list of (obj_id, mask box, R rotvec, t mm)
+BOP_FRAMES = {
+    (1, 0): [(1, (5, 5, 25, 30), (0.1, 0, 0), (10, 0, 800))],
+    (1, 3): [
+        (2, (20, 30, 44, 60), (0, 0.2, 0), (0, 5, 700)),
+        (1, (4, 4, 24, 28), (0, 0, 0.3), (12, 1, 810)),
+    ],
+    (1, 7): [(1, (6, 8, 30, 34), (0.2, 0.1, 0), (9, 2, 790))],
+    (2, 1): [(2, (10, 10, 40, 50), (0.3, 0, 0.1), (-5, 0, 900))],
+    (2, 2): [(2, (12, 12, 40, 52), (0.2, 0, 0.1), (-4, 1, 910))],
+}
+DEPTH_SCALE = {1: 1.0, 2: 0.1}
+
+
+def _write_bop(root, broken_frame=True):
+    models = root / "models_eval"
+    models.mkdir(parents=True)
+    info = {
+        "1": {"diameter": 120.0},
+        "2": {
+            "diameter": 80.0,
+            "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}],
+        },
+    }
+    (models / "models_info.json").write_text(json.dumps(info))
+    write_ply(models / "obj_000001.ply", np.array([[10.0, 0, 0], [0, 20, 0], [0, 0, 30]]))
+    write_ply(models / "obj_000002.ply", np.array([[5.0, 5, 5], [-5, -5, -5]]), binary=False)
+    for scene in (1, 2):
+        sdir = root / "test" / f"{scene:06d}"
+        for sub in ("rgb", "depth", "mask_visib"):
+            (sdir / sub).mkdir(parents=True)
+        cams, gts, infos = {}, {}, {}
+        frames = sorted((im, v) for (s, im), v in BOP_FRAMES.items() if s == scene)
+        for im, objs in frames:
+            cams[str(im)] = {"cam_K": K_BOP, "depth_scale": DEPTH_SCALE[scene]}
+            gts[str(im)] = [
+                {"obj_id": o, "cam_R_m2c": _rot(*r).reshape(-1).tolist(), "cam_t_m2c": list(t)}
+                for o, _, r, t in objs
+            ]
+            infos[str(im)] = [
+                {"bbox_visib": [b[1], b[0], b[3] - b[1], b[2] - b[0]]} for _, b, _, _ in objs
+            ]
+            rgb = np.random.default_rng(im + 10 * scene).integers(0, 255, (H, W, 3), np.uint8)
+            cv2.imwrite(str(sdir / "rgb" / f"{im:06d}.png"), rgb)
+            depth_mm = 700 if scene == 1 else 8000  # raw PNG units; x depth_scale = mm
+            cv2.imwrite(str(sdir / "depth" / f"{im:06d}.png"), _depth_png(depth_mm))
+            for k, (_, box, _, _) in enumerate(objs):
+                cv2.imwrite(str(sdir / "mask_visib" / f"{im:06d}_{k:06d}.png"), _box_mask(*box))
+        if broken_frame and scene == 2:
+            cams["5"] = {"cam_K": K_BOP[:8], "depth_scale": 0.1}  # 8 numbers: broken entry
+            gts["5"] = [
+                {"obj_id": 2, "cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "cam_t_m2c": [0, 0, 1]}
+            ]
+        (sdir / "scene_camera.json").write_text(json.dumps(cams))
+        (sdir / "scene_gt.json").write_text(json.dumps(gts))
+        (sdir / "scene_gt_info.json").write_text(json.dumps(infos))
+    return root
+
+
+@pytest.fixture
+def bop_root(tmp_path):
+    return _write_bop(tmp_path / "lm")
+
+
+def test_bop_first_view_pairing_and_broken_frame_counted(bop_root):
+    reader = BopReader(bop_root, "test", pair_kwargs=PAIR_KW)
+    pairs = [
+        tuple((i.scene_dir.name, i.im_id, i.k) for i in reader.pair_instances(j))
+        for j in range(len(reader))
+    ]
+    s1, s2 = "000001", "000002"
+    assert pairs == [
+        ((s1, 0, 0), (s1, 0, 0)),  # scene 1, object 1: reference = first view, also a query
+        ((s1, 0, 0), (s1, 3, 1)),
+        ((s1, 0, 0), (s1, 7, 0)),
+        ((s1, 3, 0), (s1, 3, 0)),  # scene 1, object 2
+        ((s2, 1, 0), (s2, 1, 0)),  # scene 2, object 2
+        ((s2, 1, 0), (s2, 2, 0)),
+    ]
+    assert reader.skips.as_dict() == {skips.ANNOTATION_INVALID: 1}
+    ref, query = reader.pair_instances(0)
+    assert ref == query and reader.pair_instances(1)[0] != reader.pair_instances(1)[1]
+
+
+def test_bop_views_poses_depth_scale_masks(bop_root):
+    reader = BopReader(bop_root, "test", pair_kwargs=PAIR_KW)
+    ref, query = reader.pair_instances(5)  # scene 2 (depth_scale 0.1), frames 1 and 2
+    view = reader.view(query)
+    np.testing.assert_allclose(view.K, np.reshape(K_BOP, (3, 3)))
+    np.testing.assert_allclose(view.pose[:3, :3], _rot(0.2, 0, 0.1), atol=1e-12)
+    np.testing.assert_allclose(view.pose[:3, 3], [-0.004, 0.001, 0.91])
+    np.testing.assert_allclose(view.depth, _depth_png(8000) * 0.1 / 1000.0, rtol=1e-6)
+    np.testing.assert_array_equal(view.mask, _box_mask(12, 12, 40, 52) > 0)
+    record = reader[5]
+    validate_pair_record(record, crop_size=16, max_symmetries=64)
+    want_rel = reader.view(query).pose @ np.linalg.inv(reader.view(ref).pose)
+    np.testing.assert_allclose(record["rel_pose"], want_rel, atol=1e-6)
+    assert record["obj_id"] == 2 and record["diameter"] == pytest.approx(0.08)
+
+
+def test_bop_models_and_symmetries(bop_root):
+    reader = BopReader(bop_root, "test", pair_kwargs=PAIR_KW)
+    np.testing.assert_allclose(reader.model_points(1), [[0.01, 0, 0], [0, 0.02, 0], [0, 0, 0.03]])
+    np.testing.assert_allclose(reader.model_points(2), [[0.005] * 3, [-0.005] * 3])
+    assert reader[4]["sym_count"] == 63  # continuous symmetry at step 0.05
+    assert reader[0]["sym_count"] == 1
+    assert set(reader.models_info()) == {1, 2}
+
+
+def test_bop_corrupt_image_and_wrong_depth_size_raise_skip(bop_root):
+    reader = BopReader(bop_root, "test", pair_kwargs=PAIR_KW)
+    (bop_root / "test" / "000001" / "rgb" / "000007.png").write_bytes(b"not a png")
+    with pytest.raises(SampleSkipped) as err:
+        reader[2]
+    assert err.value.reason == skips.IMAGE_UNREADABLE and "000007.png" in err.value.detail
+    depth = bop_root / "test" / "000002" / "depth" / "000002.png"
+    cv2.imwrite(str(depth), np.zeros((H + 1, W), np.uint16))
+    with pytest.raises(SampleSkipped) as err:
+        reader[5]
+    assert err.value.reason == skips.SHAPE_MISMATCH
+    reader[0]  # other samples still read
+
+
+def test_bop_random_pairing_filters_and_pair_list(bop_root, tmp_path):
+    a = BopReader(bop_root, "test", pairing="random_in_scene", seed=3, pair_kwargs=PAIR_KW)
+    b = BopReader(bop_root, "test", pairing="random_in_scene", seed=3, pair_kwargs=PAIR_KW)
+    assert a._pairs == b._pairs and len(a) == 6
+    for j in range(len(a)):
+        ref, query = a.pair_instances(j)
+        assert ref.scene_dir == query.scene_dir and ref.obj_id == query.obj_id
+    single = BopReader(bop_root, "test", single_object_only=True, min_bbox_visib=22)
+    assert {(i.scene_dir.name, i.im_id) for i in single.instances} == {
+        ("000001", 7),  # 24 x 26 visible box
+        ("000002", 1),
+        ("000002", 2),
+    }
+    listing = tmp_path / "instance_list.txt"
+    listing.write_text("test, 1 0, 1 7, 1\ntest, 2 1, 2 2, 2\ntest, 2 1, 2 9, 2\n")
+    listed = BopReader(bop_root, "test", pairing="pair_list", pair_list=listing)
+    assert [(r.im_id, q.im_id) for r, q in map(listed.pair_instances, range(2))] == [(0, 7), (1, 2)]
+    assert listed.skips.as_dict()[skips.ANNOTATION_INVALID] == 2  # frame 5 and the missing pair
+
+
+def test_bop_layout_errors_name_the_path(tmp_path):
+    with pytest.raises(DatasetLayoutError, match="nowhere"):
+        BopReader(tmp_path / "nowhere", "test")
+    (tmp_path / "ds" / "test").mkdir(parents=True)
+    with pytest.raises(DatasetLayoutError, match="models_info"):
+        BopReader(tmp_path / "ds", "test")
+    (tmp_path / "ds" / "models_info.json").write_text("{}")
+    with pytest.raises(DatasetLayoutError, match="scene_gt.json"):
+        BopReader(tmp_path / "ds", "test")
+
+
+def test_registry_matches_config_and_open_reader(bop_root):
+    assert tuple(READERS) == READER_NAMES
+    cfg = DataConfig(source="bop", root=str(bop_root), split="test", crop_size=16,
+                     max_symmetries=64, roc_rule="clip", min_query_pixels=10)  # fmt: skip
+    reader = open_reader(cfg)
+    assert isinstance(reader, BopReader) and len(reader) == 6
+    assert reader[1]["query_rgb"].shape == (16, 16, 3)
+
+
+# -------------------------------------------------------------------------- FoundationPose
+def _cv_cam_in_world(rotvec, position):
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = _rot(*rotvec), position
+    return T
+
+
+def _write_fp_product(pdir, cam_in_world_cv, ids, mapping, occlusion, focal=20.0, aperture=30.0):
+    for sub in ("rgb", "distance_to_image_plane", "instance_segmentation", "camera_params",
+                "bounding_box_2d_loose"):  # fmt: skip
+        (pdir / sub).mkdir(parents=True)
+    rgb = np.full((H, W, 3), 100, np.uint8)
+    cv2.imwrite(str(pdir / "rgb" / "rgb_000000.png"), rgb)
+    depth = np.full((H, W), np.inf, np.float32)
+    depth[ids >= 2] = 1.5
+    np.save(pdir / "distance_to_image_plane" / "distance_to_image_plane_000000.npy", depth)
+    rgba = ids.astype("<u4").view(np.uint8).reshape(H, W, 4)  # uint32 as RGBA bytes
+    cv2.imwrite(str(pdir / "instance_segmentation" / "instance_segmentation_000000.png"),
+                rgba[:, :, [2, 1, 0, 3]])  # fmt: skip
+    seg_map = pdir / "instance_segmentation" / "instance_segmentation_mapping_000000.json"
+    seg_map.write_text(json.dumps(mapping))
+    gl_in_world = cam_in_world_cv @ np.diag([1.0, -1.0, -1.0, 1.0])
+    world_in_gl = np.linalg.inv(gl_in_world)
+    params = {
+        "cameraViewTransform": world_in_gl.T.reshape(-1).tolist(),  # column-major
+        "cameraFocalLength": focal,
+        "cameraAperture": [aperture, aperture * H / W],
+        "renderProductResolution": [W, H],
+    }
+    (pdir / "camera_params" / "camera_params_000000.json").write_text(json.dumps(params))
+    names = sorted(occlusion)
+    table = np.zeros(len(names), np.dtype([("semanticId", "<u4"), ("x_min", "<i4"),
+                                           ("occlusionRatio", "<f4")]))  # fmt: skip
+    table["occlusionRatio"] = [occlusion[n] for n in names]
+    np.save(pdir / "bounding_box_2d_loose" / "bounding_box_2d_loose_000000.npy", table)
+    paths = [f"/World/objects/gso_{n}/mesh" for n in names]
+    (pdir / "bounding_box_2d_loose" / "bounding_box_2d_loose_prim_paths_000000.json").write_text(
+        json.dumps(paths)
+    )
+
+
+def _fp_ob_in_world():
+    T = np.eye(4)
+    T[:3, :3] = _rot(0.1, 0.4, -0.2) * 0.5  # scale 0.5 baked into the transform
+    T[:3, 3] = [0.1, -0.2, 0.05]
+    return T
+
+
+def _write_fp(root):
+    sub = root / "gso" / "scene_0" / "0"
+    sub.mkdir(parents=True)
+    ob = _fp_ob_in_world()
+    box = np.eye(4)
+    states = {"objects": {
+        "mug": {"transform_matrix_world": ob.T.reshape(-1).tolist(), "scale": [0.5] * 3},
+        "box": {"transform_matrix_world": box.T.reshape(-1).tolist(), "scale": [1.0] * 3},
+    }}  # fmt: skip
+    (sub / "states.json").write_text(json.dumps(states))
+    ids = np.zeros((H, W), np.int64)
+    ids[5:30, 10:40] = 70000  # mug: an id above 65535 exercises the 4-byte encoding
+    ids[30:45, 40:60] = 3  # box
+    ids[0:3, :] = 1
+    mapping = {"0": "BACKGROUND", "1": "UNLABELLED", "70000": "/World/objects/gso_mug/mesh",
+               "3": "/World/objects/gso_box/mesh", "9": "/World/ground/plane"}  # fmt: skip
+    frame = sub / "000000"
+    cams = {
+        "RenderProduct_Replicator": _cv_cam_in_world((0.2, 0.1, 3.0), (0.3, 0.1, -1.2)),
+        "RenderProduct_Replicator_01": _cv_cam_in_world((-0.3, 0.2, 0.5), (-0.4, 0.2, -1.0)),
+    }
+    occ = {"RenderProduct_Replicator": {"mug": 0.1, "box": 0.2},
+           "RenderProduct_Replicator_01": {"mug": 0.3, "box": 0.8}}  # fmt: skip
+    for product, cam in cams.items():
+        _write_fp_product(frame / product, cam, ids, mapping, occ[product])
+    return root, cams, ob
+
+
+def test_foundationpose_camera_pose_flip_masks_and_occlusion(tmp_path):
+    root, cams, ob = _write_fp(tmp_path / "fp")
+    reader = FoundationPoseReader(root, pair_kwargs=PAIR_KW)
+    assert [p.name for p in reader._pairs] == ["box", "mug"] and reader.object_names == [
+        "box",
+        "mug",
+    ]
+    frame = reader._pairs[1].frame_dir
+    view = reader.view(frame, "RenderProduct_Replicator_01", "mug", ob)
+    f = W * 20.0 / 30.0
+    np.testing.assert_allclose(view.K, [[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
+    want = np.linalg.inv(cams["RenderProduct_Replicator_01"]) @ ob
+    np.testing.assert_allclose(view.pose, want, atol=1e-9)
+    expected_mask = np.zeros((H, W), bool)
+    expected_mask[5:30, 10:40] = True
+    np.testing.assert_array_equal(view.mask, expected_mask)
+    assert view.depth[0, 0] == 0.0 and view.depth[10, 20] == pytest.approx(1.5)
+    record = reader[1]
+    rel = np.linalg.inv(cams["RenderProduct_Replicator"]) @ cams["RenderProduct_Replicator_01"]
+    np.testing.assert_allclose(record["rel_pose"], rel, atol=1e-5)  # the scale cancels
+    assert record["obj_id"] == 2
+    with pytest.raises(SampleSkipped) as err:
+        reader[0]  # box: occlusion 0.8 in the reference view
+    assert err.value.reason == skips.OCCLUDED
+
+
+def test_foundationpose_broken_frame_json_counted(tmp_path):
+    root, _, _ = _write_fp(tmp_path / "fp")
+    seg_map = (root / "gso" / "scene_0" / "0" / "000000" / "RenderProduct_Replicator" /
+               "instance_segmentation" / "instance_segmentation_mapping_000000.json")  # fmt: skip
+    seg_map.write_text("{broken")
+    reader = FoundationPoseReader(root)
+    assert len(reader) == 0 and reader.skips.as_dict() == {skips.ANNOTATION_INVALID: 1}
+    with pytest.raises(DatasetLayoutError, match="states.json"):
+        FoundationPoseReader(tmp_path)
+
+
+# --------------------------------------------------------------------------------- Real275
+def _write_real275(root):
+    img_dir = root / "split" / "real_test"
+    gt_dir = root / "gts" / "real_test"
+    model_dir = root / "obj_models" / "real_test"
+    split_dir = root / "fixed_split" / "cross_scene_test"
+    for d in (gt_dir, model_dir, split_dir):
+        d.mkdir(parents=True)
+    poses = {}
+    for scene, image, scale in ((1, 0, 0.2), (2, 5, 0.3)):
+        sdir = img_dir / f"scene_{scene}"
+        sdir.mkdir(parents=True, exist_ok=True)
+        stem = sdir / f"{image:04d}"
+        cv2.imwrite(f"{stem}_color.png", np.full((H, W, 3), 50 + scene, np.uint8))
+        cv2.imwrite(f"{stem}_depth.png", _depth_png(600))
+        ids = np.full((H, W), 255, np.uint8)
+        ids[5:25, 5:30] = 1
+        ids[25:45, 30:60] = 2
+        cv2.imwrite(f"{stem}_mask.png", np.stack([ids] * 3, -1))
+        Path_meta = f"{stem}_meta.txt"
+        with open(Path_meta, "w") as f:
+            f.write("1 1 bottle_a\n2 6 mug_b\n")
+        rts = np.stack([np.eye(4)] * 2)
+        for i, rv in enumerate(((0.1, 0.2, 0.3), (0.3 * scene, -0.2, 0.1))):
+            rts[i, :3, :3] = scale * _rot(*rv)
+            rts[i, :3, 3] = [0.01 * scene, -0.02, 0.6 + i * 0.1]
+            poses[(scene, image, i + 1)] = (_rot(*rv), rts[i, :3, 3].copy())
+        with open(gt_dir / f"results_real_test_scene_{scene}_{image:04d}.pkl", "wb") as f:
+            pickle.dump({"gt_RTs": rts, "gt_class_ids": np.array([1, 6])}, f)
+    np.savetxt(model_dir / "mug_b_vertices.txt", [[0.05, 0, 0], [-0.05, 0, 0], [0, 0.02, 0]])
+    np.savetxt(model_dir / "bottle_a_vertices.txt", [[0, 0, 0.1], [0, 0, -0.1]])
+    (split_dir / "instance_list.txt").write_text(
+        "real_test, 1 0, 2 5, 6 mug_b\nreal_test, 2 5, 1 0, 1 bottle_a\n"
+    )
+    return root, poses
+
+
+def test_real275_poses_without_scale_masks_depth_and_models(tmp_path):
+    root, poses = _write_real275(tmp_path / "real275")
+    reader = Real275Reader(root, "cross_scene_test", pair_kwargs=PAIR_KW)
+    assert len(reader) == 2 and reader.object_names == ["bottle_a", "mug_b"]
+    view = reader.view(2, 5, "mug_b", 6)
+    R, t = poses[(2, 5, 2)]
+    np.testing.assert_allclose(view.pose[:3, :3], R, atol=1e-9)
+    np.testing.assert_allclose(view.pose[:3, 3], t)
+    np.testing.assert_allclose(view.K, REAL275_K)
+    np.testing.assert_allclose(view.depth, _depth_png(600) / 1000.0, rtol=1e-6)
+    want_mask = np.zeros((H, W), bool)
+    want_mask[25:45, 30:60] = True
+    np.testing.assert_array_equal(view.mask, want_mask)
+    record = reader[0]
+    assert record["obj_id"] == 2
+    assert record["diameter"] == pytest.approx(0.1)  # extreme-vertex rule: +-0.05 in x
+    np.testing.assert_allclose(reader.model_points(1), [[0, 0, 0.1], [0, 0, -0.1]])
+    with pytest.raises(SampleSkipped) as err:
+        reader.view(2, 5, "mug_b", 3)  # class id disagrees with the GT file
+    assert err.value.reason == skips.ANNOTATION_INVALID
+
+
+# ------------------------------------------------------------- synthetic -> BOP -> reader
+def test_synthetic_bop_export_reads_back_as_the_generator(tmp_path):
+    """D1's BOP writer + this reader reproduce the generator's records: scene s image 0 is the
+    reference and image 1 the query of synthetic pair s (depth quantised to 0.1 mm)."""
+    from o2a_jax.data.synthetic.bop_export import write_bop_dataset
+    from o2a_jax.data.synthetic.config import SyntheticConfig
+    from o2a_jax.data.synthetic.generator import SyntheticPairSource
+
+    cfg = SyntheticConfig(num_objects=2, num_pairs=2, num_heldout_pairs=1, image_size=64,
+                          max_triangles=200, crop_size=32, max_symmetries=128,
+                          num_distractors=0)  # fmt: skip
+    source = SyntheticPairSource(cfg, "train")
+    write_bop_dataset(source, tmp_path / "syn", 2, 3, depth_scale=0.1)
+    reader = BopReader(
+        tmp_path / "syn", "train", pair_kwargs={"crop_size": 32, "max_symmetries": 128}
+    )
+    assert len(reader) == 6  # 2 scenes x 3 views, reference = image 0
+    for scene in range(2):
+        got, want = reader[3 * scene + 1], source[scene]
+        ref, query = reader.pair_instances(3 * scene + 1)
+        assert (ref.im_id, query.im_id) == (0, 1)
+        for name in PAIR_FIELDS_EXACT:
+            np.testing.assert_array_equal(got[name], want[name], err_msg=name)
+        for name in ("ref_pose", "query_pose", "rel_pose", "sym_transforms"):
+            np.testing.assert_allclose(got[name], want[name], atol=1e-6, err_msg=name)
+        for name in ("ref_points", "query_points"):  # uint16 depth at 0.1 mm
+            np.testing.assert_allclose(got[name], want[name], atol=6e-5, err_msg=name)
+        for name in ("ref_roc", "query_roc", "roc_scale"):
+            np.testing.assert_allclose(got[name], want[name], atol=2e-3, err_msg=name)
+
+
+PAIR_FIELDS_EXACT = ("ref_rgb", "ref_mask", "ref_K", "query_rgb", "query_mask", "query_K",
+                     "sym_count", "obj_id", "diameter")  # fmt: skip
