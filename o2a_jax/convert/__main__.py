@@ -1,0 +1,143 @@
+"""Convert weights between torch-layout files and o2a-jax orbax checkpoints.
+
+Into an orbax checkpoint directory (`o2a_jax.convert.checkpoint` layout):
+
+    python -m o2a_jax.convert --from one2any --input one2any.ckpt --config sd15 --out ckpt/
+    python -m o2a_jax.convert --from compvis --input v1-5-pruned-emaonly.safetensors \\
+        --config sd15 --out sd15_init/ [--seed 0]
+    python -m o2a_jax.convert --from diffusers --input vae/diffusion_pytorch_model.safetensors \\
+        --input-unet unet/diffusion_pytorch_model.safetensors --config sd15 --out sd15_init/
+
+`one2any` converts a whole official checkpoint (`{"model": ...}`, `module.` prefix stripped).
+`compvis` / `diffusers` fill the VAE encoder and UNet of a freshly initialised model (`--seed`)
+from Stable Diffusion 1.5; every other part keeps its initialisation. `--ignore-prefix P`
+(repeatable) drops source keys starting with P; anything else unexpected is an error.
+
+Back to a torch-layout file (official One2Any key names; `.ckpt`/`.pth` need the torch extra):
+
+    python -m o2a_jax.convert --to torch --input ckpt/ --out one2any.safetensors
+
+`--config` is a preset name (`o2a_jax.models.config.PRESETS`) or a JSON file holding either
+`ModelConfig` fields or the official hyperparameter names (a parity fixture's config.json);
+`--set key=value` overrides fields.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from o2a_jax.config import apply_overrides, from_dict
+from o2a_jax.convert import checkpoint, formats, pipeline
+from o2a_jax.models.config import PRESETS, ModelConfig, preset
+
+logger = logging.getLogger("o2a_jax.convert")
+
+
+def resolve_config(spec: str, overrides: list[str]) -> ModelConfig:
+    """A preset name, or a JSON file of ModelConfig fields / official hyperparameter names."""
+    if spec in PRESETS:
+        cfg = preset(spec)
+    else:
+        path = Path(spec)
+        if not path.is_file():
+            raise ValueError(
+                f"--config: {spec!r} is neither a preset {sorted(PRESETS)} nor a JSON file"
+            )
+        data = json.loads(path.read_text())
+        fields = set(ModelConfig.__dataclass_fields__)
+        cfg = (
+            from_dict(ModelConfig, data) if set(data) <= fields else ModelConfig.from_official(data)
+        )
+    return apply_overrides(cfg, overrides)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m o2a_jax.convert",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    direction = p.add_mutually_exclusive_group(required=True)
+    direction.add_argument(
+        "--from",
+        dest="source",
+        choices=("one2any", "compvis", "diffusers"),
+        help="layout of --input; writes an orbax checkpoint directory to --out",
+    )
+    direction.add_argument(
+        "--to", dest="target", choices=("torch",), help="read the orbax directory --input"
+    )
+    p.add_argument("--input", required=True, help="source file (diffusers: the VAE file)")
+    p.add_argument("--input-unet", help="diffusers only: the UNet file")
+    p.add_argument("--out", required=True, help="new checkpoint directory, or a weight file")
+    p.add_argument("--config", help="preset name or JSON file (required with --from)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--ignore-prefix", action="append", default=[], metavar="P")
+    p.add_argument("--seed", type=int, default=0, help="init seed of the non-SD parts")
+    return p
+
+
+def _to_orbax(args: argparse.Namespace) -> str:
+    if args.config is None:
+        raise ValueError("--config: required when converting --from a torch layout")
+    cfg = resolve_config(args.config, args.overrides)
+    if args.input_unet is not None and args.source != "diffusers":
+        raise ValueError("--input-unet: only used with --from diffusers")
+    if args.source == "one2any":
+        sd = formats.load_state_dict(args.input, to_float32=True)
+        variables, extras = pipeline.official_to_variables(
+            sd, cfg, ignore_prefixes=args.ignore_prefix
+        )
+    else:
+        logger.info("initialising a fresh model (seed %d); compiling takes a while", args.seed)
+        fresh = pipeline.init_variables(cfg, args.seed)
+        variables, extras = pipeline.load_sd_pretrained(
+            fresh,
+            cfg,
+            args.source,
+            args.input,
+            unet_path=args.input_unet,
+            ignore_prefixes=args.ignore_prefix,
+        )
+    checkpoint.save_converted(args.out, variables, cfg, torch_extras=extras)
+    return f"{args.source} {args.input} -> orbax checkpoint {args.out}"
+
+
+def _to_torch(args: argparse.Namespace) -> str:
+    for name in ("config", "input_unet"):
+        if getattr(args, name) is not None:
+            raise ValueError(f"--{name.replace('_', '-')}: not used with --to torch")
+    if args.ignore_prefix or args.overrides:
+        raise ValueError("--ignore-prefix / --set: not used with --to torch")
+    saved = checkpoint.load_converted(args.input)
+    cfg = from_dict(ModelConfig, saved.config)
+    state_dict = pipeline.variables_to_official(saved.variables, cfg, saved.torch_extras)
+    formats.save_state_dict(args.out, state_dict)
+    return f"orbax checkpoint {args.input} -> {len(state_dict)} tensors in {args.out}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run one conversion; prints a one-line summary. Returns the exit status (0)."""
+    args = _parser().parse_args(argv)
+    start = time.perf_counter()
+    summary = _to_orbax(args) if args.source else _to_torch(args)
+    print(f"{summary} ({time.perf_counter() - start:.1f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    # force: importing orbax/absl may already have put a handler on the root logger.
+    logging.basicConfig(
+        level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", force=True
+    )
+    logging.getLogger("absl").setLevel(logging.WARNING)  # orbax's per-save INFO lines
+    try:
+        sys.exit(main())
+    except (ValueError, FileNotFoundError, ImportError) as err:  # bad input: message, no trace
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
