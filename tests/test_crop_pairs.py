@@ -8,7 +8,17 @@ from o2a_jax.data.crop import CropJitter, crop_window, mask_bbox, nearest_indice
 from o2a_jax.data.pairs import ObjectInfo, View, make_pair_record
 from o2a_jax.data.record import validate_pair_record
 from o2a_jax.data.skips import QUERY_TOO_FEW_PIXELS, REF_TOO_FEW_PIXELS, SampleSkipped
+from o2a_jax.data.synthetic.config import SyntheticConfig
+from o2a_jax.data.synthetic.generator import SyntheticPairSource
 from o2a_jax.geometry.camera import backproject_depth
+from o2a_jax.geometry.pose import relative_pose
+from o2a_jax.geometry.roc import (
+    apply_query_roc_rule,
+    points_to_roc,
+    query_gt_roc,
+    roc_scale_matrix,
+)
+from o2a_jax.geometry.symmetry import symmetry_transforms
 
 
 @pytest.mark.parametrize("src", [1, 5, 64, 191, 192, 193, 250, 383, 384, 479, 480])
@@ -195,3 +205,185 @@ def test_too_few_pixels_raise_counted_skip_reasons():
             View(ref.rgb, ref.depth, np.zeros_like(small), ref.K, ref.pose), query, ObjectInfo(1)
         )
     assert err.value.reason == REF_TOO_FEW_PIXELS
+
+
+# ---------------------------------------------------------------------------------------------
+# Fast path (mask boxes, cached symmetries) against the straightforward full-frame pipeline.
+
+
+def _full_frame_crop(window, image):
+    """Crop by broadcast fancy indexing of the whole image; padding (index -1) reads 0."""
+    image = np.asarray(image)
+    out = image[np.maximum(window.rows, 0)[:, None], np.maximum(window.cols, 0)[None, :]]
+    out[window.rows < 0] = 0
+    out[:, window.cols < 0] = 0
+    return out
+
+
+def _full_frame_record(ref, query, obj, *, crop_size, crop_ratio=1.2, crop_mode="train",
+                       roc_rule="drop", max_symmetries=8, outlier=None, ref_jitter=None,
+                       query_jitter=None):  # fmt: skip
+    """EVALUATION 8.1 - 8.3 on whole frames: every map back-projected, S from the full-frame
+    masked cloud, ROC on every pixel, crops of full-frame maps, symmetries recomputed."""
+
+    def points_of(view):
+        points, valid = backproject_depth(view.depth, view.K, view.mask)
+        if outlier is not None:
+            z = view.depth[valid]
+            valid = valid & (np.abs(view.depth - z.mean()) <= outlier)
+            points = np.where(valid[..., None], points, np.float32(0))
+        return points, valid
+
+    ref_points, ref_valid = points_of(ref)
+    S = roc_scale_matrix(ref_points, ref_valid)
+    ref_roc = np.where(ref_valid[..., None], points_to_roc(ref_points, S), np.float32(0))
+    rel = relative_pose(np.asarray(ref.pose, np.float64), np.asarray(query.pose, np.float64))
+    q_points, q_valid = points_of(query)
+    q_roc = query_gt_roc(q_points.astype(np.float64), rel, S.astype(np.float64))
+    q_roc, q_mask = apply_query_roc_rule(q_roc, q_valid, roc_rule)
+    q_points = np.where(q_mask[..., None], q_points, np.float32(0))
+    kw = {"ratio": crop_ratio, "out_size": crop_size, "mode": crop_mode}
+    ref_win = crop_window(ref_valid, jitter=ref_jitter, **kw)
+    q_win = crop_window(q_mask, jitter=query_jitter, **kw)
+    if obj.models_info is None:
+        syms, count = np.tile(np.eye(4, dtype=np.float32), (max_symmetries, 1, 1)), 1
+    else:
+        syms, count = symmetry_transforms(obj.models_info, max_count=max_symmetries)
+    f32 = np.float32
+    return {
+        "ref_rgb": _full_frame_crop(ref_win, ref.rgb).astype(f32) / f32(255),
+        "ref_mask": _full_frame_crop(ref_win, ref_valid),
+        "ref_points": _full_frame_crop(ref_win, ref_points),
+        "ref_roc": _full_frame_crop(ref_win, ref_roc),
+        "ref_K": ref_win.intrinsics(ref.K).astype(f32),
+        "query_rgb": _full_frame_crop(q_win, query.rgb).astype(f32) / f32(255),
+        "query_mask": _full_frame_crop(q_win, q_mask),
+        "query_points": _full_frame_crop(q_win, q_points),
+        "query_roc": _full_frame_crop(q_win, q_roc).astype(f32),
+        "query_K": q_win.intrinsics(query.K).astype(f32),
+        "roc_scale": S.astype(f32),
+        "rel_pose": rel.astype(f32),
+        "sym_transforms": syms,
+        "sym_count": np.int32(count),
+    }
+
+
+def _assert_records_match(got, want):
+    for key, value in want.items():
+        if value.dtype == bool or np.issubdtype(value.dtype, np.integer):
+            np.testing.assert_array_equal(got[key], value, err_msg=key)
+        else:
+            assert got[key].dtype == np.float32, key
+            np.testing.assert_allclose(got[key], value, rtol=0, atol=1e-6, err_msg=key)
+
+
+def _blob_views(rng, h=96, w=112):
+    """Two views with irregular masks (one touching the image border), depth holes, +inf
+    background depth and a skewed K."""
+    K = np.array([[150.0, 0.7, 57.0], [0.0, 155.0, 45.5], [0.0, 0.0, 1.0]])
+    rows, cols = np.mgrid[0:h, 0:w]
+    views = []
+    for (cy, cx, r), z0, pose in (
+        ((40, 50, 22), 0.55, _pose([0.2, -0.1, 0.4], [0.01, 0.0, 0.55])),
+        ((70, 100, 26), 0.6, _pose([-0.3, 0.5, 0.1], [-0.01, 0.02, 0.6])),
+    ):
+        wobble = 1.0 + 0.25 * np.sin(3.0 * np.arctan2(rows - cy, cols - cx))
+        mask = np.hypot(rows - cy, cols - cx) < r * wobble
+        depth = (z0 + 0.04 * np.hypot(rows - cy, cols - cx) / r).astype(np.float32)
+        depth[rng.random((h, w)) < 0.03] = 0.0  # holes
+        depth[mask & (rng.random((h, w)) < 0.02)] = z0 + 0.3  # depth outliers on the object
+        depth[~mask & (rng.random((h, w)) < 0.5)] = np.inf  # background without depth
+        views.append(_view(rng, depth, mask, K, pose))
+    return views
+
+
+SYM_INFO = {
+    "diameter": 80.0,
+    "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [1.0, -2.0, 0.0]}],
+}
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"crop_size": 40},
+        {"crop_size": 64, "crop_mode": "test", "crop_ratio": 1.5, "roc_rule": "clip"},
+        {"crop_size": 48, "outlier": 0.1, "crop_mode": "test", "crop_ratio": 1.5},
+        {
+            "crop_size": 32,
+            "ref_jitter": CropJitter(0.3, -0.2, 1.6),
+            "query_jitter": CropJitter(-0.25, 0.4, 0.7),
+        },
+    ],
+)
+def test_mask_box_pair_record_equals_full_frame_pipeline(kw):
+    ref, query = _blob_views(np.random.default_rng(7))
+    obj = ObjectInfo(5, 0.08, SYM_INFO)
+    call = dict(kw)
+    outlier = call.pop("outlier", None)
+    got = make_pair_record(ref, query, obj, max_symmetries=64, depth_outlier_filter=outlier, **call)
+    want = _full_frame_record(ref, query, obj, max_symmetries=64, **kw)
+    _assert_records_match(got, want)
+    # S from the box's masked cloud is the full-frame S exactly, not just within tolerance.
+    np.testing.assert_array_equal(got["roc_scale"], want["roc_scale"])
+    assert got["query_mask"].any() and got["ref_mask"].any()
+
+
+def test_synthetic_stream_records_equal_full_frame_pipeline():
+    cfg = SyntheticConfig(
+        seed=5,
+        num_objects=6,
+        image_size=96,
+        crop_size=48,
+        max_triangles=400,
+        min_visible_pixels=80,
+        symmetric_fraction=0.5,
+    )
+    source = SyntheticPairSource(cfg, "train")
+    for index in range(3):
+        pair = source.generate(index)
+        obj = source.object_info(int(pair.record["obj_id"]))
+        want = _full_frame_record(
+            pair.ref.view, pair.query.view, obj, crop_size=48, max_symmetries=cfg.max_symmetries
+        )
+        _assert_records_match(pair.record, want)
+
+
+@pytest.mark.parametrize("mode", ["train", "test"])
+def test_crop_of_mask_box_sub_image_equals_crop_of_full_image(mode):
+    rng = np.random.default_rng(8)
+    image = np.zeros((50, 70, 3), np.float32)
+    image[30:50, 52:70] = rng.random((20, 18, 3))  # object box at the bottom-right corner
+    mask = image.any(-1)
+    window = crop_window(mask, ratio=1.6, out_size=24, mode=mode)
+    assert (window.rows < 0).any() or mode == "train"  # test canvas runs past the image
+    want = _full_frame_crop(window, image)
+    np.testing.assert_array_equal(window.apply(image), want)
+    np.testing.assert_array_equal(window.apply(image[30:50, 52:70], (52, 30)), want)
+    np.testing.assert_array_equal(window.apply(mask[30:, 52:], (52, 30)), want.any(-1))
+    empty = window.apply(np.ones((0, 0), bool), (0, 0))
+    assert empty.shape == (24, 24) and not empty.any()
+
+
+def test_symmetries_are_computed_once_per_object_and_records_own_their_copy():
+    ref, query = _pair_views(np.random.default_rng(9))
+    obj = ObjectInfo(2, 0.08, SYM_INFO)
+    first = make_pair_record(ref, query, obj, crop_size=16, max_symmetries=64)
+    cached, count = obj.symmetries(64, 0.05)
+    assert obj.symmetries(64, 0.05)[0] is cached and not cached.flags.writeable
+    want, want_count = symmetry_transforms(SYM_INFO, max_count=64)
+    np.testing.assert_array_equal(cached, want)
+    assert count == want_count == 63
+    first["sym_transforms"][1] = 0.0  # a consumer editing its record ...
+    second = make_pair_record(ref, query, obj, crop_size=16, max_symmetries=64)
+    np.testing.assert_array_equal(second["sym_transforms"], want)  # ... leaves the cache intact
+    assert obj.symmetries(32, 0.1)[1] == 32  # another step: its own entry
+
+
+def test_invalid_depth_outside_the_mask_still_raises_naming_the_view():
+    ref, query = _pair_views(np.random.default_rng(10))
+    depth = query.depth.copy()
+    depth[0, 0] = np.nan  # far outside the query mask's box
+    bad = View(query.rgb, depth, query.mask, query.K, query.pose)
+    with pytest.raises(ValueError, match="query_view.depth"):
+        make_pair_record(ref, bad, ObjectInfo(1), crop_size=16)

@@ -231,3 +231,18 @@ def test_bop_export_round_trips_views_poses_depth_and_models(train, tmp_path):
     mesh = train.object_model(train.object_ids[0])
     assert f"element vertex {mesh.vertices.shape[0]}".encode() in header
     assert f"element face {mesh.num_faces}".encode() in header
+
+
+def test_object_info_is_one_instance_per_object_with_the_objects_symmetries(train):
+    sym_id = next(i for i in train.object_ids if train.object(i).kind in SYMMETRIC_KINDS)
+    info = train.object_info(sym_id)
+    assert train.object_info(sym_id) is info  # its symmetry cache lives as long as the source
+    assert info.models_info is train.object(sym_id).models_info
+    syms, count = info.symmetries(SMALL.max_symmetries, SMALL.max_sym_disc_step)
+    want, want_count = symmetry_transforms(
+        train.object(sym_id).models_info,
+        max_sym_disc_step=SMALL.max_sym_disc_step,
+        max_count=SMALL.max_symmetries,
+    )
+    np.testing.assert_array_equal(syms, want)
+    assert count == want_count > 1

@@ -13,8 +13,9 @@ Two variants:
 
 Resizing is OpenCV `INTER_NEAREST`: destination index j samples source index
 `min(floor(j * (1 / (out / src))), src - 1)` in float64, the exact expression OpenCV evaluates.
-A crop is a precomputed pair of row/column index maps applied by fancy indexing, so RGB, masks,
-depth, point and ROC maps of one view are cropped identically.
+A crop is a precomputed pair of row/column index maps applied as two `take`s (rows, then
+columns), so RGB, masks, depth, point and ROC maps of one view are cropped identically; a map may
+also be given as the sub-image of the mask's bounding box (`CropWindow.apply(origin=...)`).
 """
 
 from __future__ import annotations
@@ -70,18 +71,36 @@ class CropWindow:
         """(3, 3) float64 intrinsics of the resized crop (`geometry.camera.crop_intrinsics`)."""
         return crop_intrinsics(K, self.x0, self.y0, self.width, self.height, self.out_size)
 
-    def apply(self, image: np.ndarray) -> np.ndarray:
-        """Crop `image` (H, W, ...) to (out_size, out_size, ...); padding is 0 (False)."""
+    def apply(self, image: np.ndarray, origin: tuple[int, int] = (0, 0)) -> np.ndarray:
+        """Crop `image` to (out_size, out_size, ...); padding is 0 (False).
+
+        `image` (h, w, ...) holds the full-image pixels `[y, y + h) x [x, x + w)` for
+        `origin = (x, y)` (default: the whole image). A destination pixel whose source lies
+        outside that region reads 0, as padding does, so a sub-image that contains every
+        nonzero pixel of the full image gives the crop of the full image.
+        """
         image = np.asarray(image)
         if image.ndim < 2:
-            raise ValueError(f"image: expected (H, W, ...), got shape {image.shape}")
-        rows, cols = self.rows, self.cols
-        out = image[np.maximum(rows, 0)[:, None], np.maximum(cols, 0)[None, :]]
-        pad_r, pad_c = rows < 0, cols < 0
-        if pad_r.any() or pad_c.any():
-            out[pad_r] = 0
-            out[:, pad_c] = 0
+            raise ValueError(f"image: expected (h, w, ...), got shape {image.shape}")
+        x, y = int(origin[0]), int(origin[1])
+        rows, row_in = _local_indices(self.rows, y, image.shape[0])
+        cols, col_in = _local_indices(self.cols, x, image.shape[1])
+        if not (row_in.any() and col_in.any()):
+            return np.zeros((self.out_size, self.out_size) + image.shape[2:], image.dtype)
+        out = image.take(rows, axis=0).take(cols, axis=1)
+        if not row_in.all():
+            out[~row_in] = 0
+        if not col_in.all():
+            out[:, ~col_in] = 0
         return out
+
+
+def _local_indices(index: np.ndarray, start: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(index map into [start, start + size) clamped to it, inside mask) of one crop axis;
+    `index` is -1 at padding."""
+    local = index - start
+    inside = (index >= 0) & (local >= 0) & (local < size)
+    return np.where(inside, local, 0), inside
 
 
 def mask_bbox(mask) -> tuple[int, int, int, int]:
@@ -161,13 +180,36 @@ def crop_window(
     Raises ValueError if the mask is empty or the window has no pixel inside the image (a box of
     side < 2 px); callers turn that into a counted sample skip.
     """
+    mask = np.asarray(mask)
+    return bbox_window(
+        mask_bbox(mask),
+        mask.shape[:2],
+        ratio=ratio,
+        out_size=out_size,
+        mode=mode,
+        max_side=max_side,
+        jitter=jitter,
+    )
+
+
+def bbox_window(
+    bbox: tuple[int, int, int, int],
+    image_shape: tuple[int, int],
+    *,
+    ratio: float,
+    out_size: int,
+    mode: CropMode = "train",
+    max_side: int = MAX_SIDE,
+    jitter: CropJitter | None = None,
+) -> CropWindow:
+    """`crop_window` of a mask given by its bounding box `(x1, y1, x2, y2)` (`mask_bbox`, full
+    image pixels) in an image of `image_shape` (H, W); same errors."""
     if mode not in CROP_MODES:
         raise ValueError(f"mode: expected one of {CROP_MODES}, got {mode!r}")
     if out_size <= 0:
         raise ValueError(f"out_size: expected > 0, got {out_size}")
-    mask = np.asarray(mask)
-    cx, cy, side = square_box(mask_bbox(mask), ratio, max_side=max_side, jitter=jitter)
-    return window_from_box(cx, cy, side, mask.shape[:2], out_size=out_size, mode=mode)
+    cx, cy, side = square_box(bbox, ratio, max_side=max_side, jitter=jitter)
+    return window_from_box(cx, cy, side, image_shape, out_size=out_size, mode=mode)
 
 
 def window_from_box(

@@ -15,17 +15,23 @@ readers):
    with identities to `max_symmetries`.
 
 Too few object pixels, a degenerate reference cloud or an empty crop raise `SampleSkipped`.
+
+Only object pixels matter, so the work is confined to each view's mask box: depth and K are
+validated on the whole frame, but back-projection (K shifted to the box origin), ROC and the ROC
+rule run on the box of the input mask, S on the reference cloud only, and crops gather from the
+box arrays (`CropWindow.apply(origin=...)`). The record equals the full-frame computation
+(tests/test_crop_pairs.py compares them); symmetries are cached on the `ObjectInfo`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from o2a_jax.geometry.camera import backproject_depth
+from o2a_jax.geometry.camera import backproject_depth, validate_depth, validate_intrinsics
 from o2a_jax.geometry.pose import relative_pose
 from o2a_jax.geometry.roc import (
     ROC_RULES,
@@ -37,7 +43,7 @@ from o2a_jax.geometry.roc import (
 from o2a_jax.geometry.symmetry import symmetry_transforms
 
 from . import skips
-from .crop import CROP_MODES, CropJitter, crop_window
+from .crop import CROP_MODES, CropJitter, bbox_window, mask_bbox
 from .record import validate_pair_record
 from .skips import SampleSkipped
 
@@ -80,11 +86,65 @@ class View:
 
 @dataclass(frozen=True)
 class ObjectInfo:
-    """The object of a pair: dataset id, diameter (m, 0 if unknown), BOP models_info entry (mm)."""
+    """The object of a pair: dataset id, diameter (m, 0 if unknown), BOP models_info entry (mm).
+
+    `symmetries` computes the discretised symmetry set once per (max_count, step) and keeps it
+    on the instance: build one ObjectInfo per object and reuse it (do not mutate `models_info`
+    afterwards).
+    """
 
     obj_id: int
     diameter_m: float = 0.0
     models_info: Mapping[str, Any] | None = None
+    _symmetry_cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def symmetries(self, max_count: int, step: float) -> tuple[np.ndarray, int]:
+        """(transforms (max_count, 4, 4) float32 read-only, metres, model frame; count).
+
+        `geometry.symmetry.symmetry_transforms` of `models_info` (identities without one);
+        ValueError if the object needs more than `max_count` transforms.
+        """
+        key = (int(max_count), float(step))
+        if key not in self._symmetry_cache:
+            if self.models_info is None:
+                eye = np.broadcast_to(np.eye(4, dtype=np.float32), (max_count, 4, 4))
+                transforms, count = eye.copy(), 1
+            else:
+                transforms, count = symmetry_transforms(
+                    self.models_info,
+                    max_sym_disc_step=step,
+                    max_count=max_count,
+                    unit_scale=1e-3,
+                    name=f"obj {self.obj_id}",
+                )
+            transforms.flags.writeable = False
+            self._symmetry_cache[key] = (transforms, count)
+        return self._symmetry_cache[key]
+
+
+@dataclass(frozen=True)
+class _ObjectPixels:
+    """The object pixels of one view, inside the bounding box of its input mask.
+
+    x, y: box origin (column, row) in full-image pixels; points: (h, w, 3) float32 camera-frame
+    metres of the box pixels, 0 off `valid`; valid: (h, w) bool object pixels. Pixels outside
+    the box are not object pixels, so crops of these box arrays at `origin` equal crops of the
+    full-frame maps (`CropWindow.apply`).
+    """
+
+    x: int
+    y: int
+    points: np.ndarray
+    valid: np.ndarray
+
+    @property
+    def origin(self) -> tuple[int, int]:
+        return self.x, self.y
+
+    def bbox(self, valid: np.ndarray) -> tuple[int, int, int, int]:
+        """Full-image `(x1, y1, x2, y2)` of a non-empty (h, w) box mask (`crop.mask_bbox`)."""
+        x1, y1, x2, y2 = mask_bbox(valid)
+        return x1 + self.x, y1 + self.y, x2 + self.x, y2 + self.y
 
 
 def _outlier_filter(depth: np.ndarray, mask: np.ndarray, threshold: float) -> np.ndarray:
@@ -94,28 +154,35 @@ def _outlier_filter(depth: np.ndarray, mask: np.ndarray, threshold: float) -> np
     return mask & (np.abs(depth - z.mean()) <= threshold)
 
 
-def _object_points(view: View, depth_outlier_filter: float | None):
-    """(points (H, W, 3) float32 m, valid (H, W) bool) of the object pixels of `view`."""
-    depth = np.asarray(view.depth)
+def _object_pixels(view: View, name: str, depth_outlier_filter: float | None) -> _ObjectPixels:
+    """Back-project the object pixels of `view` (EVALUATION 8.1) inside its mask's box.
+
+    The whole depth map and K are validated (ValueError names `name`); only the box of
+    `view.mask` is back-projected, with K shifted to the box origin.
+    """
+    depth = validate_depth(np.asarray(view.depth), f"{name}.depth")
+    K = validate_intrinsics(view.K, f"{name}.K")
     mask = np.asarray(view.mask)
-    points, valid = backproject_depth(depth, np.asarray(view.K), mask)
+    if not mask.any():
+        empty = np.zeros((0, 0), bool)
+        return _ObjectPixels(0, 0, np.zeros((0, 0, 3), np.float32), empty)
+    x1, y1, x2, y2 = mask_bbox(mask)
+    K_box = K.copy()
+    K_box[0, 2] -= x1
+    K_box[1, 2] -= y1
+    depth_box = depth[y1:y2, x1:x2]
+    points, valid = backproject_depth(depth_box, K_box, mask[y1:y2, x1:x2])
     if depth_outlier_filter is not None:
-        valid = _outlier_filter(depth, valid, depth_outlier_filter)
+        valid = _outlier_filter(depth_box, valid, depth_outlier_filter)
         points = np.where(valid[..., None], points, np.float32(0))
-    return points, valid
+    return _ObjectPixels(x1, y1, points, valid)
 
 
-def _symmetries(obj: ObjectInfo, max_symmetries: int, step: float) -> tuple[np.ndarray, int]:
-    if obj.models_info is None:
-        eye = np.broadcast_to(np.eye(4, dtype=np.float32), (max_symmetries, 4, 4)).copy()
-        return eye, 1
-    return symmetry_transforms(
-        obj.models_info,
-        max_sym_disc_step=step,
-        max_count=max_symmetries,
-        unit_scale=1e-3,
-        name=f"obj {obj.obj_id}",
-    )
+def _unit_rgb(rgb: np.ndarray) -> np.ndarray:
+    """uint8 RGB (..., 3) -> float32 in [0, 1] (`float32(v) / 255`)."""
+    out = rgb.astype(np.float32)
+    out /= np.float32(255)
+    return out
 
 
 def make_pair_record(
@@ -162,51 +229,55 @@ def make_pair_record(
     ref_view.check("ref_view")
     query_view.check("query_view")
 
-    ref_points, ref_valid = _object_points(ref_view, depth_outlier_filter)
-    n_ref = int(ref_valid.sum())
+    ref = _object_pixels(ref_view, "ref_view", depth_outlier_filter)
+    n_ref = int(ref.valid.sum())
     if n_ref < max(min_ref_pixels, 1):
         raise SampleSkipped(skips.REF_TOO_FEW_PIXELS, f"{n_ref} < {min_ref_pixels}")
+    cloud = ref.points[ref.valid]
     try:
-        scale = roc_scale_matrix(ref_points, ref_valid)
+        scale = roc_scale_matrix(cloud, np.ones(len(cloud), bool))
     except ValueError as err:
         raise SampleSkipped(skips.REF_DEGENERATE, str(err)) from err
-    ref_roc = np.where(ref_valid[..., None], points_to_roc(ref_points, scale), np.float32(0))
+    ref_roc = np.where(ref.valid[..., None], points_to_roc(ref.points, scale), np.float32(0))
 
     rel = relative_pose(
         np.asarray(ref_view.pose, np.float64), np.asarray(query_view.pose, np.float64)
     )
-    q_points, q_valid = _object_points(query_view, depth_outlier_filter)
-    q_roc = query_gt_roc(q_points.astype(np.float64), rel, scale.astype(np.float64))
-    q_roc, q_mask = apply_query_roc_rule(q_roc, q_valid, roc_rule)
-    q_points = np.where(q_mask[..., None], q_points, np.float32(0))
+    query = _object_pixels(query_view, "query_view", depth_outlier_filter)
+    if not query.valid.any():
+        raise SampleSkipped(skips.QUERY_TOO_FEW_PIXELS, f"0 < {min_query_pixels}")
+    q_roc = query_gt_roc(query.points.astype(np.float64), rel, scale.astype(np.float64))
+    q_roc, q_mask = apply_query_roc_rule(q_roc, query.valid, roc_rule)
+    q_points = np.where(q_mask[..., None], query.points, np.float32(0))
     n_query = int(q_mask.sum())
     if n_query < max(min_query_pixels, 1):
         raise SampleSkipped(skips.QUERY_TOO_FEW_PIXELS, f"{n_query} < {min_query_pixels}")
 
+    window_kw = {"ratio": crop_ratio, "out_size": crop_size, "mode": crop_mode}
     try:
-        ref_win = crop_window(
-            ref_valid, ratio=crop_ratio, out_size=crop_size, mode=crop_mode, jitter=ref_jitter
+        ref_win = bbox_window(
+            ref.bbox(ref.valid), np.shape(ref_view.mask), jitter=ref_jitter, **window_kw
         )
-        q_win = crop_window(
-            q_mask, ratio=crop_ratio, out_size=crop_size, mode=crop_mode, jitter=query_jitter
+        q_win = bbox_window(
+            query.bbox(q_mask), np.shape(query_view.mask), jitter=query_jitter, **window_kw
         )
     except ValueError as err:
         raise SampleSkipped(skips.CROP_EMPTY, str(err)) from err
 
-    syms, sym_count = _symmetries(obj, max_symmetries, max_sym_disc_step)
+    syms, sym_count = obj.symmetries(max_symmetries, max_sym_disc_step)
     f32 = np.float32
     record = {
-        "ref_rgb": ref_win.apply(ref_view.rgb).astype(f32) / f32(255),
-        "ref_mask": ref_win.apply(ref_valid),
-        "ref_points": ref_win.apply(ref_points).astype(f32),
-        "ref_roc": ref_win.apply(ref_roc).astype(f32),
+        "ref_rgb": _unit_rgb(ref_win.apply(ref_view.rgb)),
+        "ref_mask": ref_win.apply(ref.valid, ref.origin),
+        "ref_points": ref_win.apply(ref.points, ref.origin),
+        "ref_roc": ref_win.apply(ref_roc, ref.origin),
         "ref_K": ref_win.intrinsics(ref_view.K).astype(f32),
         "ref_K_full": np.asarray(ref_view.K, f32),
         "ref_pose": np.asarray(ref_view.pose, f32),
-        "query_rgb": q_win.apply(query_view.rgb).astype(f32) / f32(255),
-        "query_mask": q_win.apply(q_mask),
-        "query_points": q_win.apply(q_points).astype(f32),
-        "query_roc": q_win.apply(q_roc).astype(f32),
+        "query_rgb": _unit_rgb(q_win.apply(query_view.rgb)),
+        "query_mask": q_win.apply(q_mask, query.origin),
+        "query_points": q_win.apply(q_points, query.origin),
+        "query_roc": q_win.apply(q_roc.astype(f32), query.origin),
         "query_K": q_win.intrinsics(query_view.K).astype(f32),
         "query_K_full": np.asarray(query_view.K, f32),
         "query_pose": np.asarray(query_view.pose, f32),

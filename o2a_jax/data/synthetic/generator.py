@@ -64,7 +64,8 @@ class SyntheticPairSource:
       config: generator settings.
       split: "train" or "heldout" (disjoint object sets).
       renderer: any `o2a_jax.render.base.Renderer` (default: the numpy CPU rasteriser).
-    Objects, clutter meshes and background textures are built on first use and cached.
+    Objects (with their `ObjectInfo`), clutter meshes and background textures are built on first
+    use and cached.
     """
 
     def __init__(
@@ -79,6 +80,7 @@ class SyntheticPairSource:
         self.object_ids: tuple[int, ...] = config.split_ids(split)
         self.renderer: Renderer = renderer if renderer is not None else NumpyRasterizer()
         self._objects: dict[int, SyntheticObject] = {}
+        self._infos: dict[int, ObjectInfo] = {}
         self._pool: list[Mesh] | None = None
         self._backgrounds: list[np.ndarray] | None = None
 
@@ -116,9 +118,14 @@ class SyntheticPairSource:
         return {str(i): self.object(i).models_info for i in self.object_ids}
 
     def object_info(self, obj_id: int) -> ObjectInfo:
-        """The `ObjectInfo` make_pair_record needs (id, diameter m, models_info entry)."""
-        obj = self.object(obj_id)
-        return ObjectInfo(obj_id=obj_id, diameter_m=obj.diameter_m, models_info=obj.models_info)
+        """The `ObjectInfo` make_pair_record needs (id, diameter m, models_info entry); one
+        instance per object, so its symmetry set is computed once per source."""
+        if obj_id not in self._infos:
+            obj = self.object(obj_id)
+            self._infos[obj_id] = ObjectInfo(
+                obj_id=obj_id, diameter_m=obj.diameter_m, models_info=obj.models_info
+            )
+        return self._infos[obj_id]
 
     # ------------------------------------------------------------------ pairs
 
