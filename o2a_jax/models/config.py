@@ -1,0 +1,290 @@
+"""ModelConfig: every width and hyperparameter of One2Any, plus presets and the official mapping.
+
+Presets: `sd15()` (the official full size: SD-1.5 VAE encoder and UNet), `parity_tiny_a()` (the
+torch parity fixture `tiny_a`), `tiny()` (smallest model the architecture allows with
+GroupNorm(32), for CI training; 64 x 64 inputs work). `ModelConfig.from_official(d)` reads the
+official hyperparameter names (`first_stage_config.ddconfig`, `unet_config.params`,
+`text_adapter`, `ov9d_encoder`, `one2any`, `decoder`), as in a parity fixture's config.json.
+
+Architectural constants of the official code that are not hyperparameters: the UNet returns
+the outputs of output blocks [1, 4, 7, last] in reversed order (so it needs 4 levels and 2 res
+blocks per level), the timestep is 1, the image side must be a multiple of 64.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import jax.numpy as jnp
+
+from o2a_jax.config import ConfigError, from_dict
+
+DTypeName = Literal["float32", "bfloat16", "float16"]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """All One2Any hyperparameters (official names in comments)."""
+
+    # SD VAE encoder (first_stage_config.ddconfig) and quant_conv (first_stage_config.embed_dim).
+    vae_in_channels: int = 3
+    vae_ch: int = 128
+    vae_ch_mult: tuple[int, ...] = (1, 2, 4, 4)
+    vae_num_res_blocks: int = 2
+    vae_attn_resolutions: tuple[int, ...] = ()
+    vae_resolution: int = 256  # only decides where attn_resolutions apply
+    vae_z_channels: int = 4
+    vae_double_z: bool = True
+    vae_embed_dim: int = 4
+    # ldm UNetModel (unet_config.params).
+    unet_in_channels: int = 4
+    unet_model_channels: int = 320
+    unet_channel_mult: tuple[int, ...] = (1, 2, 4, 4)
+    unet_num_res_blocks: int = 2
+    unet_attention_resolutions: tuple[int, ...] = (4, 2, 1)
+    unet_num_heads: int = 8
+    unet_num_head_channels: int = -1
+    unet_transformer_depth: int = 1
+    unet_context_dim: int = 768
+    unet_legacy: bool = False
+    timestep: int = 1
+    # Reference object encoder (official TextAdapterDepth).
+    roe_in_channels: int = 7
+    roe_hidden_channels: int = 128  # hard-coded 128 in the official code
+    roe_text_dim: int = 768
+    roe_pos_max_len: int = 400
+    # OV9DEncoder fusion layers.
+    fusion_ldm_prior: tuple[int, int, int] = (320, 640, 2560)
+    fusion_out_dim: int = 1536
+    fusion_groups: int = 16
+    # Decoder and ROC head (One2Any embed_dim = decoder output channels).
+    embed_dim: int = 192
+    decoder_num_deconv: int = 3
+    decoder_num_filters: tuple[int, ...] = (32, 32, 32)
+    decoder_deconv_kernels: tuple[int, ...] = (2, 2, 2)
+    # Numerics.
+    dtype: DTypeName = "float32"
+    param_dtype: DTypeName = "float32"
+    remat: bool = False
+    attention_impl: Literal["auto", "xla", "cudnn"] = "auto"
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    # ----------------------------------------------------------------- derived quantities
+    @property
+    def unet_level_channels(self) -> tuple[int, ...]:
+        return tuple(self.unet_model_channels * m for m in self.unet_channel_mult)
+
+    @property
+    def unet_time_embed_dim(self) -> int:
+        return 4 * self.unet_model_channels
+
+    def unet_heads(self, channels: int) -> tuple[int, int]:
+        """(num_heads, dim_head) of a SpatialTransformer at `channels` (ldm rule)."""
+        if self.unet_num_head_channels == -1:
+            heads, dim_head = self.unet_num_heads, channels // self.unet_num_heads
+        else:
+            heads = channels // self.unet_num_head_channels
+            dim_head = self.unet_num_head_channels
+        if self.unet_legacy:
+            dim_head = channels // heads
+        return heads, dim_head
+
+    @property
+    def vae_latent_channels(self) -> int:
+        return 2 * self.vae_z_channels if self.vae_double_z else self.vae_z_channels
+
+    @property
+    def compute_dtype(self) -> Any:
+        return jnp.dtype(self.dtype)
+
+    @property
+    def storage_dtype(self) -> Any:
+        return jnp.dtype(self.param_dtype)
+
+    @property
+    def attention_implementation(self) -> str | None:
+        return None if self.attention_impl == "auto" else self.attention_impl
+
+    # ----------------------------------------------------------------- validation
+    def validate(self) -> None:
+        """Raise ConfigError when the widths cannot form the official wiring."""
+        errors = []
+        c = self.unet_level_channels
+        if len(self.unet_channel_mult) != 4 or self.unet_num_res_blocks != 2:
+            errors.append(
+                "unet_channel_mult must have 4 levels and unet_num_res_blocks must be 2 "
+                "(the official hierarchical outputs are output blocks 1, 4, 7 and 11)"
+            )
+        elif tuple(self.fusion_ldm_prior) != (c[0], c[1], c[2] + c[3]):
+            errors.append(
+                f"fusion_ldm_prior {self.fusion_ldm_prior} must be {(c[0], c[1], c[2] + c[3])} "
+                "(UNet output widths)"
+            )
+        if len(self.vae_ch_mult) != 4:
+            errors.append("vae_ch_mult must have 4 levels (latent at 1/8 of the image)")
+        if self.vae_embed_dim != self.unet_in_channels:
+            errors.append(
+                f"vae_embed_dim {self.vae_embed_dim} != unet_in_channels {self.unet_in_channels}"
+            )
+        if self.roe_text_dim != self.unet_context_dim:
+            errors.append(
+                f"roe_text_dim {self.roe_text_dim} != unet_context_dim {self.unet_context_dim}"
+            )
+        for ch in (self.vae_ch * m for m in self.vae_ch_mult):
+            if ch % 32:
+                errors.append(f"VAE width {ch} is not a multiple of 32 (GroupNorm(32))")
+        for ch in c:
+            if ch % 32:
+                errors.append(f"UNet width {ch} is not a multiple of 32 (GroupNorm(32))")
+            heads, dim_head = self.unet_heads(ch)
+            if heads * dim_head != ch:
+                errors.append(f"UNet width {ch} does not split into {heads} heads")
+        for ch in (c[0], c[1], self.fusion_out_dim):
+            if ch % self.fusion_groups:
+                errors.append(f"fusion width {ch} not divisible by {self.fusion_groups} groups")
+        n = self.decoder_num_deconv
+        if len(self.decoder_num_filters) != n or len(self.decoder_deconv_kernels) != n:
+            errors.append(
+                "decoder_num_filters / decoder_deconv_kernels need decoder_num_deconv items"
+            )
+        if n != 3:
+            errors.append("decoder_num_deconv must be 3 (x8 deconv then x4 bilinear = full size)")
+        for k in self.decoder_deconv_kernels:
+            if k not in (2, 3, 4):
+                errors.append(f"deconv kernel {k} not in (2, 3, 4) (official _get_deconv_cfg)")
+        if self.roe_text_dim % 2:
+            errors.append("roe_text_dim must be even (sinusoidal positional table)")
+        if self.timestep < 0:
+            errors.append("timestep must be >= 0")
+        if errors:
+            raise ConfigError("invalid ModelConfig: " + "; ".join(errors))
+
+    def replace(self, **changes: Any) -> ModelConfig:
+        return dataclasses.replace(self, **changes)
+
+    # ----------------------------------------------------------------- official names
+    @classmethod
+    def from_official(cls, config: dict[str, Any], **overrides: Any) -> ModelConfig:
+        """Build from official hyperparameter names (a fixture config.json, or the same keys
+        under `model.params` as in ldm yaml files). Missing sections keep the sd15 defaults."""
+        if "model" in config and "params" in config["model"]:
+            config = {**config, **config["model"]["params"]}
+        out: dict[str, Any] = {}
+        first = config.get("first_stage_config", {})
+        first = first.get("params", first)
+        dd = first.get("ddconfig", {})
+        for src, dst in (
+            ("in_channels", "vae_in_channels"),
+            ("ch", "vae_ch"),
+            ("ch_mult", "vae_ch_mult"),
+            ("num_res_blocks", "vae_num_res_blocks"),
+            ("attn_resolutions", "vae_attn_resolutions"),
+            ("resolution", "vae_resolution"),
+            ("z_channels", "vae_z_channels"),
+            ("double_z", "vae_double_z"),
+        ):
+            if src in dd:
+                out[dst] = dd[src]
+        if "embed_dim" in first:
+            out["vae_embed_dim"] = first["embed_dim"]
+        unet_section = config.get("unet_config", {})
+        unet = unet_section.get("params", {})
+        for src in (
+            "in_channels",
+            "model_channels",
+            "channel_mult",
+            "num_res_blocks",
+            "attention_resolutions",
+            "num_heads",
+            "num_head_channels",
+            "transformer_depth",
+            "context_dim",
+            "legacy",
+        ):
+            if src in unet:
+                out["unet_" + src] = unet[src]
+        if "timestep" in unet_section:
+            out["timestep"] = unet_section["timestep"]
+        ta = config.get("text_adapter", {})
+        for src, dst in (
+            ("c_in", "roe_in_channels"),
+            ("hidden_channels", "roe_hidden_channels"),
+            ("text_dim", "roe_text_dim"),
+        ):
+            if src in ta:
+                out[dst] = ta[src]
+        if "max_len" in ta.get("pos_embed", {}):
+            out["roe_pos_max_len"] = ta["pos_embed"]["max_len"]
+        ov = config.get("ov9d_encoder", {})
+        for src, dst in (
+            ("ldm_prior", "fusion_ldm_prior"),
+            ("out_dim", "fusion_out_dim"),
+            ("groupnorm_groups", "fusion_groups"),
+        ):
+            if src in ov:
+                out[dst] = ov[src]
+        if "embed_dim" in config.get("one2any", {}):
+            out["embed_dim"] = config["one2any"]["embed_dim"]
+        dec = config.get("decoder", {})
+        for src, dst in (
+            ("num_deconv", "decoder_num_deconv"),
+            ("num_filters", "decoder_num_filters"),
+            ("deconv_kernels", "decoder_deconv_kernels"),
+        ):
+            if src in dec:
+                out[dst] = dec[src]
+        out.update(overrides)
+        return from_dict(cls, out)
+
+
+def sd15(**overrides: Any) -> ModelConfig:
+    """The official full-size One2Any (SD-1.5 VAE encoder + UNet, 916.9 M parameters)."""
+    return ModelConfig().replace(**overrides)
+
+
+def parity_tiny_a(**overrides: Any) -> ModelConfig:
+    """The torch parity fixture `tiny_a` (11.2 M parameters)."""
+    return ModelConfig(
+        vae_ch=32,
+        unet_model_channels=32,
+        unet_num_heads=4,
+        unet_context_dim=64,
+        roe_text_dim=64,
+        fusion_ldm_prior=(32, 64, 256),
+        fusion_out_dim=128,
+        embed_dim=16,
+    ).replace(**overrides)
+
+
+def tiny(**overrides: Any) -> ModelConfig:
+    """Smallest official-wiring model (GroupNorm(32) needs widths of 32): for CI training."""
+    return ModelConfig(
+        vae_ch=32,
+        vae_ch_mult=(1, 1, 1, 1),
+        vae_num_res_blocks=1,
+        unet_model_channels=32,
+        unet_channel_mult=(1, 1, 1, 1),
+        unet_attention_resolutions=(4, 2, 1),
+        unet_num_heads=2,
+        unet_context_dim=32,
+        roe_hidden_channels=32,
+        roe_text_dim=32,
+        fusion_ldm_prior=(32, 32, 64),
+        fusion_out_dim=32,
+        embed_dim=16,
+        decoder_num_filters=(16, 16, 16),
+    ).replace(**overrides)
+
+
+PRESETS = {"sd15": sd15, "parity_tiny_a": parity_tiny_a, "tiny": tiny}
+
+
+def preset(name: str) -> ModelConfig:
+    """Preset by name ("sd15", "parity_tiny_a", "tiny")."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown model preset {name!r}; known: {sorted(PRESETS)}")
+    return PRESETS[name]()

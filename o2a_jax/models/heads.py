@@ -1,0 +1,101 @@
+"""One2Any heads: OV9DEncoder fusion of the UNet maps, the deconv decoder and the ROC head.
+
+Fusion (torch `encoder.layer1/layer2/out_layer`): layer1 = conv3x3 s2 -> GroupNorm(16) -> ReLU ->
+conv3x3 s2 on the latent-resolution map, layer2 = conv3x3 s2 on the 1/2 map; concatenated with
+the 1/4 map and the nearest-x2-upsampled 1/8 map, then out_layer = conv1x1 -> GroupNorm(16) ->
+ReLU. Decoder: num_deconv x [ConvTranspose2d (no bias), BatchNorm, ReLU], conv3x3 + BatchNorm +
+ReLU, bilinear x2 (align_corners=False) twice. ROC head (`last_layer_nocs`): conv3x3, ReLU,
+conv3x3 -> 3 channels, computed in float32.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from o2a_jax.models.config import ModelConfig
+from o2a_jax.nn.conv import Conv2d, ConvTranspose2d
+from o2a_jax.nn.norm import BatchNorm, GroupNorm
+from o2a_jax.nn.resize import upsample_bilinear, upsample_nearest
+
+# Official Decoder._get_deconv_cfg: kernel -> (padding, output_padding).
+DECONV_CFG = {4: (1, 0), 3: (1, 1), 2: (0, 0)}
+
+
+class Fusion(nn.Module):
+    """OV9DEncoder layers: 4 UNet maps -> (fused (B, H/32, W/32, out_dim), concat)."""
+
+    config: ModelConfig
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, feats: list[jax.Array]) -> tuple[jax.Array, jax.Array]:
+        cfg = self.config
+        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        p0, p1, _ = cfg.fusion_ldm_prior
+        g, eps = cfg.fusion_groups, 1e-5
+        a = Conv2d(p0, 3, stride=2, padding=1, name="layer1_0", **kw)(feats[0])
+        a = nn.relu(GroupNorm(g, eps, name="layer1_1", param_dtype=self.param_dtype)(a))
+        a = Conv2d(p0, 3, stride=2, padding=1, name="layer1_3", **kw)(a)
+        b = Conv2d(p1, 3, stride=2, padding=1, name="layer2_0", **kw)(feats[1])
+        up = upsample_nearest(feats[3], 2)
+        concat = jnp.concatenate([a, b, feats[2], up], axis=-1)
+        y = Conv2d(cfg.fusion_out_dim, 1, name="out_layer_0", **kw)(concat)
+        y = nn.relu(GroupNorm(g, eps, name="out_layer_1", param_dtype=self.param_dtype)(y))
+        return y, concat
+
+
+class Decoder(nn.Module):
+    """(B, h, w, out_dim) -> (B, 32h, 32w, embed_dim) (for 3 deconvs of stride 2)."""
+
+    config: ModelConfig
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
+        cfg = self.config
+        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        for i, (filters, k) in enumerate(
+            zip(cfg.decoder_num_filters, cfg.decoder_deconv_kernels, strict=True)
+        ):
+            pad, out_pad = DECONV_CFG[k]
+            x = ConvTranspose2d(
+                filters, k, 2, pad, out_pad, use_bias=False, name=f"deconv_layers_{3 * i}", **kw
+            )(x)
+            x = nn.relu(
+                BatchNorm(name=f"deconv_layers_{3 * i + 1}", param_dtype=self.param_dtype)(
+                    x, train=train
+                )
+            )
+        x = Conv2d(cfg.embed_dim, 3, padding=1, name="conv_layers_0", **kw)(x)
+        x = nn.relu(BatchNorm(name="conv_layers_1", param_dtype=self.param_dtype)(x, train=train))
+        return upsample_bilinear(upsample_bilinear(x, 2), 2)
+
+
+class ROCHead(nn.Module):
+    """last_layer_nocs: (B, H, W, embed_dim) -> (B, H, W, 3) float32, before the clip."""
+
+    config: ModelConfig
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        cfg = self.config
+        h = Conv2d(
+            cfg.embed_dim,
+            3,
+            padding=1,
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
+            name="layers_0",
+        )(x)
+        h = nn.relu(h)
+        return Conv2d(
+            3, 3, padding=1, dtype=jnp.float32, param_dtype=self.param_dtype, name="layers_2"
+        )(h.astype(jnp.float32))

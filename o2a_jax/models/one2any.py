@@ -1,0 +1,147 @@
+"""The composed One2Any model: query RGB + reference condition -> ROC (NOCS) map.
+
+Top-level modules (Flax variable tree): `vae` (frozen SD VAE encoder + quant_conv), `unet`,
+`fusion` (OV9DEncoder layers), `ref_encoder` (ROE / TextAdapterDepth), `decoder`, `roc_head`.
+BatchNorm statistics live in `batch_stats` (ref_encoder and decoder).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from o2a_jax.models.config import ModelConfig
+from o2a_jax.models.heads import Decoder, Fusion, ROCHead
+from o2a_jax.models.ref_encoder import ReferenceEncoder
+from o2a_jax.models.unet import UNet
+from o2a_jax.models.vae_encoder import VAEEncoder
+
+IMAGE_MULTIPLE = 64
+
+
+def _check_image(name: str, x: Any, channels: int) -> None:
+    shape = tuple(np.shape(x))
+    if len(shape) != 4 or shape[-1] != channels:
+        raise ValueError(f"{name}: expected shape (B, H, W, {channels}) NHWC, got {shape}")
+    dtype = np.dtype(x.dtype) if hasattr(x, "dtype") else np.asarray(x).dtype
+    if not np.issubdtype(dtype, np.floating) and dtype != jnp.bfloat16:
+        raise ValueError(f"{name}: expected a floating dtype with values in [0, 1], got {dtype}")
+    _, h, w, _ = shape
+    if h % IMAGE_MULTIPLE or w % IMAGE_MULTIPLE or h == 0 or w == 0:
+        raise ValueError(
+            f"{name}: image side must be a positive multiple of {IMAGE_MULTIPLE}, got {h}x{w}"
+        )
+
+
+def check_inputs(query_rgb: Any, ref_cond: Any | None = None) -> None:
+    """Validate model inputs (concrete shapes/dtypes; works on arrays and tracers).
+
+    query_rgb: (B, H, W, 3) float in [0, 1]; ref_cond: (B, H, W, 7) float = [ref RGB in [0, 1],
+    ref ROC in [0, 1], mask in {0, 1}], same B, H, W as query_rgb. H and W multiples of 64.
+    Raises ValueError naming the argument and what was expected.
+    """
+    _check_image("query_rgb", query_rgb, 3)
+    if ref_cond is None:
+        return
+    _check_image("ref_cond", ref_cond, 7)
+    if tuple(np.shape(ref_cond))[:3] != tuple(np.shape(query_rgb))[:3]:
+        raise ValueError(
+            f"ref_cond: expected batch and size {tuple(np.shape(query_rgb))[:3]} of query_rgb, "
+            f"got {tuple(np.shape(ref_cond))[:3]}"
+        )
+
+
+def check_tokens(ref_tokens: Any, batch: int, config: ModelConfig) -> None:
+    """ref_tokens must be (B, N, roe_text_dim) with the query's batch size."""
+    shape = tuple(np.shape(ref_tokens))
+    if len(shape) != 3 or shape[0] != batch or shape[2] != config.roe_text_dim:
+        raise ValueError(
+            f"ref_tokens: expected shape ({batch}, N, {config.roe_text_dim}), got {shape}"
+        )
+
+
+class One2Any(nn.Module):
+    """One2Any (CVPR 2025). NHWC in, NHWC out.
+
+    `dtype` / `param_dtype` default to the config's. `dtype` is the operand dtype of every
+    convolution, matmul and attention (accumulation in float32); normalisation, residual sums,
+    activations, the ROC head's last conv and the clip are float32.
+
+    Outputs (dict): "pred_nocs" (B,H,W,3) float32 clipped to [0, 1], "pred_nocs_preclip"
+    (B,H,W,3) float32; with
+    `return_intermediates=True` also vae_latents (B,H/8,W/8,4), ref_tokens (B,N,C),
+    unet_hier_0..3, fusion_concat, fused_features, decoder_out (names as the torch fixture).
+    """
+
+    config: ModelConfig
+    dtype: Any = None
+    param_dtype: Any = None
+
+    def setup(self) -> None:
+        cfg = self.config
+        dt = self.dtype if self.dtype is not None else cfg.compute_dtype
+        pdt = self.param_dtype if self.param_dtype is not None else cfg.storage_dtype
+        kw = dict(dtype=dt, param_dtype=pdt)
+        self.vae = VAEEncoder(cfg, **kw)
+        self.unet = UNet(cfg, **kw)
+        self.fusion = Fusion(cfg, **kw)
+        self.ref_encoder = ReferenceEncoder(cfg, **kw)
+        self.decoder = Decoder(cfg, **kw)
+        self.roc_head = ROCHead(cfg, **kw)
+
+    def encode_query(self, query_rgb: jax.Array) -> jax.Array:
+        """query_rgb (B,H,W,3) in [0, 1] -> VAE latent mean (B, H/8, W/8, vae_embed_dim)."""
+        check_inputs(query_rgb)
+        return self.vae(query_rgb * 2.0 - 1.0)
+
+    def encode_reference(self, ref_cond: jax.Array, *, train: bool = False) -> jax.Array:
+        """ref_cond (B,H,W,7) -> reference tokens (B, H/32 * W/32, roe_text_dim)."""
+        _check_image("ref_cond", ref_cond, 7)
+        return self.ref_encoder(ref_cond, train=train)
+
+    def predict_from_tokens(
+        self,
+        query_rgb: jax.Array,
+        ref_tokens: jax.Array,
+        *,
+        train: bool,
+        return_intermediates: bool = False,
+    ) -> dict[str, jax.Array]:
+        """Query image + precomputed reference tokens -> outputs dict (see class docstring)."""
+        check_inputs(query_rgb)
+        check_tokens(ref_tokens, query_rgb.shape[0], self.config)
+        latents = self.encode_query(query_rgb)
+        hier = self.unet(latents, ref_tokens)
+        fused, concat = self.fusion(hier)
+        dec = self.decoder(fused, train=train)
+        preclip = self.roc_head(dec).astype(jnp.float32)
+        out = {"pred_nocs": jnp.clip(preclip, 0.0, 1.0), "pred_nocs_preclip": preclip}
+        if return_intermediates:
+            out.update(
+                vae_latents=latents,
+                ref_tokens=ref_tokens,
+                fusion_concat=concat,
+                fused_features=fused,
+                decoder_out=dec,
+                **{f"unet_hier_{i}": h for i, h in enumerate(hier)},
+            )
+        return out
+
+    def __call__(
+        self,
+        query_rgb: jax.Array,
+        ref_cond: jax.Array,
+        *,
+        train: bool,
+        return_intermediates: bool = False,
+    ) -> dict[str, jax.Array]:
+        """query_rgb (B,H,W,3) in [0,1], ref_cond (B,H,W,7) -> outputs dict."""
+        check_inputs(query_rgb, ref_cond)
+        tokens = self.encode_reference(ref_cond, train=train)
+        return self.predict_from_tokens(
+            query_rgb, tokens, train=train, return_intermediates=return_intermediates
+        )

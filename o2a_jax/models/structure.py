@@ -1,0 +1,97 @@
+"""One2Any variable structure without compiling: abstract shapes, module types, host init.
+
+`model_structure(config)` traces `init` under `jax.eval_shape` (nothing allocated, nothing
+compiled) and records the Flax module type owning each variable. `host_init(config, seed)`
+fills that structure with numpy draws from the same distributions as the modules' own
+initialisers (torch defaults: U(+-1/sqrt(fan_in)) kernels and biases, unit/zero norms, zero-mean
+unit-variance BatchNorm statistics); unlike a jitted `model.init` it needs no XLA compilation,
+which dominates init time on CPU.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from o2a_jax.models.config import ModelConfig
+from o2a_jax.models.one2any import One2Any
+from o2a_jax.nn.conv import Conv2d, ConvTranspose2d, Linear
+from o2a_jax.nn.norm import BatchNorm, GroupNorm, LayerNorm
+
+SEP = "/"
+VARIABLE_MODULES = (Conv2d, ConvTranspose2d, Linear, GroupNorm, LayerNorm, BatchNorm)
+
+
+@functools.lru_cache(maxsize=8)
+def model_structure(config: ModelConfig) -> tuple[dict[str, jax.ShapeDtypeStruct], dict[str, type]]:
+    """({"collection/module/path/leaf": ShapeDtypeStruct}, {"module/path": module type}).
+
+    Every variable of One2Any belongs to one of VARIABLE_MODULES.
+    """
+    types: dict[str, type] = {}
+
+    def record(next_fun, args, kwargs, context):
+        mod = context.module
+        if context.method_name == "__call__" and isinstance(mod, VARIABLE_MODULES):
+            types[SEP.join(mod.path)] = type(mod)
+        return next_fun(*args, **kwargs)
+
+    model = One2Any(config)
+    q = jax.ShapeDtypeStruct((1, 64, 64, 3), jnp.float32)
+    r = jax.ShapeDtypeStruct((1, 64, 64, 7), jnp.float32)
+
+    def init(q, r):
+        with nn.intercept_methods(record):
+            return model.init(jax.random.key(0), q, r, train=False)
+
+    abstract = jax.eval_shape(init, q, r)
+    leaves = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(abstract)[0]:
+        leaves[SEP.join(str(p.key) for p in path)] = leaf
+    return leaves, types
+
+
+def _fan_in(mtype: type, kernel_shape: tuple[int, ...]) -> int:
+    if mtype is Linear:
+        return kernel_shape[0]
+    kh, kw, a, _ = kernel_shape
+    # Conv2d kernel (kh, kw, in, out); ConvTranspose2d (kh, kw, out, in) with torch fan_in out*k*k.
+    return kh * kw * a
+
+
+def host_init(
+    config: ModelConfig, seed: int = 0, *, convert: Callable[[np.ndarray], Any] | None = None
+) -> dict[str, dict]:
+    """Random One2Any variables {"params", "batch_stats"} as numpy arrays, no compilation.
+
+    `convert` (e.g. `jnp.asarray`) is applied to each leaf as soon as it is drawn, so a
+    full-size model never holds a host copy and a device copy of every leaf at once.
+    """
+    leaves, types = model_structure(config)
+    rng = np.random.default_rng(seed)
+    out: dict[str, dict] = {}
+    for path, spec in leaves.items():
+        collection, *module, leaf = path.split(SEP)
+        mtype = types[SEP.join(module)]
+        shape = tuple(spec.shape)
+        if leaf in ("kernel", "bias") and mtype in (Conv2d, ConvTranspose2d, Linear):
+            kshape = tuple(leaves[SEP.join(["params", *module, "kernel"])].shape)
+            bound = 1.0 / math.sqrt(_fan_in(mtype, kshape))
+            value = rng.uniform(-bound, bound, shape)
+        elif leaf in ("scale", "var"):
+            value = np.ones(shape)
+        else:
+            value = np.zeros(shape)
+        node = out
+        for p in (collection, *module):
+            node = node.setdefault(p, {})
+        value = value.astype(spec.dtype)
+        node[leaf] = convert(value) if convert is not None else value
+    return out

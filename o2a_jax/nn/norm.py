@@ -1,0 +1,92 @@
+"""Normalisation layers with PyTorch semantics and explicit epsilons, computed in float32.
+
+All statistics use the two-pass (mean, then mean of squared deviations) variance in float32
+whatever the input dtype, and the output is float32 (the model keeps activations in float32;
+only convolution / matmul operands use the compute dtype). Parameters: `scale` (torch `weight`)
+and `bias`; BatchNorm keeps `mean` and `var` in the `batch_stats` collection.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+
+def _affine(y: jax.Array, mod: nn.Module, features: int) -> jax.Array:
+    scale = mod.param("scale", nn.initializers.ones, (features,), mod.param_dtype)
+    bias = mod.param("bias", nn.initializers.zeros, (features,), mod.param_dtype)
+    return y * scale.astype(jnp.float32) + bias.astype(jnp.float32)
+
+
+class GroupNorm(nn.Module):
+    """torch.nn.GroupNorm(num_groups, C, eps) on NHWC input (B, H, W, C) (or (B, N, C))."""
+
+    num_groups: int
+    epsilon: float
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        c = x.shape[-1]
+        if c % self.num_groups:
+            raise ValueError(f"GroupNorm: channels {c} not divisible by {self.num_groups} groups")
+        xf = x.astype(jnp.float32)
+        g = xf.reshape(*x.shape[:-1], self.num_groups, c // self.num_groups)
+        axes = tuple(range(1, g.ndim - 2)) + (g.ndim - 1,)
+        mean = jnp.mean(g, axis=axes, keepdims=True)
+        var = jnp.mean(jnp.square(g - mean), axis=axes, keepdims=True)
+        y = ((g - mean) * jax.lax.rsqrt(var + self.epsilon)).reshape(x.shape)
+        return _affine(y, self, c)
+
+
+class LayerNorm(nn.Module):
+    """torch.nn.LayerNorm(C, eps) over the last axis."""
+
+    epsilon: float = 1e-5
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        xf = x.astype(jnp.float32)
+        mean = jnp.mean(xf, axis=-1, keepdims=True)
+        var = jnp.mean(jnp.square(xf - mean), axis=-1, keepdims=True)
+        y = (xf - mean) * jax.lax.rsqrt(var + self.epsilon)
+        return _affine(y, self, x.shape[-1])
+
+
+class BatchNorm(nn.Module):
+    """torch.nn.BatchNorm2d (momentum 0.1, eps 1e-5) on NHWC input.
+
+    `train=False`: normalise with the running statistics. `train=True`: normalise with the batch
+    mean and biased batch variance over (B, H, W) and, outside `init`, update the running
+    statistics as torch does: mean <- 0.9 mean + 0.1 batch_mean, var <- 0.9 var + 0.1 unbiased
+    batch variance (n / (n - 1) correction). `momentum` here is torch's (weight of the new batch).
+    """
+
+    momentum: float = 0.1
+    epsilon: float = 1e-5
+    param_dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
+        c = x.shape[-1]
+        ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
+        ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
+        xf = x.astype(jnp.float32)
+        if train:
+            axes = tuple(range(x.ndim - 1))
+            mean = jnp.mean(xf, axis=axes)
+            var = jnp.mean(jnp.square(xf - mean), axis=axes)
+            if not self.is_initializing():
+                n = xf.size // c
+                unbiased = var * (n / max(n - 1, 1))
+                m = self.momentum
+                ra_mean.value = (1 - m) * ra_mean.value + m * mean
+                ra_var.value = (1 - m) * ra_var.value + m * unbiased
+        else:
+            mean, var = ra_mean.value, ra_var.value
+        y = (xf - mean) * jax.lax.rsqrt(var + self.epsilon)
+        return _affine(y, self, c)
