@@ -3,17 +3,15 @@ the DDP prefix, low-precision casts, and the torch-extra error when torch is abs
 
 import datetime
 import sys
-from pathlib import Path
 
 import ml_dtypes
 import numpy as np
 import pytest
+from reference_paths import FIXTURE_DIR
 
 from o2a_jax.convert import formats
 
-FIXTURE = Path(__file__).resolve().parents[2] / "shared/reference/parity_tiny_a/state_dict.npz"
-if not FIXTURE.is_file():
-    FIXTURE = Path("/work/shared/reference/parity_tiny_a/state_dict.npz")
+FIXTURE = FIXTURE_DIR / "state_dict.npz"
 try:
     import torch
 except ImportError:  # CI installs only .[dev]; the torch extra is optional

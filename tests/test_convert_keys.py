@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from reference_paths import REFERENCE_DIR
 
 from o2a_jax.convert import keys
 from o2a_jax.convert.torch_layout import LEAF_RULES
 from o2a_jax.models.config import sd15
 from o2a_jax.models.structure import model_structure
 
-TSV = "/work/shared/reference/one2any_torch_state_dict.tsv"
+TSV = REFERENCE_DIR / "one2any_torch_state_dict.tsv"
 
 
 @pytest.fixture(scope="module")

@@ -2,10 +2,9 @@
 official file -> Flax -> orbax -> Flax -> official file is bit-exact; Stable-Diffusion weights
 (CompVis or diffusers layout) replace exactly the `vae` and `unet` subtrees of a fresh model."""
 
-from pathlib import Path
-
 import numpy as np
 import pytest
+from reference_paths import FIXTURE_DIR, REFERENCE_DIR
 
 from o2a_jax.convert import __main__ as cli
 from o2a_jax.convert import checkpoint, formats, pipeline
@@ -13,10 +12,7 @@ from o2a_jax.convert import sd_layouts as L
 from o2a_jax.convert.torch_layout import model_structure
 from o2a_jax.models.config import parity_tiny_a
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared/reference"
-if not REFERENCE.is_dir():
-    REFERENCE = Path("/work/shared/reference")
-FIXTURE_DIR = REFERENCE / "parity_tiny_a"
+REFERENCE = REFERENCE_DIR
 NON_SD = ("fusion", "ref_encoder", "decoder", "roc_head")
 
 

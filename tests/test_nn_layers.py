@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from reference_paths import FIXTURE_DIR
 
 from o2a_jax.nn.attention import geglu, multi_head_attention
 from o2a_jax.nn.conv import Conv2d, ConvTranspose2d, Linear
@@ -157,7 +158,7 @@ def test_positional_table_formula_and_torch_buffer():
     w = np.exp(2 * i * -math.log(10000.0) / 8)
     np.testing.assert_allclose(pe[:, 0::2], np.sin(p * w), atol=2e-6)
     np.testing.assert_allclose(pe[:, 1::2], np.cos(p * w), atol=2e-6)
-    with np.load("/work/shared/reference/parity_tiny_a/state_dict.npz") as f:
+    with np.load(FIXTURE_DIR / "state_dict.npz") as f:
         torch_pe = f["text_adapter.pos_embed.pe"][0]
     assert np.max(np.abs(sinusoidal_position_table(400, 64) - torch_pe)) < 1e-5
 

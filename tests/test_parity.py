@@ -12,6 +12,7 @@ import json
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from reference_paths import FIXTURE_DIR
 
 from o2a_jax import compare
 from o2a_jax.convert import keys
@@ -23,7 +24,7 @@ from o2a_jax.convert.torch_layout import (
 )
 from o2a_jax.models.config import ModelConfig, parity_tiny_a
 
-FIXTURE = "/work/shared/reference/parity_tiny_a/"
+FIXTURE = f"{FIXTURE_DIR}/"
 
 # README float64-vs-float32 max-abs: vae 2.5e-6, tokens 1.7e-6, UNet 2.5-4.0e-5,
 # concat 4.3e-5, fused 7.7e-6, decoder 8.4e-6, ROC 5.0e-6.

@@ -7,18 +7,15 @@ UNet2DConditionModel / AutoencoderKL structure for SD-1.5 (block_out_channels 32
 1280; VAE 128, 256, 512, 512).
 """
 
-from pathlib import Path
-
 import numpy as np
 import pytest
+from reference_paths import REFERENCE_DIR
 
 from o2a_jax.convert import formats
 from o2a_jax.convert import sd_layouts as L
 from o2a_jax.models.config import parity_tiny_a, sd15, tiny
 
-REFERENCE = Path(__file__).resolve().parents[2] / "shared/reference"
-if not REFERENCE.is_dir():
-    REFERENCE = Path("/work/shared/reference")
+REFERENCE = REFERENCE_DIR
 
 CV_UNET = "model.diffusion_model."
 CV_VAE = "first_stage_model."
