@@ -1,0 +1,76 @@
+"""Evaluate a One2Any checkpoint on one of the paper's protocols (flags only; see o2a_jax.eval).
+
+    python eval.py                                   # ./workdir/tiny on held-out synthetic objects
+    python eval.py --checkpoint workdir/tiny --dataset linemod --data-root /data/lm \
+        --workdir eval_out/lm --metrics-mode official --batch-size 8 --max-pairs 500
+
+Datasets: synthetic, linemod, lmo, ycbv, ycbv_tracking, real275, tyol (an unknown name lists
+them). Reports (results.json, report.md, results_bop.csv, recall_*.png, hist_*.png, overlays/)
+go to --workdir.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+
+from o2a_jax.eval.loading import load_experiment_config
+from o2a_jax.eval.pipeline import EvalRequest, evaluate
+from o2a_jax.eval.protocols import get_protocol, known_protocols
+from o2a_jax.metrics.mode import MODES
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--config",
+        help="configs/<name>.py (get_config()) or a config JSON; "
+        "default: the checkpoint's own config",
+    )
+    p.add_argument(
+        "--checkpoint",
+        default="workdir/tiny",
+        help="train.py work directory (latest step) or converted checkpoint",
+    )
+    p.add_argument(
+        "--dataset",
+        default="synthetic",
+        help=f"protocol name, one of: {', '.join(known_protocols())}",
+    )
+    p.add_argument("--data-root", help="dataset folder (not needed for synthetic)")
+    p.add_argument("--workdir", help="output folder (default eval_out/<dataset>)")
+    p.add_argument("--max-pairs", type=int, help="evaluate at most this many pairs")
+    p.add_argument("--metrics-mode", default="default", choices=MODES)
+    p.add_argument("--batch-size", type=int, default=8)
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    args = parse_args(argv)
+    try:
+        get_protocol(args.dataset)
+        config = load_experiment_config(args.config) if args.config else None
+        request = EvalRequest(
+            dataset=args.dataset,
+            checkpoint=args.checkpoint,
+            data_root=args.data_root,
+            workdir=args.workdir or f"eval_out/{args.dataset}",
+            max_pairs=args.max_pairs,
+            metrics_mode=args.metrics_mode,
+            batch_size=args.batch_size,
+        )
+        summary = evaluate(request, config=config)
+    except (FileNotFoundError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(open(f"{request.workdir}/report.md").read())
+    print(f"reports written to {request.workdir}: {len(summary['files'])} files")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

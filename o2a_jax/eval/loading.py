@@ -1,0 +1,225 @@
+"""Load a model for inference: a `train.py` work directory (its latest step) or a converted one.
+
+`load_model(path, model_config=None)` accepts
+* a converted checkpoint (`o2a_jax.convert.checkpoint.save_converted`: `variables/` + `config/`);
+* a `train.py` work directory (`config.json` + `checkpoints/<step>/`), or its `checkpoints/`
+  folder: the latest complete step's params and batch_stats are used.
+
+The model config comes from the checkpoint unless `model_config` is given; then the saved
+variables must match it exactly, and a mismatch raises ValueError naming the first mismatched
+parameter with both shapes (then every other one). Nothing is ever re-initialised.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.util
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+from ..config import from_dict
+from ..convert.checkpoint import CONFIG_ITEM, VARIABLES_ITEM, _flatten, _mismatches, load_converted
+from ..models.config import ModelConfig
+from ..models.one2any import One2Any
+from ..train_config import ExperimentConfig
+
+TRAIN_CHECKPOINTS = "checkpoints"
+TRAIN_CONFIG = "config.json"
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    """A model ready for `model.apply(variables, ...)`.
+
+    experiment: the training run's full config (work directories only), else None.
+    description: where the weights came from (for reports); step: the training step or None.
+    """
+
+    model: One2Any
+    variables: dict[str, Any]
+    model_config: ModelConfig
+    experiment: ExperimentConfig | None
+    description: str
+    step: int | None
+
+
+def abstract_variables(config: ModelConfig, image_size: int = 64) -> dict[str, Any]:
+    """ShapeDtypeStructs of {"params", "batch_stats"} of `One2Any(config)` (no computation).
+
+    Traced once per (config, image_size); each call returns a new top-level dict.
+    """
+    return dict(_abstract_variables(config, image_size))
+
+
+@functools.cache
+def _abstract_variables(config: ModelConfig, image_size: int) -> dict[str, Any]:
+    model = One2Any(config)
+    query = jax.ShapeDtypeStruct((1, image_size, image_size, 3), jnp.float32)
+    ref = jax.ShapeDtypeStruct((1, image_size, image_size, 7), jnp.float32)
+    shapes = jax.eval_shape(
+        lambda r, q, c: model.init(r, q, c, train=False), jax.random.key(0), query, ref
+    )
+    return {"params": shapes["params"], "batch_stats": shapes.get("batch_stats", {})}
+
+
+def random_variables(config: ModelConfig, *, seed: int = 0, std: float = 0.05) -> dict[str, Any]:
+    """Random numpy {"params", "batch_stats"} with the exact tree of `One2Any(config)`.
+
+    Weights ~ N(0, std^2), BatchNorm means 0 and variances 1. Drawn from the abstract tree
+    (no compiled init, which takes minutes on a small CPU): for benchmarks and pipeline tests,
+    where the values of dense fp32 weights do not matter.
+    """
+    rng = np.random.default_rng(seed)
+
+    def leaf(path, struct):
+        name = str(getattr(path[-1], "key", path[-1]))
+        if name == "var":
+            return np.ones(struct.shape, struct.dtype)
+        if name == "mean":
+            return np.zeros(struct.shape, struct.dtype)
+        values = rng.standard_normal(struct.shape, dtype=np.float32) * np.float32(std)
+        return values.astype(struct.dtype)
+
+    return jax.tree_util.tree_map_with_path(leaf, abstract_variables(config))
+
+
+def is_converted_checkpoint(path: Path) -> bool:
+    return (path / VARIABLES_ITEM).is_dir() and (path / CONFIG_ITEM).is_dir()
+
+
+def _checkpoints_dir(path: Path) -> Path | None:
+    if (path / TRAIN_CHECKPOINTS).is_dir():
+        return path / TRAIN_CHECKPOINTS
+    if path.name == TRAIN_CHECKPOINTS and path.is_dir():
+        return path
+    return None
+
+
+def _check_against(saved: dict[str, Any], config: ModelConfig, where: str) -> None:
+    wanted = abstract_variables(config)
+    if not wanted["batch_stats"]:
+        wanted.pop("batch_stats")
+    saved = {k: v for k, v in saved.items() if k in ("params", "batch_stats") and v}
+    problems = _mismatches(_flatten(saved), _flatten(wanted))
+    if problems:
+        raise ValueError(
+            f"checkpoint {where} does not match the model config; first mismatch: {problems[0]}"
+            + "".join(f"\n  {p}" for p in problems[1:])
+        )
+
+
+def _load_workdir(ckpt_dir: Path, model_config: ModelConfig | None) -> LoadedModel:
+    manager = ocp.CheckpointManager(ckpt_dir, item_names=("state", "data", "config"))
+    try:
+        step = manager.latest_step()
+        if step is None:
+            raise FileNotFoundError(f"checkpoint: no complete training step under {ckpt_dir}")
+        out = manager.restore(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(), config=ocp.args.JsonRestore()
+            ),
+        )
+    finally:
+        manager.close()
+    train_state = out["state"]["train"]
+    experiment = from_dict(ExperimentConfig, dict(out["config"]))
+    config = model_config if model_config is not None else experiment.model
+    variables = {
+        "params": jax.tree.map(np.asarray, train_state["params"]),
+        "batch_stats": jax.tree.map(np.asarray, train_state.get("batch_stats") or {}),
+    }
+    where = f"{ckpt_dir}/{step}"
+    _check_against(variables, config, where)
+    if not variables["batch_stats"]:
+        variables.pop("batch_stats")
+    return LoadedModel(
+        One2Any(config),
+        variables,
+        config,
+        experiment,
+        f"train work dir {ckpt_dir.parent} step {step}",
+        int(step),
+    )
+
+
+def load_model(path: str | Path, model_config: ModelConfig | None = None) -> LoadedModel:
+    """The model and variables stored at `path` (see module docstring).
+
+    Raises:
+      FileNotFoundError: `path` does not exist or holds neither checkpoint kind (the message
+        says what was expected).
+      ValueError: the variables do not match `model_config` (first mismatch named).
+    """
+    path = Path(path).absolute()
+    if not path.exists():
+        raise FileNotFoundError(
+            f"checkpoint: {path} does not exist (expected a train.py work directory or a "
+            "converted checkpoint; run `python train.py` to make the default ./workdir/tiny)"
+        )
+    if is_converted_checkpoint(path):
+        if model_config is None:
+            saved = load_converted(path)
+            config = from_dict(ModelConfig, saved.config)
+            _check_against(saved.variables, config, str(path))
+            variables = saved.variables
+        else:
+            config = model_config
+            wanted = abstract_variables(config)
+            if not wanted["batch_stats"]:
+                wanted.pop("batch_stats")
+            variables = load_converted(path, wanted).variables
+        return LoadedModel(
+            One2Any(config), dict(variables), config, None, f"converted checkpoint {path}", None
+        )
+    ckpt_dir = _checkpoints_dir(path)
+    if ckpt_dir is None:
+        raise FileNotFoundError(
+            f"checkpoint: {path} is neither a converted checkpoint ({VARIABLES_ITEM}/ + "
+            f"{CONFIG_ITEM}/) nor a train.py work directory ({TRAIN_CHECKPOINTS}/ + "
+            f"{TRAIN_CONFIG})"
+        )
+    return _load_workdir(ckpt_dir, model_config)
+
+
+def experiment_from_workdir(path: str | Path) -> ExperimentConfig | None:
+    """The `config.json` of a train.py work directory, or None when there is none."""
+    file = Path(path) / TRAIN_CONFIG
+    if not file.is_file():
+        return None
+    return from_dict(ExperimentConfig, json.loads(file.read_text()))
+
+
+def load_experiment_config(path: str | Path) -> ExperimentConfig:
+    """An ExperimentConfig from `configs/<name>.py` (its `get_config()`) or a config JSON.
+
+    Raises FileNotFoundError for a missing file and ValueError for a module without
+    `get_config()` or one that returns something else.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--config: {path} does not exist")
+    if path.suffix == ".json":
+        return from_dict(ExperimentConfig, json.loads(path.read_text()))
+    spec = importlib.util.spec_from_file_location(f"o2a_config_{path.stem}", path)
+    if spec is None or spec.loader is None:
+        raise ValueError(f"--config: {path} is not a Python config module or JSON file")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    get_config = getattr(module, "get_config", None)
+    if not callable(get_config):
+        raise ValueError(f"--config: {path} has no get_config() function")
+    config = get_config()
+    if not isinstance(config, ExperimentConfig):
+        raise ValueError(
+            f"--config: {path}: get_config() returned {type(config).__name__}, "
+            "expected an ExperimentConfig"
+        )
+    return config

@@ -1,0 +1,168 @@
+"""`evaluate(...)`: protocol -> source -> jitted predict + solve -> metrics -> reports.
+
+This is the library behind `eval.py`; tests call it directly with an injected predictor (the
+ROC oracle) instead of a checkpoint.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+
+from ..metrics.mode import check_mode
+from ..render.rasterizer import NumpyRasterizer
+from ..train_config import ExperimentConfig
+from . import reports, scoring
+from .loading import load_model
+from .predictors import Predictor, model_predictor, model_tracking_predictor
+from .protocols import Protocol, get_protocol
+from .runner import make_pose_step, run_pairs
+from .solver import SolverSettings, make_solver
+from .sources import open_dataset_source, pair_kwargs
+from .synthetic_source import open_synthetic_source
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class EvalRequest:
+    """One evaluation run (the eval.py flags).
+
+    checkpoint: train.py work directory or converted checkpoint (None only with `predictor`).
+    dataset: protocol name (`protocols.known_protocols()`); data_root: its folder (not needed
+    for "synthetic"); workdir: where the reports go; max_pairs: limit (None = all);
+    metrics_mode: "default" | "official"; batch_size: pairs per jitted call; crop_size: crop
+    side when no checkpoint config gives one; num_overlays: pose pictures written.
+    """
+
+    dataset: str = "synthetic"
+    checkpoint: str | None = None
+    data_root: str | None = None
+    workdir: str = "eval_out"
+    max_pairs: int | None = None
+    metrics_mode: str = "default"
+    batch_size: int = 8
+    seed: int = 0
+    progress: bool = True
+    num_overlays: int = 6
+    solver: SolverSettings = SolverSettings()
+
+
+def _solver_settings(request: EvalRequest) -> SolverSettings:
+    if request.metrics_mode == "official" and not request.solver.official:
+        return SolverSettings(**{**request.solver.__dict__, "official": True})
+    return request.solver
+
+
+def evaluate(
+    request: EvalRequest,
+    *,
+    config: ExperimentConfig | None = None,
+    predictor: Predictor | None = None,
+    synthetic_config=None,
+    protocol: Protocol | None = None,
+    source=None,
+) -> dict[str, Any]:
+    """Run one evaluation and write every report into `request.workdir`.
+
+    Args:
+      request: the run's settings.
+      config: the experiment config (`--config`); its model config must match the checkpoint
+        and its synthetic data config defines the held-out set. Default: the checkpoint's.
+      predictor: an injected ROC predictor (`predictors.oracle_predictor` in tests); when given,
+        no checkpoint is loaded (variables None).
+      synthetic_config: SyntheticConfig of the "synthetic" protocol (default: the checkpoint's
+        training data config, else the generator defaults).
+      protocol: an explicit protocol (default `get_protocol(request.dataset)`).
+      source: an explicit `(PairSource, {obj_id: ObjectModel})` instead of the protocol's
+        (tests: sources with injected defects).
+    Returns:
+      The summary dict (also in results.json), with "files" listing the written paths.
+    """
+    protocol = protocol or get_protocol(request.dataset)
+    mode = check_mode(request.metrics_mode)
+    if request.batch_size < 1:
+        raise ValueError(f"--batch-size: expected >= 1, got {request.batch_size}")
+    loaded = None
+    variables = None
+    if predictor is None:
+        if request.checkpoint is None:
+            raise ValueError("checkpoint: required unless a predictor is injected")
+        loaded = load_model(request.checkpoint, None if config is None else config.model)
+        variables = jax.device_put(loaded.variables)
+        make = model_tracking_predictor if protocol.tracking else model_predictor
+        predictor = make(loaded.model)
+    experiment = config if config is not None else (loaded.experiment if loaded else None)
+    if source is None:
+        source, models, crop_size = _open_source(protocol, request, experiment, synthetic_config)
+    else:
+        source, models = source
+        crop_size = int(source[0].record["query_rgb"].shape[0]) if len(source) else 0
+    step = make_pose_step(predictor, make_solver(_solver_settings(request)))
+    log.info(
+        "%s: %d pairs (max %s), batch %d, crop %d",
+        protocol.name,
+        len(source),
+        request.max_pairs,
+        request.batch_size,
+        crop_size,
+    )
+    run = run_pairs(
+        source,
+        step,
+        variables,
+        batch_size=request.batch_size,
+        max_pairs=request.max_pairs,
+        seed=request.seed,
+        keep_roc=request.num_overlays,
+        progress=request.progress,
+    )
+    results = scoring.score_outcomes(
+        run.outcomes, models, protocol, mode=mode, renderer=NumpyRasterizer()
+    )
+    extra = {
+        "checkpoint": loaded.description if loaded else "injected predictor",
+        "model": "One2Any" if loaded else getattr(predictor, "__name__", "predictor"),
+        "step": loaded.step if loaded else None,
+        "batch_size": request.batch_size,
+        "data_root": request.data_root,
+        "crop_size": crop_size,
+        "solver": _solver_settings(request).__dict__,
+        "wall_s": run.wall_s,
+        "first_batch_s": run.first_batch_s,
+        "steady_pairs_per_s": run.pairs_per_s,
+        "num_invalid_runner": run.num_invalid,
+    }
+    summary = scoring.summarize(results, protocol, mode, skips=run.skips, extra=extra)
+    table = scoring.summary_table(results, protocol, mode)
+    files = reports.write_reports(
+        request.workdir,
+        summary=summary,
+        table=table,
+        results=results,
+        outcomes=run.outcomes,
+        models=models,
+        protocol=protocol,
+        num_overlays=request.num_overlays,
+    )
+    summary["files"] = sorted(str(p) for p in files.values())
+    return summary
+
+
+def _open_source(protocol: Protocol, request: EvalRequest, experiment, synthetic_config):
+    if protocol.name == "synthetic":
+        cfg = synthetic_config
+        if cfg is None and experiment is not None:
+            cfg = experiment.data.synthetic
+        source, models = open_synthetic_source(protocol, cfg)
+        return source, models, source.crop_size
+    if not request.data_root:
+        raise ValueError(f"--data-root: required for dataset {protocol.name!r}")
+    crop = experiment.data.crop_size if experiment is not None else 192
+    kwargs = pair_kwargs(protocol, crop_size=crop)
+    source, models = open_dataset_source(protocol, Path(request.data_root), record_kwargs=kwargs)
+    return source, models, crop

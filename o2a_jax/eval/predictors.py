@@ -1,0 +1,104 @@
+"""ROC predictors for the evaluation hot path: the model, or an injected stand-in (the oracle).
+
+A *predictor* is a pure function `predict(variables, batch) -> roc` that JAX can trace:
+`variables` is a pytree (the model's {"params", "batch_stats"}, or None), `batch` a mapping of
+pair-record fields with a leading batch axis (`o2a_jax.data.record`), `roc` the predicted query
+ROC map (B, H, W, 3) float32 in [0, 1]. Variables are an argument, not a closure, so `jit` does
+not embed the weights as constants.
+
+The model predictor factories are cached on the (hashable, config-equal) module, so equal models
+get the same predictor object and `runner.make_pose_step` can reuse its compiled step.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+Predictor = Callable[[Any, Mapping[str, Any]], Any]
+
+
+def reference_condition(ref_rgb, ref_roc, ref_mask):
+    """The model's 7-channel reference input [RGB, ROC, mask] (B, H, W, 7) float32 (EVAL. 8.4).
+
+    ref_rgb (B, H, W, 3) in [0, 1]; ref_roc (B, H, W, 3) in [0, 1], 0 off-mask; ref_mask
+    (B, H, W) bool.
+    """
+    mask = jnp.asarray(ref_mask).astype(jnp.float32)[..., None]
+    return jnp.concatenate(
+        [jnp.asarray(ref_rgb, jnp.float32), jnp.asarray(ref_roc, jnp.float32), mask], axis=-1
+    )
+
+
+def oracle_predictor(variables, batch):
+    """The ground-truth query ROC (`query_roc`): the full pipeline with a perfect network."""
+    del variables
+    return jnp.asarray(batch["query_roc"], jnp.float32)
+
+
+@functools.cache
+def model_predictor(model) -> Predictor:
+    """Predictor running `model` (a One2Any-like Linen module) in inference mode.
+
+    The module is called as `model.apply(variables, query_rgb, ref_cond, train=False)` and must
+    return a mapping with "pred_nocs" (B, H, W, 3); the output is clipped to [0, 1].
+    """
+
+    def predict(variables, batch):
+        ref_cond = reference_condition(batch["ref_rgb"], batch["ref_roc"], batch["ref_mask"])
+        out = model.apply(
+            variables, jnp.asarray(batch["query_rgb"], jnp.float32), ref_cond, train=False
+        )
+        return jnp.clip(out["pred_nocs"].astype(jnp.float32), 0.0, 1.0)
+
+    return predict
+
+
+@functools.cache
+def model_tracking_predictor(model) -> Predictor:
+    """Like `model_predictor`, for batches whose pairs all share one reference (tracking).
+
+    The reference condition of the first row is encoded once (`encode_reference`) and its tokens
+    are broadcast to the batch (`predict_from_tokens`); the runner never mixes two sequences in
+    one batch.
+    """
+
+    def predict(variables, batch):
+        ref_cond = reference_condition(
+            batch["ref_rgb"][:1], batch["ref_roc"][:1], batch["ref_mask"][:1]
+        )
+        tokens = model.apply(variables, ref_cond, method="encode_reference")
+        query = jnp.asarray(batch["query_rgb"], jnp.float32)
+        tokens = jnp.broadcast_to(tokens, (query.shape[0],) + tokens.shape[1:])
+        out = model.apply(variables, query, tokens, train=False, method="predict_from_tokens")
+        return jnp.clip(out["pred_nocs"].astype(jnp.float32), 0.0, 1.0)
+
+    return predict
+
+
+@functools.cache
+def model_tokens_predictor(model) -> Predictor:
+    """Predictor reading precomputed reference tokens from `batch["ref_tokens"]` (1, N, C).
+
+    The tokens (`encode_reference` of the reference condition) are broadcast to the batch and
+    fed to `predict_from_tokens` (tracking: the reference is encoded once per sequence).
+    """
+
+    def predict(variables, batch):
+        query = jnp.asarray(batch["query_rgb"], jnp.float32)
+        tokens = jnp.asarray(batch["ref_tokens"])
+        tokens = jnp.broadcast_to(tokens, (query.shape[0],) + tokens.shape[1:])
+        out = model.apply(variables, query, tokens, train=False, method="predict_from_tokens")
+        return jnp.clip(out["pred_nocs"].astype(jnp.float32), 0.0, 1.0)
+
+    return predict
+
+
+@functools.cache
+def reference_encoder(model):
+    """Jitted `encode(variables, ref_cond (B, H, W, 7)) -> tokens (B, N, C)` of `model`."""
+    return jax.jit(lambda variables, cond: model.apply(variables, cond, method="encode_reference"))

@@ -1,0 +1,227 @@
+"""Evaluation protocols: which pairs are scored, how they are preprocessed, which metrics count.
+
+One frozen `Protocol` per benchmark of the paper (EVALUATION 7) plus the embedded synthetic
+held-out set. Preprocessing settings that differ between the training loader and the official
+test loaders (crop enlargement 1.2 vs 1.5, zero padding, ROC out-of-range rule, depth outlier
+filter, which intrinsics back-project the query) are fields whose defaults are the official test
+values; every report prints them.
+
+`get_protocol(name)` raises ValueError listing the known names for an unknown one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Literal
+
+ReferenceRule = Literal["synthetic", "first_view", "first_frame", "pair_list"]
+Metric = Literal["add_01d", "auc_add", "auc_adds", "ar", "nm_cm"]
+
+LINEMOD_OBJECTS: dict[int, str] = {
+    1: "ape", 2: "benchvise", 4: "camera", 5: "can", 6: "cat", 8: "driller", 9: "duck",
+    10: "eggbox", 11: "glue", 12: "holepuncher", 13: "iron", 14: "lamp", 15: "phone",
+}  # fmt: skip
+"""The 13 LINEMOD objects of the paper's table (bowl = 3 and cup = 7 excluded)."""
+
+LMO_OBJECTS: dict[int, str] = {k: LINEMOD_OBJECTS[k] for k in (1, 5, 6, 8, 9, 10, 11, 12)}
+
+YCBV_OBJECTS: dict[int, str] = {
+    1: "002_master_chef_can", 2: "003_cracker_box", 3: "004_sugar_box",
+    4: "005_tomato_soup_can", 5: "006_mustard_bottle", 6: "007_tuna_fish_can",
+    7: "008_pudding_box", 8: "009_gelatin_box", 9: "010_potted_meat_can", 10: "011_banana",
+    11: "019_pitcher_base", 12: "021_bleach_cleanser", 13: "024_bowl", 14: "025_mug",
+    15: "035_power_drill", 16: "036_wood_block", 17: "037_scissors", 18: "040_large_marker",
+    19: "051_large_clamp", 20: "052_extra_large_clamp", 21: "061_foam_brick",
+}  # fmt: skip
+
+YCBV_GROUPS: dict[str, tuple[int, ...]] = {
+    "can": (1, 4, 6, 9),
+    "box": (2, 3, 7, 8),
+    "bottles": (5, 11, 12),
+    "blocks": (16, 21),
+    "others": (10, 13, 14, 15, 17, 18, 19, 20),
+}
+"""Inferred YCB-V category grouping (EVALUATION 7.2; the paper does not list it: an assumption)."""
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """Settings of one evaluation protocol.
+
+    name: the `--dataset` value.
+    title: human-readable benchmark name for reports.
+    reference_rule: "synthetic" (the generator's own reference-query pairs), "first_view" (one
+      reference per object: its first view in the split; LM / LM-O), "first_frame" (one
+      reference per (scene, object): the first annotated frame; YCB-V), "pair_list" (the fixed
+      Oryon reference-query list; Real275, TYO-L).
+    tracking: the reference is encoded once per sequence and reused for every frame.
+    include_reference_query: the reference image is also scored as a query (official LM/YCB-V).
+    crop_ratio: crop side = crop_ratio x max(bbox w, h) (official tests 1.5; training 1.2).
+    crop_mode: "test" pads the square window with zeros (official test loaders), "train"
+      resizes the clipped window (training loader).
+    roc_rule: query ROC values outside [0, 1]: "clip" (test loaders) or "drop" (training).
+    depth_outlier_m: official LM/YCB-V filter, keep |z - mean z| <= this (m); None = off.
+    query_intrinsics: the K of MSPD and VSD: "reference" (the official evaluator passes the
+      reference image's K) or "query" (identical for single-camera datasets). Back-projection
+      always uses each view's own K.
+    metrics: what the summary reports (see `Metric`).
+    objects: object id -> name for per-object tables (empty = ids as names).
+    groups: category name -> object ids (YCB-V).
+    paper_table: key into `paper_numbers.PAPER_TABLES`, or None when the paper has no table.
+    split: the dataset split folder the readers use.
+    notes: protocol facts a reader of the report should know.
+    """
+
+    name: str
+    title: str
+    reference_rule: ReferenceRule
+    metrics: tuple[Metric, ...]
+    tracking: bool = False
+    include_reference_query: bool = True
+    crop_ratio: float = 1.5
+    crop_mode: Literal["test", "train"] = "test"
+    roc_rule: Literal["clip", "drop"] = "clip"
+    depth_outlier_m: float | None = None
+    query_intrinsics: Literal["reference", "query"] = "reference"
+    objects: dict[int, str] = field(default_factory=dict)
+    groups: dict[str, tuple[int, ...]] = field(default_factory=dict)
+    paper_table: str | None = None
+    split: str = "test"
+    notes: tuple[str, ...] = ()
+
+    def object_name(self, obj_id: int) -> str:
+        """Name of `obj_id` for tables ("obj_000005" style when the protocol has no names)."""
+        return self.objects.get(int(obj_id), f"obj_{int(obj_id):06d}")
+
+    def settings(self) -> dict[str, object]:
+        """The preprocessing / protocol settings printed in every report."""
+        keys = (
+            "reference_rule", "tracking", "include_reference_query", "crop_ratio", "crop_mode",
+            "roc_rule", "depth_outlier_m", "query_intrinsics", "split",
+        )  # fmt: skip
+        return {k: getattr(self, k) for k in keys}
+
+
+_OFFICIAL_LOADER_NOTE = (
+    "crop ratio 1.5 with zero padding and clipped query ROC: the official LM/YCB-V test loader "
+    "(training uses 1.2 without padding)"
+)
+
+PROTOCOLS: dict[str, Protocol] = {
+    p.name: p
+    for p in (
+        Protocol(
+            name="synthetic",
+            title="Synthetic held-out objects (embedded generator)",
+            reference_rule="synthetic",
+            metrics=("add_01d", "auc_add", "auc_adds", "nm_cm", "ar"),
+            include_reference_query=False,
+            crop_ratio=1.2,
+            crop_mode="train",
+            query_intrinsics="query",
+            split="heldout",
+            notes=(
+                "objects never seen in training; each pair = two renders of one scene",
+                "crop as in training (ratio 1.2, no padding); query ROC clipped (test rule)",
+                "not a paper benchmark: no paper numbers",
+            ),
+        ),
+        Protocol(
+            name="linemod",
+            title="LINEMOD, first view as reference (paper Table: large view variations)",
+            reference_rule="first_view",
+            metrics=("add_01d",),
+            depth_outlier_m=0.1,
+            objects=LINEMOD_OBJECTS,
+            paper_table="linemod",
+            notes=(_OFFICIAL_LOADER_NOTE, "BOP lm test split; record which image set is used"),
+        ),
+        Protocol(
+            name="lmo",
+            title="LINEMOD-Occlusion, first occurrence as reference",
+            reference_rule="first_view",
+            metrics=("add_01d",),
+            depth_outlier_m=0.1,
+            objects=LMO_OBJECTS,
+            notes=(_OFFICIAL_LOADER_NOTE, "the paper reports no LM-O table"),
+        ),
+        Protocol(
+            name="ycbv",
+            title="YCB-Video, first frame as reference (paper Table: occluded YCB-Video)",
+            reference_rule="first_frame",
+            metrics=("auc_adds", "auc_add"),
+            depth_outlier_m=0.1,
+            objects=YCBV_OBJECTS,
+            groups=YCBV_GROUPS,
+            paper_table="ycbv",
+            notes=(
+                _OFFICIAL_LOADER_NOTE,
+                "category grouping inferred (EVALUATION 7.2), the paper's mean row taken as "
+                "the AUC pooled over all samples",
+            ),
+        ),
+        Protocol(
+            name="ycbv_tracking",
+            title="YCB-Video tracking, first frame held as reference (paper Table: tracking)",
+            reference_rule="first_frame",
+            tracking=True,
+            metrics=("auc_adds", "auc_add"),
+            depth_outlier_m=0.1,
+            objects=YCBV_OBJECTS,
+            groups=YCBV_GROUPS,
+            paper_table="ycbv_tracking",
+            notes=(
+                _OFFICIAL_LOADER_NOTE,
+                "reference encoded once per sequence; every frame estimated independently",
+            ),
+        ),
+        Protocol(
+            name="real275",
+            title="Real275, Oryon 2000 reference-query pairs (paper Table: Real275)",
+            reference_rule="pair_list",
+            metrics=("ar", "add_01d", "nm_cm"),
+            include_reference_query=False,
+            paper_table="real275",
+            split="real_test",
+            notes=("GT masks (oracle); AR per pair with the query depth as test depth",),
+        ),
+        Protocol(
+            name="tyol",
+            title="Toyota-Light, Oryon 2000 reference-query pairs (paper Table: Toyota-Light)",
+            reference_rule="pair_list",
+            metrics=("ar", "add_01d"),
+            include_reference_query=False,
+            paper_table="tyol",
+            notes=("GT masks (oracle); same-scene pairs, query id >= reference id + 10",),
+        ),
+    )
+}
+
+
+def known_protocols() -> tuple[str, ...]:
+    """The accepted `--dataset` names."""
+    return tuple(PROTOCOLS)
+
+
+def get_protocol(name: str, **overrides) -> Protocol:
+    """The protocol called `name`, with optional field overrides (e.g. crop_ratio=1.2).
+
+    Raises ValueError listing the known names for an unknown `name`, and naming the field for an
+    unknown override or an invalid value.
+    """
+    if name not in PROTOCOLS:
+        raise ValueError(f"unknown dataset {name!r}; known datasets: {', '.join(PROTOCOLS)}")
+    protocol = PROTOCOLS[name]
+    fields = {f.name for f in dataclasses.fields(Protocol)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(f"protocol overrides: unknown field(s) {unknown}; known: {sorted(fields)}")
+    protocol = dataclasses.replace(protocol, **overrides)
+    if not protocol.crop_ratio >= 1.0:
+        raise ValueError(f"crop_ratio: expected >= 1, got {protocol.crop_ratio}")
+    if protocol.crop_mode not in ("test", "train"):
+        raise ValueError(f"crop_mode: expected 'test' or 'train', got {protocol.crop_mode!r}")
+    if protocol.roc_rule not in ("clip", "drop"):
+        raise ValueError(f"roc_rule: expected 'clip' or 'drop', got {protocol.roc_rule!r}")
+    return protocol

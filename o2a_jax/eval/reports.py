@@ -1,0 +1,288 @@
+"""Evaluation outputs in a run directory: JSON, Markdown, BOP CSV, curves, histograms, overlays.
+
+Files written by `write_reports(out_dir, ...)`:
+  results.json        {"summary": ..., "pairs": [per-pair dicts of `scoring.score_outcomes`]}
+  report.md           the paper-style table (paper numbers alongside where the paper has them),
+                      the full per-object table, counts, protocol settings and the metric mode
+  results_bop.csv     BOP results format: scene_id,im_id,obj_id,score,R,t,time (R row-major 9
+                      numbers, t in mm, space separated; time in seconds per image)
+  recall_*.png        accuracy-vs-threshold curves (ADD family, rotation, translation)
+  hist_*.png          error histograms
+  overlays/*.png      a few query crops with the predicted (green) and GT (pink) poses, beside
+                      the reference, predicted and GT ROC maps
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..metrics import curves
+from ..metrics.tables import MetricsTable
+from . import drawing
+from .paper_numbers import paper_value
+from .protocols import Protocol
+from .runner import PairOutcome
+from .scoring import PAPER_METRIC, ObjectModel
+
+RESULTS_JSON = "results.json"
+REPORT_MD = "report.md"
+BOP_CSV = "results_bop.csv"
+CURVE_FILES = (
+    "recall_add.png",
+    "recall_add_diameter.png",
+    "recall_rotation.png",
+    "recall_translation.png",
+)
+HIST_FILES = ("hist_add.png", "hist_rotation.png", "hist_translation.png")
+OVERLAY_DIR = "overlays"
+OVERLAY_MIN_SIDE = 192
+BOP_CSV_HEADER = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
+
+
+def write_results_json(path: Path, summary: Mapping[str, Any], results: Sequence[Mapping]) -> None:
+    """results.json: the summary and every per-pair result."""
+    path.write_text(json.dumps({"summary": summary, "pairs": list(results)}, indent=1) + "\n")
+
+
+def write_bop_csv(path: Path, results: Sequence[Mapping[str, Any]]) -> None:
+    """BOP results CSV of the predicted absolute poses (t converted m -> mm).
+
+    The BOP toolkit requires one time per image: the per-pair times of an image are summed and
+    written on each of its rows. score = the solver's inlier ratio.
+    """
+    per_image: dict[tuple[int, int], float] = {}
+    for r in results:
+        key = (int(r["scene_id"]), int(r["im_id"]))
+        per_image[key] = per_image.get(key, 0.0) + float(r["time_s"])
+    with path.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(BOP_CSV_HEADER)
+        for r in results:
+            pose = np.asarray(r["pred_pose"], np.float64)
+            rot = " ".join(f"{v:.8f}" for v in pose[:3, :3].reshape(-1))
+            trans = " ".join(f"{v:.6f}" for v in pose[:3, 3] * 1000.0)
+            time_s = per_image[(int(r["scene_id"]), int(r["im_id"]))]
+            writer.writerow(
+                [
+                    int(r["scene_id"]),
+                    int(r["im_id"]),
+                    int(r["obj_id"]),
+                    f"{float(r['inlier_ratio']):.6f}",
+                    rot,
+                    trans,
+                    f"{time_s:.6f}",
+                ]
+            )
+
+
+def _fmt(value: float | None) -> str:
+    return "–" if value is None else f"{value:.1f}"
+
+
+def paper_layout_markdown(table: MetricsTable, protocol: Protocol) -> str:
+    """The table in the paper's layout, with the paper's One2Any numbers beside ours.
+
+    LINEMOD: objects as columns (ours and paper rows); YCB-V: category rows + mean (ours =
+    pooled AUC, as the paper's mean row), ADD-S and ADD; single-row tables: AR / ADD-0.1d.
+    Protocols without a paper table get the plain per-object table.
+    """
+    columns = [c.name for c in table.columns]
+    key = protocol.paper_table
+
+    def ours(label: str, column: str) -> float | None:
+        try:
+            row = table.row(label)
+        except KeyError:
+            return None
+        return 100.0 * row.values[columns.index(column)]
+
+    if key == "linemod":
+        col = "ADD(S)-0.1d"
+        labels = [r.label for r in table.rows] + ["mean"]
+        head = "| method | " + " | ".join(labels) + " |"
+        sep = "|---|" + "---:|" * len(labels)
+        mine = "| o2a-jax (this run) | " + " | ".join(_fmt(ours(x, col)) for x in labels) + " |"
+        paper = (
+            "| One2Any (paper) | "
+            + " | ".join(_fmt(paper_value(key, "add_01d", x)) for x in labels)
+            + " |"
+        )
+        lines = [f"ADD(S)-0.1d recall (%), {protocol.title}", "", head, sep, mine, paper]
+        if len(table.rows) < len(protocol.objects):
+            lines += [
+                "",
+                f"Our mean covers the {len(table.rows)} objects evaluated here, the "
+                f"paper's all {len(protocol.objects)}.",
+            ]
+        return "\n".join(lines) + "\n"
+    if key in ("ycbv", "ycbv_tracking"):
+        rows = list(protocol.groups) + ["mean"] if key == "ycbv" else ["mean"]
+        lines = [
+            f"AUC (%), {protocol.title}; our mean = AUC pooled over all samples",
+            "",
+            "| row | ADD-S (ours) | ADD-S (paper) | ADD (ours) | ADD (paper) |",
+            "|---|---:|---:|---:|---:|",
+        ]
+        for label in rows:
+            src = "pooled" if label == "mean" else label
+            lines.append(
+                f"| {label} | {_fmt(ours(src, 'ADD-S AUC'))} | "
+                f"{_fmt(paper_value(key, 'auc_adds', label))} | {_fmt(ours(src, 'ADD AUC'))} | "
+                f"{_fmt(paper_value(key, 'auc_add', label))} |"
+            )
+        return "\n".join(lines) + "\n"
+    if key in ("real275", "tyol"):
+        lines = [
+            f"{protocol.title}",
+            "",
+            "| method | AR | ADD-0.1d |",
+            "|---|---:|---:|",
+            f"| o2a-jax (this run) | {_fmt(ours('mean', 'AR'))} | "
+            f"{_fmt(ours('mean', 'ADD(S)-0.1d'))} |",
+            f"| One2Any (paper) | {_fmt(paper_value(key, 'ar', 'mean'))} | "
+            f"{_fmt(paper_value(key, 'add_01d', 'mean'))} |",
+        ]
+        return "\n".join(lines) + "\n"
+    return "The paper reports no table for this protocol; see the per-object table below.\n"
+
+
+def markdown_report(summary: Mapping[str, Any], table: MetricsTable, protocol: Protocol) -> str:
+    """The whole report.md text."""
+    lines = [
+        f"# Evaluation: {protocol.title}",
+        "",
+        f"- metric mode: `{summary['metrics_mode']}` ({table.to_dict()['mode_description']})",
+        f"- pairs evaluated: {summary['num_pairs']}; invalid (unsolvable, scored with the "
+        f"fallback pose T_ref): {summary['num_invalid']}; skipped (no pair record): "
+        f"{summary['num_skipped']} {summary['skipped_by_reason'] or ''}",
+        f"- time per pair (crop excluded; model + solver, batched): mean "
+        f"{1000.0 * summary['mean_time_per_pair_s']:.1f} ms including compilation, steady "
+        + (
+            f"{1000.0 * summary['steady_time_per_pair_s']:.1f} ms"
+            if summary.get("steady_time_per_pair_s") is not None
+            else "n/a (one batch)"
+        ),
+    ]
+    for k in ("checkpoint", "step", "model", "batch_size", "data_root"):
+        if k in summary:
+            lines.append(f"- {k}: {summary[k]}")
+    lines += ["", "## Protocol settings", ""]
+    lines += [f"- {k}: `{v}`" for k, v in summary["protocol"].items()]
+    lines += [f"- note: {n}" for n in summary["protocol_notes"]]
+    lines += ["", "## Results in the paper's layout", "", paper_layout_markdown(table, protocol)]
+    if protocol.paper_table is not None:
+        quoted = ", ".join(c.name for c in table.columns if c.name in PAPER_METRIC)
+        lines.append(f"Paper numbers: the One2Any rows of the paper's table ({quoted}).")
+        lines.append("")
+    lines += ["## Per-object table", "", table.to_markdown()]
+    return "\n".join(lines)
+
+
+def _curve_charts(results: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
+    add = np.asarray([r["add_m"] for r in results])
+    adds = np.asarray([r["adds_m"] for r in results])
+    rel = np.asarray([r["adds_01d_m"] / r["diameter_m"] for r in results])
+    rot = np.asarray([r["rot_deg"] for r in results])
+    trans = np.asarray([r["trans_cm"] for r in results])
+    cm = np.linspace(0.0, 10.0, 201)
+    frac = np.linspace(0.0, 0.5, 201)
+    deg = np.linspace(0.0, 180.0, 361)
+    tcm = np.linspace(0.0, 20.0, 201)
+    return {
+        CURVE_FILES[0]: drawing.line_chart(
+            {
+                "ADD": (cm, curves.accuracy_curve(add * 100.0, cm)),
+                "ADD-S": (cm, curves.accuracy_curve(adds * 100.0, cm)),
+            },
+            title="accuracy vs ADD / ADD-S threshold (AUC range 0-10 cm)",
+            xlabel="threshold (cm)",
+            ylabel="recall",
+        ),
+        CURVE_FILES[1]: drawing.line_chart(
+            {"ADD(S)": (frac, curves.accuracy_curve(rel, frac))},
+            title="accuracy vs ADD(S) threshold / diameter (ADD-0.1d at 0.1)",
+            xlabel="threshold / diameter",
+            ylabel="recall",
+        ),
+        CURVE_FILES[2]: drawing.line_chart(
+            {"rotation": (deg, curves.accuracy_curve(rot, deg))},
+            title="accuracy vs rotation threshold",
+            xlabel="threshold (deg)",
+            ylabel="recall",
+        ),
+        CURVE_FILES[3]: drawing.line_chart(
+            {"translation": (tcm, curves.accuracy_curve(trans, tcm))},
+            title="accuracy vs translation threshold",
+            xlabel="threshold (cm)",
+            ylabel="recall",
+        ),
+        HIST_FILES[0]: drawing.histogram_chart(
+            rel, value_range=(0.0, 1.0), title="ADD(S) / diameter", xlabel="ADD(S) / d"
+        ),
+        HIST_FILES[1]: drawing.histogram_chart(
+            rot, value_range=(0.0, 180.0), title="rotation error", xlabel="degrees"
+        ),
+        HIST_FILES[2]: drawing.histogram_chart(trans, title="translation error", xlabel="cm"),
+    }
+
+
+def overlay_picture(outcome: PairOutcome, model: ObjectModel) -> np.ndarray:
+    """[query crop + predicted/GT poses | reference ROC | predicted ROC | GT ROC] (RGB uint8)."""
+    rec = outcome.record
+    factor = max(1, -(-OVERLAY_MIN_SIDE // int(rec["query_rgb"].shape[0])))
+    corners = drawing.box_corners(model.points.min(0), model.points.max(0))
+    status = "" if outcome.valid else " INVALID"
+    image, K = drawing.upscale(rec["query_rgb"], factor, rec["query_K"])
+    query = drawing.pose_overlay(
+        image,
+        K,
+        corners,
+        outcome.pred_pose,
+        np.asarray(rec["query_pose"], np.float64),
+        label=f"obj {outcome.meta.obj_id}{status}",
+    )
+
+    def roc(values, mask, caption):
+        return drawing.labelled(drawing.upscale(drawing.roc_image(values, mask), factor), caption)
+
+    parts = [
+        drawing.labelled(query, "query: pred green, GT pink"),
+        roc(rec["ref_roc"], rec["ref_mask"], "reference ROC"),
+    ]
+    if outcome.pred_roc is not None:
+        parts.append(roc(outcome.pred_roc, rec["query_mask"], "predicted ROC"))
+    parts.append(roc(rec["query_roc"], rec["query_mask"], "GT ROC"))
+    return drawing.hstack(parts)
+
+
+def write_reports(
+    out_dir: str | Path,
+    *,
+    summary: Mapping[str, Any],
+    table: MetricsTable,
+    results: Sequence[Mapping[str, Any]],
+    outcomes: Sequence[PairOutcome],
+    models: Mapping[int, ObjectModel],
+    protocol: Protocol,
+    num_overlays: int = 6,
+) -> dict[str, Path]:
+    """Write every output file into `out_dir` (created); returns {name: path}."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {RESULTS_JSON: out / RESULTS_JSON, REPORT_MD: out / REPORT_MD, BOP_CSV: out / BOP_CSV}
+    write_results_json(paths[RESULTS_JSON], summary, results)
+    paths[REPORT_MD].write_text(markdown_report(summary, table, protocol))
+    write_bop_csv(paths[BOP_CSV], results)
+    for name, image in _curve_charts(results).items():
+        paths[name] = drawing.write_png(out / name, image)
+    with_roc = [o for o in outcomes if o.pred_roc is not None][:num_overlays]
+    for o in with_roc:
+        name = f"{OVERLAY_DIR}/pair_{o.index:06d}.png"
+        paths[name] = drawing.write_png(out / name, overlay_picture(o, models[int(o.meta.obj_id)]))
+    return paths

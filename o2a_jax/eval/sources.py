@@ -1,0 +1,189 @@
+"""Evaluation pair sources per protocol: the data readers wrapped as `runner.PairSource`.
+
+Each `open_source(protocol, data_root, ...)` returns `(source, models)`: a random-access source
+of `runner.EvalPair` (ids, pair record, full query view for VSD) and `scoring.ObjectModel` per
+object id (model points, diameter, models_info, mesh). Records are built by
+`o2a_jax.data.pairs.make_pair_record` with the protocol's preprocessing settings.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..data.pairs import make_pair_record
+from ..data.readers import BopReader, Real275Reader
+from ..data.readers.ply import read_ply
+from ..metrics.degree_cm import nocs_symmetry
+from ..render.mesh import Mesh
+from .protocols import Protocol
+from .runner import EvalPair, PairMeta
+from .scoring import ObjectModel
+
+MESH_DIR = "models"
+"""BOP folder with the meshes rendered for VSD (models_eval holds the resampled points)."""
+
+
+def pair_kwargs(
+    protocol: Protocol, *, crop_size: int, max_symmetries: int = 64, max_sym_disc_step: float = 0.05
+) -> dict[str, Any]:
+    """`make_pair_record` arguments of the protocol's preprocessing."""
+    return {
+        "crop_size": crop_size,
+        "crop_ratio": protocol.crop_ratio,
+        "crop_mode": protocol.crop_mode,
+        "roc_rule": protocol.roc_rule,
+        "max_symmetries": max_symmetries,
+        "max_sym_disc_step": max_sym_disc_step,
+        "depth_outlier_filter": protocol.depth_outlier_m,
+    }
+
+
+def _scene_number(scene_dir: Path) -> int:
+    digits = "".join(ch for ch in scene_dir.name if ch.isdigit())
+    return int(digits) if digits else 0
+
+
+class BopEvalSource:
+    """A `BopReader` (LM, LM-O, YCB-V, TYO-L) as an evaluation source.
+
+    The query view is read once and used both for the record and as VSD test depth.
+    `reference_query` False drops the pairs whose query is the reference image itself.
+    """
+
+    def __init__(self, reader: BopReader, *, reference_query: bool, tracking: bool) -> None:
+        self.reader = reader
+        self.tracking = tracking
+        self.indices = [
+            i for i in range(len(reader))
+            if reference_query or reader.pair_instances(i)[0] != reader.pair_instances(i)[1]
+        ]  # fmt: skip
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, index: int) -> EvalPair:
+        ref, query = self.reader.pair_instances(self.indices[index])
+        query_view = self.reader.view(query)
+        record = make_pair_record(
+            self.reader.view(ref),
+            query_view,
+            self.reader.object_info(query.obj_id),
+            **self.reader.pair_kwargs,
+        )
+        sequence = f"{ref.scene_dir.name}/{ref.obj_id}/{ref.im_id}" if self.tracking else ""
+        meta = PairMeta(
+            scene_id=_scene_number(query.scene_dir),
+            im_id=query.im_id,
+            obj_id=query.obj_id,
+            ref_scene_id=_scene_number(ref.scene_dir),
+            ref_im_id=ref.im_id,
+            sequence=sequence,
+        )
+        return EvalPair(meta, record, query_view)
+
+    def object_models(self) -> dict[int, ObjectModel]:
+        """Model points (models_eval), diameters, symmetries and meshes (models/) per object."""
+        ids = sorted({self.reader.pair_instances(i)[1].obj_id for i in self.indices})
+        out = {}
+        for obj_id in ids:
+            info = self.reader.object_info(obj_id)
+            out[obj_id] = ObjectModel(
+                obj_id=obj_id,
+                points=np.asarray(self.reader.model_points(obj_id), np.float64),
+                diameter_m=info.diameter_m,
+                models_info=info.models_info,
+                mesh=_bop_mesh(self.reader.root / MESH_DIR / f"obj_{obj_id:06d}.ply"),
+            )
+        return out
+
+
+def _bop_mesh(path: Path) -> Mesh | None:
+    """The mesh at `path` (mm -> m) for VSD, or None when missing or without faces."""
+    if not path.is_file():
+        return None
+    ply = read_ply(path)
+    faces = getattr(ply, "faces", None)
+    if faces is None or len(faces) == 0:
+        return None
+    return Mesh(vertices=np.asarray(ply.vertices, np.float64) / 1000.0, faces=faces)
+
+
+class Real275EvalSource:
+    """The Oryon Real275 pair list as an evaluation source (no meshes: VSD not computed)."""
+
+    def __init__(self, reader: Real275Reader) -> None:
+        self.reader = reader
+
+    def __len__(self) -> int:
+        return len(self.reader)
+
+    def __getitem__(self, index: int) -> EvalPair:
+        pair = self.reader.pair(index)
+        query_view = self.reader.view(*pair.query, pair.model, pair.class_id)
+        ref_view = self.reader.view(*pair.ref, pair.model, pair.class_id)
+        info = self.reader.object_info(pair.model)
+        record = make_pair_record(ref_view, query_view, info, **self.reader.pair_kwargs)
+        meta = PairMeta(
+            scene_id=pair.query[0],
+            im_id=pair.query[1],
+            obj_id=info.obj_id,
+            ref_scene_id=pair.ref[0],
+            ref_im_id=pair.ref[1],
+        )
+        return EvalPair(meta, record, query_view)
+
+    def object_models(self) -> dict[int, ObjectModel]:
+        out = {}
+        for name in self.reader.object_names:
+            info = self.reader.object_info(name)
+            category = name.split("_")[0]
+            out[info.obj_id] = ObjectModel(
+                obj_id=info.obj_id,
+                points=np.asarray(self.reader.model_points(info.obj_id), np.float64),
+                diameter_m=info.diameter_m,
+                models_info=info.models_info,
+                nocs_symmetry=nocs_symmetry(category),
+            )
+        return out
+
+
+def _find_pair_list(root: Path) -> Path:
+    found = sorted(root.glob("**/instance_list.txt"))
+    if not found:
+        raise FileNotFoundError(
+            f"data root {root}: no Oryon pair list (fixed_split/<split>/instance_list.txt)"
+        )
+    return found[0]
+
+
+def open_dataset_source(
+    protocol: Protocol, data_root: str | Path, *, record_kwargs: Mapping[str, Any]
+):
+    """(source, object models) of a dataset protocol under `data_root`.
+
+    Raises FileNotFoundError / `DatasetLayoutError` (a ValueError) naming what is missing.
+    """
+    root = Path(data_root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"--data-root: {root} is not a directory ({protocol.title})")
+    if protocol.name == "real275":
+        reader = Real275Reader(root, pair_kwargs=record_kwargs)
+        source = Real275EvalSource(reader)
+    else:
+        pairing = "pair_list" if protocol.reference_rule == "pair_list" else "first_view"
+        reader = BopReader(
+            root,
+            protocol.split,
+            pairing=pairing,
+            pair_list=_find_pair_list(root) if pairing == "pair_list" else None,
+            obj_ids=tuple(protocol.objects),
+            pair_kwargs=record_kwargs,
+        )
+        source = BopEvalSource(
+            reader, reference_query=protocol.include_reference_query, tracking=protocol.tracking
+        )
+    return source, source.object_models()

@@ -1,0 +1,75 @@
+"""The embedded synthetic generator's held-out objects as an evaluation source.
+
+Pairs come from `SyntheticPairSource(config, "heldout")` (objects never used in training). The
+generated views are re-cropped with the protocol's preprocessing (`sources.pair_kwargs`: crop
+ratio, crop mode, ROC rule "clip" - the GT-dependent "drop" rule is a training-only filter), and
+the full query view is kept as the VSD test depth.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..data.pairs import make_pair_record
+from ..data.synthetic.config import SyntheticConfig
+from ..data.synthetic.generator import SyntheticPairSource
+from .protocols import Protocol
+from .runner import EvalPair, PairMeta
+from .scoring import ObjectModel
+from .sources import pair_kwargs
+
+MODEL_POINTS = 1000
+"""Surface points per synthetic object for the point metrics (area-uniform, deterministic)."""
+
+
+class SyntheticEvalSource:
+    """Held-out synthetic pairs (random access, deterministic in the config and index).
+
+    scene_id = 0, im_id = pair index (the BOP CSV ids of synthetic pairs).
+    """
+
+    def __init__(self, generator: SyntheticPairSource, protocol: Protocol) -> None:
+        self.generator = generator
+        cfg = generator.config
+        self.crop_size = cfg.crop_size
+        self.record_kwargs = pair_kwargs(
+            protocol,
+            crop_size=cfg.crop_size,
+            max_symmetries=cfg.max_symmetries,
+            max_sym_disc_step=cfg.max_sym_disc_step,
+        )
+
+    def __len__(self) -> int:
+        return len(self.generator)
+
+    def __getitem__(self, index: int) -> EvalPair:
+        """Pair `index` (raises SampleSkipped when the generator or the re-crop cannot make it)."""
+        pair = self.generator.generate(index)
+        obj_id = int(pair.record["obj_id"])
+        record = make_pair_record(
+            pair.ref.view, pair.query.view, self.generator.object_info(obj_id), **self.record_kwargs
+        )
+        meta = PairMeta(scene_id=0, im_id=index, obj_id=obj_id, ref_scene_id=0, ref_im_id=index)
+        return EvalPair(meta, record, pair.query.view)
+
+    def object_models(self) -> dict[int, ObjectModel]:
+        out = {}
+        for obj_id in self.generator.object_ids:
+            obj = self.generator.object(obj_id)
+            out[obj_id] = ObjectModel(
+                obj_id=obj_id,
+                points=np.asarray(self.generator.model_points(obj_id, MODEL_POINTS), np.float64),
+                diameter_m=obj.diameter_m,
+                models_info=obj.models_info,
+                mesh=obj.mesh,
+            )
+        return out
+
+
+def open_synthetic_source(protocol: Protocol, config: SyntheticConfig | None):
+    """(source, object models) of the held-out split of `config` (default SyntheticConfig())."""
+    generator = SyntheticPairSource(
+        config if config is not None else SyntheticConfig(), protocol.split
+    )
+    source = SyntheticEvalSource(generator, protocol)
+    return source, source.object_models()
