@@ -231,3 +231,20 @@ def test_epochs_reshuffle_and_settings_are_validated():
         PairLoader(source, global_batch_size=6, process_count=4)
     with pytest.raises(ValueError, match="fewer than"):
         PairLoader(source, global_batch_size=16)
+
+
+def test_close_does_not_hang_when_the_prefetch_queue_is_full_at_the_end():
+    """Regression: the producer's end-of-epoch marker used a blocking put, so close() hung when
+    the consumer stopped reading with the queue full (train.py hung after its last step)."""
+    import threading
+
+    loader = PairLoader(
+        _ListSource([_tiny_record(i) for i in range(6)]),
+        global_batch_size=1, seed=0, prefetch=1, num_epochs=1,
+    )  # fmt: skip
+    next(loader)
+    threading.Event().wait(0.5)  # the producer fills the queue and reaches the epoch's end
+    closer = threading.Thread(target=loader.close, daemon=True)
+    closer.start()
+    closer.join(10.0)
+    assert not closer.is_alive(), "PairLoader.close() hung with a full prefetch queue"

@@ -184,20 +184,25 @@ class PairLoader(Iterator[Record]):
         return self.num_epochs is not None and epoch >= self.num_epochs
 
     # -- iteration ---------------------------------------------------------------------------
+    @staticmethod
+    def _put(out: queue.Queue, item: object, stop: threading.Event) -> None:
+        """Block until `item` is queued or `stop` is set (a full queue never hangs close())."""
+        while not stop.is_set():
+            try:
+                out.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
     def _producer(self, epoch: int, batch: int, out: queue.Queue, stop: threading.Event) -> None:
         try:
             while not stop.is_set() and not self._finished(epoch):
                 item = (self._advance(epoch, batch), *self._make_batch(epoch, batch))
-                while not stop.is_set():
-                    try:
-                        out.put(item, timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
+                self._put(out, item, stop)
                 epoch, batch = item[0]
-            out.put(None)
+            self._put(out, None, stop)
         except BaseException as err:  # handed to the consumer, which re-raises it
-            out.put(err)
+            self._put(out, err, stop)
 
     def __next__(self) -> Record:
         if self._finished(self._epoch):
