@@ -1,0 +1,268 @@
+"""Train-step benchmark: throughput, data-wait share, and the planned sd15 memory per device.
+
+Parts (each measurement in its own subprocess with its own XLA_FLAGS device count):
+  throughput  steps/s and pairs/s of the compiled step on a fixed batch (no data loading), for
+              the `tiny` and `mid` configs on 1 and 8 simulated CPU devices;
+  data        share of step time spent waiting for the next batch (loader with prefetch) for
+              the synthetic stream (measured in the throughput rows) and for shard files
+              written from it (target < 5 %);
+  sd15        the full-size train step lowered and compiled (never executed) at batch 12 per
+              device: XLA's memory analysis per device for float32, bf16, bf16 + remat
+              (target: bf16 + remat within 16 GB, a TPU v5e chip).
+
+usage: python benchmarks/train_step.py [--quick] [--parts throughput,data,sd15] [--steps N]
+Prints a table, the machine, then one JSON object as the last line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+GIB = 1024**3
+
+
+def _config(name: str, overrides: list[str]):
+    sys.path.insert(0, str(REPO))
+    from o2a_jax.config import apply_overrides
+    from train import load_config
+
+    return apply_overrides(load_config(name)[1], overrides)
+
+
+def _setup(cfg):
+    import jax
+
+    from o2a_jax import parallel, train_lib
+    from o2a_jax.optim import make_optimizer
+
+    mesh = parallel.make_mesh()
+    cfg.train.check_devices(mesh.size)
+    model = train_lib.build_model(cfg)
+    optimizer = make_optimizer(cfg.train, train_lib.abstract_params(model, cfg.data.crop_size))
+    init = train_lib.make_init_fn(model, optimizer, cfg.data.crop_size)
+    step = train_lib.make_train_step(
+        model=model, optimizer=optimizer, train_cfg=cfg.train, mesh=mesh
+    )
+    return jax, mesh, init, step
+
+
+def _structs(jax, mesh, init, batch_shapes):
+    from o2a_jax import parallel
+
+    rep, split = parallel.replicated(mesh), parallel.batch_sharding(mesh)
+    state = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep),
+        jax.eval_shape(init, jax.random.PRNGKey(0)),
+    )
+    batch = {k: jax.ShapeDtypeStruct(s, d, sharding=split) for k, (s, d) in batch_shapes.items()}
+    rng = jax.ShapeDtypeStruct((2,), "uint32", sharding=rep)
+    return state, batch, rng
+
+
+def worker_throughput(spec: dict) -> dict:
+    """Compiled-step throughput on one fixed batch, then with the loader (data-wait share)."""
+    cfg = _config(spec["config"], spec.get("overrides", []))
+    jax, mesh, init, step = _setup(cfg)
+    from o2a_jax import parallel, train_lib
+    from o2a_jax.data.loader import open_source
+    from o2a_jax.data.shards import ShardedPairSource, write_shards
+
+    source = open_source(cfg.data)
+    if spec.get("source") == "shards":
+        folder = Path(tempfile.mkdtemp(prefix="o2a_bench_shards_"))
+        n = cfg.train.global_batch_size * (spec["steps"] + 2)
+        write_shards(
+            source,
+            folder,
+            2,
+            crop_size=cfg.data.crop_size,
+            max_symmetries=cfg.data.max_symmetries,
+            max_pairs=n,
+        )
+        source = ShardedPairSource(folder)
+    loader = train_lib.make_loader(cfg, source)
+    state = jax.jit(init, out_shardings=parallel.replicated(mesh))(jax.random.PRNGKey(0))
+    rng = jax.device_put(jax.random.PRNGKey(0), parallel.replicated(mesh))
+    first = parallel.host_to_global(next(loader), mesh)
+    structs = _structs(jax, mesh, init, {k: (v.shape, v.dtype) for k, v in first.items()})
+    compiled, compile_s = train_lib.compile_step(step, *structs)
+    state, m = compiled(state, first, rng)
+    jax.block_until_ready(m)
+    out = {
+        "compile_s": compile_s,
+        "devices": mesh.size,
+        "config": spec["config"],
+        "source": spec.get("source", "synthetic"),
+    }
+    if spec.get("fixed", True):
+        t0 = time.perf_counter()
+        for _ in range(spec["steps"]):
+            state, m = compiled(state, first, rng)
+        jax.block_until_ready(m)
+        dt = (time.perf_counter() - t0) / spec["steps"]
+        out.update(step_s=dt, steps_per_s=1 / dt, pairs_per_s=cfg.train.global_batch_size / dt)
+    wait, t0 = 0.0, time.perf_counter()
+    for _ in range(spec["steps"]):
+        t = time.perf_counter()
+        batch = parallel.host_to_global(next(loader), mesh)
+        wait += time.perf_counter() - t
+        state, m = compiled(state, batch, rng)
+        jax.block_until_ready(m)
+    total = time.perf_counter() - t0
+    # no loader.close(): PairLoader.close() can deadlock when its prefetch queue is full
+    # (o2a_jax/data/loader.py `out.put(None)`); this worker process exits right after.
+    out.update(loop_step_s=total / spec["steps"], data_wait_share=wait / total)
+    return out
+
+
+def worker_memory(spec: dict) -> dict:
+    """Compile (no execution) the sd15 step at batch 12 per device; XLA memory per device."""
+    overrides = [f"train.global_batch_size={12 * spec['devices']}", *spec["overrides"]]
+    cfg = _config("sd15", overrides)
+    jax, mesh, init, step = _setup(cfg)
+    from o2a_jax.data.record import PAIR_FIELDS
+
+    b, h, s = cfg.train.global_batch_size, cfg.data.crop_size, cfg.data.max_symmetries
+    sizes = {"H": h, "W": h, "S": s}
+    shapes = {
+        k: ((b, *(sizes[d] if isinstance(d, str) else d for d in f.shape)), f.dtype)
+        for k, f in PAIR_FIELDS.items()
+    }
+    t0 = time.perf_counter()
+    lowered = step.lower(*_structs(jax, mesh, init, shapes))
+    compiled = lowered.compile()
+    mem = compiled.memory_analysis()
+    fields = (
+        "argument_size_in_bytes",
+        "output_size_in_bytes",
+        "temp_size_in_bytes",
+        "alias_size_in_bytes",
+        "generated_code_size_in_bytes",
+    )
+    out = {k: int(getattr(mem, k)) for k in fields}
+    # donated state aliases the outputs: peak = arguments + temporaries + outputs not aliased
+    out["peak_bytes"] = (
+        out["argument_size_in_bytes"]
+        + out["temp_size_in_bytes"]
+        + out["output_size_in_bytes"]
+        - out["alias_size_in_bytes"]
+    )
+    out.update(compile_s=time.perf_counter() - t0, variant=spec["variant"])
+    return out
+
+
+def _run_worker(kind: str, spec: dict, devices: int, timeout: int, cache: str) -> dict:
+    env = dict(
+        os.environ,
+        JAX_PLATFORMS="cpu",
+        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+        JAX_COMPILATION_CACHE_DIR=cache,
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+    )
+    cmd = [sys.executable, __file__, "--worker", kind, json.dumps(spec)]
+    try:
+        res = subprocess.run(
+            cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=timeout
+        )
+    except subprocess.TimeoutExpired:
+        return {"error": f"timeout after {timeout} s", **spec}
+    if res.returncode != 0:
+        return {"error": res.stderr.strip().splitlines()[-1] if res.stderr else "failed", **spec}
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="tiny only, few steps, sd15 skipped unless named in --parts",
+    )
+    p.add_argument("--parts", default=None, help="comma list of throughput,data,sd15")
+    p.add_argument("--steps", type=int, default=None, help="timed steps per measurement")
+    p.add_argument("--timeout", type=int, default=3600, help="seconds per subprocess")
+    p.add_argument(
+        "--cache",
+        default=str(Path(tempfile.gettempdir()) / "o2a_bench_jax_cache"),
+        help="persistent compilation cache shared by the measurement subprocesses",
+    )
+    p.add_argument("--worker", nargs=2, help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.worker:
+        kind, spec = args.worker[0], json.loads(args.worker[1])
+        fn = {"throughput": worker_throughput, "memory": worker_memory}[kind]
+        print(json.dumps(fn(spec)))
+        return 0
+
+    import jax
+
+    parts = args.parts or ("throughput,data" if args.quick else "throughput,data,sd15")
+    parts = parts.split(",")
+    steps = args.steps or (3 if args.quick else 20)
+    configs = ["tiny"] if args.quick else ["tiny", "mid"]
+    results: dict = {"throughput": [], "data": [], "sd15": []}
+    if "throughput" in parts:
+        for name in configs:
+            for devices in (1, 8):
+                spec = {"config": name, "steps": steps}
+                results["throughput"].append(
+                    _run_worker("throughput", spec, devices, args.timeout, args.cache)
+                )
+    if "data" in parts:  # the throughput rows measure the synthetic stream; add shard files
+        spec = {"config": "tiny", "steps": steps, "source": "shards", "fixed": False}
+        results["data"].append(_run_worker("throughput", spec, 1, args.timeout, args.cache))
+    if "sd15" in parts:
+        for variant, ov in (
+            ("bf16+remat", ["model.dtype=bfloat16", "model.remat=true"]),
+            ("bf16", ["model.dtype=bfloat16", "model.remat=false"]),
+            ("float32", ["model.dtype=float32", "model.remat=false"]),
+        ):
+            spec = {"devices": 1, "overrides": ov, "variant": variant}
+            results["sd15"].append(_run_worker("memory", spec, 1, args.timeout, args.cache))
+
+    print(
+        f"{'config':8s} {'dev':>3s} {'compile s':>9s} {'steps/s':>8s} {'pairs/s':>8s} "
+        f"{'loop s':>7s} {'data wait':>9s}"
+    )
+    for r in results["throughput"] + results["data"]:
+        if "error" in r:
+            print(f"{r.get('config', '?'):8s} error: {r['error']}")
+            continue
+        label = r["config"] if r["source"] == "synthetic" else f"{r['config']}/shd"
+        print(
+            f"{label:8s} {r['devices']:3d} {r['compile_s']:9.1f} "
+            f"{r.get('steps_per_s', float('nan')):8.3f} {r.get('pairs_per_s', float('nan')):8.2f} "
+            f"{r['loop_step_s']:7.3f} {100 * r['data_wait_share']:8.1f}%"
+        )
+    for r in results["sd15"]:
+        if "error" in r:
+            print(f"sd15 {r.get('variant')}: error: {r['error']}")
+            continue
+        print(
+            f"sd15 {r['variant']:10s} batch 12/device: peak {r['peak_bytes'] / GIB:6.2f} GiB "
+            f"(args {r['argument_size_in_bytes'] / GIB:.2f}, temp "
+            f"{r['temp_size_in_bytes'] / GIB:.2f}) fits 16 GB: "
+            f"{r['peak_bytes'] < 16e9}"
+        )
+    machine = {
+        "platform": platform.platform(),
+        "cpus": os.cpu_count(),
+        "jax": jax.__version__,
+        "device": "cpu (simulated devices per row)",
+    }
+    print("machine:", machine)
+    print(json.dumps({"benchmark": "train_step", "machine": machine, "steps": steps, **results}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,130 @@
+"""Orbax checkpoints of a training run: state, data-iterator state and config.
+
+A checkpoint step folder holds three items:
+
+* `state`: one PyTree `{"train": TrainState, "rng": base key}` (params, batch_stats, opt_state,
+  step, skip counters; the base PRNG key as raw uint32 key data);
+* `data`: JSON `{"process_count": P, "processes": [state of process 0, ..., P-1]}`; each
+  process's loader state is gathered to process 0, which writes the item;
+* `config`: the resolved experiment config as JSON.
+
+Saves are asynchronous (`wait()` before exit). Restores read into an abstract state (structs
+with the *current* mesh's shardings), so a run saved on 8 devices restores on 4. Failures raise;
+nothing here ever falls back to a fresh initialisation.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+from jax.experimental import multihost_utils
+
+log = logging.getLogger(__name__)
+
+STATE, DATA, CONFIG = "state", "data", "config"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint could not be found or restored as requested."""
+
+
+def _gather_json(obj: Any) -> list[Any]:
+    """Every process's JSON-able `obj`, in process order (a collective: all processes call)."""
+    if jax.process_count() == 1:
+        return [obj]
+    raw = np.frombuffer(json.dumps(obj).encode(), dtype=np.uint8)
+    sizes = multihost_utils.process_allgather(np.asarray([raw.size], np.int32))
+    padded = np.zeros(int(np.max(sizes)), np.uint8)
+    padded[: raw.size] = raw
+    rows = multihost_utils.process_allgather(padded)
+    return [
+        json.loads(bytes(r[: int(n)]).decode()) for r, n in zip(rows, sizes.ravel(), strict=True)
+    ]
+
+
+class Checkpointer:
+    """CheckpointManager over `directory` with the run's three items.
+
+    Args:
+      directory: the run's checkpoint folder (created if missing).
+      max_to_keep: newest checkpoints kept.
+      async_save: write in a background thread (blocking only while arrays are copied).
+    """
+
+    def __init__(self, directory: str | Path, *, max_to_keep: int, async_save: bool = True):
+        self.directory = Path(directory).absolute()
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=max_to_keep, enable_async_checkpointing=async_save, create=True
+        )
+        self._manager = ocp.CheckpointManager(
+            self.directory, options=options, item_names=(STATE, DATA, CONFIG)
+        )
+
+    def latest_step(self) -> int | None:
+        """Newest complete step, or None (interrupted `*.orbax-checkpoint-tmp` saves ignored)."""
+        return self._manager.latest_step()
+
+    def all_steps(self) -> list[int]:
+        return list(self._manager.all_steps())
+
+    def save(self, step: int, state: Any, data_state: Any, config: dict) -> None:
+        """Save (collective: every process calls it with its own `data_state`)."""
+        processes = _gather_json(data_state)
+        data = {"process_count": len(processes), "processes": processes}
+        self._manager.save(
+            step,
+            args=ocp.args.Composite(
+                **{
+                    STATE: ocp.args.StandardSave(state),
+                    DATA: ocp.args.JsonSave(data),
+                    CONFIG: ocp.args.JsonSave(config),
+                }
+            ),
+            force=True,
+        )
+
+    def restore(self, abstract_state: Any, step: int | None = None) -> tuple[Any, Any, dict]:
+        """Restore `(state, this process's data state, config)` at `step` (default: latest).
+
+        Args:
+          abstract_state: the state PyTree as jax.ShapeDtypeStruct leaves carrying the target
+            shardings (from `jax.eval_shape` and the current mesh).
+        Raises:
+          CheckpointError if there is no checkpoint, or the saved data state was written by a
+          different number of processes; orbax errors (structure / shape mismatch) propagate.
+        """
+        step = self.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"no complete checkpoint under {self.directory}")
+        out = self._manager.restore(
+            step,
+            args=ocp.args.Composite(
+                **{
+                    STATE: ocp.args.StandardRestore(abstract_state),
+                    DATA: ocp.args.JsonRestore(),
+                    CONFIG: ocp.args.JsonRestore(),
+                }
+            ),
+        )
+        data = out[DATA]
+        if data["process_count"] != jax.process_count():
+            raise CheckpointError(
+                f"checkpoint {self.directory}/{step}: data-iterator state saved by "
+                f"{data['process_count']} processes, this run has {jax.process_count()}"
+            )
+        log.info("restored checkpoint %s step %d", self.directory, step)
+        return out[STATE], data["processes"][jax.process_index()], out[CONFIG]
+
+    def wait(self) -> None:
+        """Block until pending asynchronous saves are complete."""
+        self._manager.wait_until_finished()
+
+    def close(self) -> None:
+        self._manager.wait_until_finished()
+        self._manager.close()

@@ -1,0 +1,133 @@
+"""Typed training configuration: `TrainConfig` and the whole-experiment `ExperimentConfig`.
+
+Frozen dataclasses built on o2a_jax.config (unknown keys and wrong types raise `ConfigError`
+naming the key). Steps count optimizer updates; one step consumes one global batch of
+`global_batch_size` pairs spread over all devices of all processes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from o2a_jax.config import ConfigError
+from o2a_jax.data.config import DataConfig
+from o2a_jax.models.config import ModelConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation, schedule, logging and checkpoint settings (validated on construction).
+
+    Schedule "official": optional linear warm-up from `warmup_init_lr` to `max_lr` over
+    `warmup_steps`, then poly decay `min + (max - min) (1 - t / T)^poly_power` until step
+    `decay_fraction * steps`, then constant `min_lr`. Schedule "constant": `max_lr` after the
+    warm-up.
+    """
+
+    steps: int = 200
+    global_batch_size: int = 8
+    seed: int = 0
+    # Optimizer (AdamW; no weight decay on biases, norm scales and 1-D parameters).
+    max_lr: float = 1e-4
+    min_lr: float = 1e-6
+    schedule: Literal["official", "constant"] = "official"
+    poly_power: float = 0.9
+    decay_fraction: float = 0.5
+    warmup_steps: int = 0
+    warmup_init_lr: float = 0.0
+    b1: float = 0.9
+    b2: float = 0.999
+    eps: float = 1e-8
+    weight_decay: float = 0.05
+    unet_lr_scale: float = 0.01
+    # Global-norm gradient clipping over the trainable parameters; 0 disables it.
+    clip_grad_norm: float = 0.0
+    # Micro-batches per step (sequential, exact full-batch gradient); 1 disables accumulation.
+    accumulation_steps: int = 1
+    # Loss.
+    loss_beta: float = 0.1
+    # BatchNorm batch statistics: per device (the original, DDP without SyncBatchNorm) or over
+    # the whole `data` axis. Running statistics are averaged over devices either way.
+    bn_stats: Literal["per_device", "global"] = "per_device"
+    # Robustness: stop after this many consecutive non-finite (skipped) updates.
+    max_consecutive_skips: int = 5
+    # Observability and checkpoints (intervals in steps).
+    log_every: int = 10
+    checkpoint_every: int = 100
+    max_to_keep: int = 3
+    async_checkpoint: bool = True
+    # Wall-clock budget of the training loop after the first compile, in seconds (save and stop
+    # when spent); 0 = none.
+    max_train_seconds: float = 0.0
+    # Number of steps traced by jax.profiler after the first (compiling) step; 0 = off.
+    profile_steps: int = 0
+    # Persistent compilation cache directory; "" = <workdir>/jax_cache.
+    compile_cache_dir: str = ""
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ConfigError naming the first out-of-range field."""
+        checks = [
+            ("steps", self.steps >= 1, ">= 1"),
+            ("global_batch_size", self.global_batch_size >= 1, ">= 1"),
+            ("max_lr", self.max_lr > 0, "> 0"),
+            ("min_lr", 0 <= self.min_lr <= self.max_lr, "in [0, max_lr]"),
+            ("poly_power", self.poly_power > 0, "> 0"),
+            ("decay_fraction", 0 < self.decay_fraction <= 1, "in (0, 1]"),
+            ("warmup_steps", 0 <= self.warmup_steps < self.steps, "in [0, steps)"),
+            ("warmup_init_lr", 0 <= self.warmup_init_lr <= self.max_lr, "in [0, max_lr]"),
+            ("b1", 0 <= self.b1 < 1, "in [0, 1)"),
+            ("b2", 0 <= self.b2 < 1, "in [0, 1)"),
+            ("eps", self.eps > 0, "> 0"),
+            ("weight_decay", self.weight_decay >= 0, ">= 0"),
+            ("unet_lr_scale", self.unet_lr_scale >= 0, ">= 0"),
+            ("clip_grad_norm", self.clip_grad_norm >= 0, ">= 0 (0 = off)"),
+            ("accumulation_steps", self.accumulation_steps >= 1, ">= 1"),
+            ("loss_beta", self.loss_beta > 0, "> 0"),
+            ("max_consecutive_skips", self.max_consecutive_skips >= 1, ">= 1"),
+            ("log_every", self.log_every >= 1, ">= 1"),
+            ("checkpoint_every", self.checkpoint_every >= 1, ">= 1"),
+            ("max_to_keep", self.max_to_keep >= 1, ">= 1"),
+            ("profile_steps", self.profile_steps >= 0, ">= 0"),
+            ("max_train_seconds", self.max_train_seconds >= 0, ">= 0 (0 = no budget)"),
+        ]
+        for key, ok, want in checks:
+            if not ok:
+                raise ConfigError(
+                    f"config key 'train.{key}': {getattr(self, key)!r}, expected {want}"
+                )
+
+    def check_devices(self, num_devices: int) -> None:
+        """Raise ConfigError unless the batch splits evenly over devices and micro-batches."""
+        if self.global_batch_size % num_devices:
+            raise ConfigError(
+                f"config key 'train.global_batch_size': {self.global_batch_size} is not divisible "
+                f"by the device count {num_devices}"
+            )
+        per_device = self.global_batch_size // num_devices
+        if per_device % self.accumulation_steps:
+            raise ConfigError(
+                f"config key 'train.accumulation_steps': the per-device batch {per_device} is not "
+                f"divisible by {self.accumulation_steps}"
+            )
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """One experiment: the model, its data and its training (each validated on construction)."""
+
+    model: ModelConfig
+    data: DataConfig
+    train: TrainConfig
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Cross-field checks; each part validates itself."""
+        for name, cls in (("model", ModelConfig), ("data", DataConfig), ("train", TrainConfig)):
+            if not isinstance(getattr(self, name), cls):
+                raise ConfigError(f"config key '{name}': expected a {cls.__name__}")

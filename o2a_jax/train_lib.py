@@ -1,0 +1,589 @@
+"""Training library: mesh -> input -> shapes -> shardings -> step -> checkpoint -> loop.
+
+`train(cfg, workdir, ...)` runs one experiment end to end; `make_train_step` builds the pure,
+data-parallel step used by it and by the tests. The step never branches on the data source and
+has static shapes: it compiles once per run whatever the number of symmetries, valid pixels or
+skipped updates in a batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import logging
+import math
+import signal
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import flax
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.experimental import multihost_utils
+from tensorboardX import SummaryWriter
+
+from o2a_jax import parallel
+from o2a_jax.checkpoint import Checkpointer, CheckpointError
+from o2a_jax.config import ConfigError, to_dict
+from o2a_jax.convert.checkpoint import load_converted
+from o2a_jax.data.loader import PairLoader, loader_from_config, open_source
+from o2a_jax.losses import roc_loss_terms
+from o2a_jax.models.one2any import One2Any
+from o2a_jax.optim import make_optimizer, official_schedule
+from o2a_jax.train_config import ExperimentConfig, TrainConfig
+
+log = logging.getLogger(__name__)
+
+FROZEN = ("vae",)
+"""Top-level parameter groups that are never trained (no gradients, no optimizer state)."""
+
+
+class TrainingDiverged(RuntimeError):
+    """Too many consecutive non-finite updates: the run stops."""
+
+
+@flax.struct.dataclass
+class TrainState:
+    """Replicated training state. `step` counts batches consumed (skipped updates included)."""
+
+    step: jax.Array  # () int32
+    params: Any
+    batch_stats: Any
+    opt_state: Any
+    skipped: jax.Array  # () int32, total skipped (non-finite) updates
+    consecutive_skips: jax.Array  # () int32
+
+
+# ----------------------------------------------------------------------------------- input
+def model_inputs(batch: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
+    """(query_rgb (B,H,W,3) in [0,1], ref_cond (B,H,W,7) = [ref RGB, ref ROC, ref mask])."""
+    ref_cond = jnp.concatenate(
+        [batch["ref_rgb"], batch["ref_roc"], batch["ref_mask"].astype(jnp.float32)[..., None]],
+        axis=-1,
+    )
+    return batch["query_rgb"], ref_cond
+
+
+def make_loader(cfg: ExperimentConfig, source=None) -> PairLoader:
+    """This process's loader of host-local batches (global_batch_size / process_count pairs).
+
+    `source` (random-access pairs) defaults to the one `cfg.data` names.
+    """
+    return loader_from_config(
+        cfg.data,
+        open_source(cfg.data) if source is None else source,
+        global_batch_size=cfg.train.global_batch_size,
+        process_index=jax.process_index(),
+        process_count=jax.process_count(),
+    )
+
+
+# ----------------------------------------------------------------------------------- shapes
+def build_model(cfg: ExperimentConfig) -> nn.Module:
+    """One2Any from the model config (BatchNorm statistics per device or over `data`)."""
+    if cfg.train.bn_stats == "global":
+        if "bn_axis_name" not in {f.name for f in dataclasses.fields(cfg.model)}:
+            raise ConfigError(
+                "config key 'train.bn_stats': 'global' needs a BatchNorm axis hook "
+                "(ModelConfig.bn_axis_name) that this model does not have"
+            )
+        return One2Any(dataclasses.replace(cfg.model, bn_axis_name=parallel.DATA_AXIS))
+    return One2Any(cfg.model)
+
+
+def dummy_inputs(batch: int, size: int) -> tuple[jax.Array, jax.Array]:
+    """Zero (query_rgb, ref_cond) of the model's input shapes, for init and eval_shape."""
+    return jnp.zeros((batch, size, size, 3)), jnp.zeros((batch, size, size, 7))
+
+
+def make_init_fn(
+    model: nn.Module, optimizer: optax.GradientTransformation, image_size: int
+) -> Callable[[jax.Array], TrainState]:
+    """`init(rng) -> TrainState` (fresh parameters, zero counters)."""
+
+    def init(rng):
+        variables = model.init(rng, *dummy_inputs(1, image_size), train=False)
+        params = variables["params"]
+        return TrainState(
+            step=jnp.zeros((), jnp.int32),
+            params=params,
+            batch_stats=variables.get("batch_stats", {}),
+            opt_state=optimizer.init(params),
+            skipped=jnp.zeros((), jnp.int32),
+            consecutive_skips=jnp.zeros((), jnp.int32),
+        )
+
+    return init
+
+
+def abstract_params(model: nn.Module, image_size: int) -> Any:
+    """Parameter ShapeDtypeStructs of `model` (no computation)."""
+    shapes = jax.eval_shape(
+        lambda r: model.init(r, *dummy_inputs(1, image_size), train=False),
+        jax.random.PRNGKey(0),
+    )
+    return shapes["params"]
+
+
+# ----------------------------------------------------------------------------------- step
+def _split_frozen(params: dict, frozen: tuple[str, ...]) -> tuple[dict, dict]:
+    trainable = {k: v for k, v in params.items() if k not in frozen}
+    fixed = {k: v for k, v in params.items() if k in frozen}
+    return trainable, fixed
+
+
+def _micro_batches(batch: dict, k: int) -> dict:
+    """(B, ...) -> (k, B / k, ...) for the accumulation scan."""
+    return jax.tree.map(lambda x: x.reshape((k, x.shape[0] // k) + x.shape[1:]), batch)
+
+
+def device_gradients(
+    state: TrainState,
+    batch: dict,
+    rng: jax.Array,
+    *,
+    model: nn.Module,
+    loss_beta: float,
+    accumulation_steps: int,
+    frozen: tuple[str, ...] = FROZEN,
+) -> tuple[jax.Array, Any, Any, dict]:
+    """Global loss and its gradient from one device's rows (run under `parallel.data_parallel`).
+
+    The loss is the global `psum(sum) / psum(count)` over every device and micro-batch and is
+    differentiated as such: under shard_map the gradient of the replicated parameters then is the
+    single-device full-batch gradient (no pmean of gradients). Frozen groups get a stop-gradient
+    (their backward pass is never computed) and a zero gradient. Micro-batches (accumulation)
+    run sequentially in a scan, each with its own BatchNorm batch statistics.
+
+    Args:
+      state: replicated TrainState.
+      batch: this device's rows of a pair batch (o2a_jax.data.record fields).
+      rng: replicated base key; the step uses `fold_in(fold_in(rng, step), device index)`.
+    Returns:
+      (loss, grads, new batch_stats averaged over devices, aux) with aux = {"valid_pixels",
+      "sym_selected"}, all replicated.
+    """
+    axis = parallel.DATA_AXIS
+    rng = parallel.device_rng(jax.random.fold_in(rng, state.step))
+    count = jax.lax.psum(3.0 * jnp.sum(batch["query_mask"].astype(jnp.float32)), axis)
+    denom = jnp.maximum(count, 1.0)
+    trainable, fixed = _split_frozen(state.params, frozen)
+    fixed = jax.lax.stop_gradient(fixed)
+
+    def loss_fn(train_params, batch_stats, micro, key):
+        variables = {"params": {**train_params, **fixed}, "batch_stats": batch_stats}
+        out, updates = model.apply(
+            variables,
+            *model_inputs(micro),
+            train=True,
+            mutable=["batch_stats"],
+            rngs={"dropout": key},
+        )
+        loss_sum, _, choice = roc_loss_terms(out["pred_nocs"], micro, beta=loss_beta)
+        new_stats = jax.lax.pmean(updates.get("batch_stats", {}), axis)
+        selected = jax.lax.psum(jnp.sum((choice > 0).astype(jnp.float32)), axis)
+        return jax.lax.psum(loss_sum, axis) / denom, (new_stats, selected)
+
+    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+
+    def micro_step(carry, inputs):
+        grads_acc, loss_acc, stats, selected_acc = carry
+        micro, index = inputs
+        (loss, (stats, selected)), grads = grad_fn(
+            trainable, stats, micro, jax.random.fold_in(rng, index)
+        )
+        grads_acc = jax.tree.map(jnp.add, grads_acc, grads)
+        return (grads_acc, loss_acc + loss, stats, selected_acc + selected), None
+
+    zeros = jax.tree.map(jnp.zeros_like, trainable)
+    init = (zeros, jnp.zeros((), jnp.float32), state.batch_stats, jnp.zeros((), jnp.float32))
+    micro = _micro_batches(batch, accumulation_steps)
+    (grads, loss, batch_stats, selected), _ = jax.lax.scan(
+        micro_step, init, (micro, jnp.arange(accumulation_steps))
+    )
+    grads = {**grads, **jax.tree.map(jnp.zeros_like, fixed)}
+    num_samples = jax.lax.psum(jnp.float32(batch["query_mask"].shape[0]), axis)
+    aux = {"valid_pixels": count / 3.0, "sym_selected": selected / num_samples}
+    return loss, grads, batch_stats, aux
+
+
+def device_train_step(
+    state: TrainState,
+    batch: dict,
+    rng: jax.Array,
+    *,
+    model: nn.Module,
+    optimizer: optax.GradientTransformation,
+    loss_beta: float,
+    accumulation_steps: int,
+    frozen: tuple[str, ...] = FROZEN,
+) -> tuple[TrainState, dict]:
+    """One update from one device's rows (run under `parallel.data_parallel`).
+
+    Gradients from `device_gradients`. A non-finite loss or gradient norm skips the whole update
+    (params, batch_stats and opt_state unchanged, selected with `jnp.where`) and counts it.
+
+    Returns:
+      (new state, metrics): replicated float32 scalars loss, grad_norm, param_norm,
+      update_norm, valid_pixels, sym_selected (fraction of samples whose target is a symmetry
+      candidate), skipped (0/1), consecutive_skips.
+    """
+    loss, grads, batch_stats, aux = device_gradients(
+        state,
+        batch,
+        rng,
+        model=model,
+        loss_beta=loss_beta,
+        accumulation_steps=accumulation_steps,
+        frozen=frozen,
+    )
+    grad_norm = optax.tree.norm(grads)
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+
+    ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+    keep = functools.partial(jax.tree.map, lambda new, old: jnp.where(ok, new, old))
+    new_state = TrainState(
+        step=state.step + 1,
+        params=keep(params, state.params),
+        batch_stats=keep(batch_stats, state.batch_stats),
+        opt_state=keep(opt_state, state.opt_state),
+        skipped=state.skipped + (~ok).astype(jnp.int32),
+        consecutive_skips=jnp.where(ok, 0, state.consecutive_skips + 1).astype(jnp.int32),
+    )
+    metrics = {
+        "loss": loss,
+        "grad_norm": grad_norm,
+        "param_norm": optax.tree.norm(new_state.params),
+        "update_norm": jnp.where(ok, optax.tree.norm(updates), 0.0),
+        "skipped": (~ok).astype(jnp.float32),
+        "consecutive_skips": new_state.consecutive_skips.astype(jnp.float32),
+        **aux,
+    }
+    return new_state, metrics
+
+
+def make_train_step(
+    *,
+    model: nn.Module,
+    optimizer: optax.GradientTransformation,
+    train_cfg: TrainConfig,
+    mesh: jax.sharding.Mesh,
+    donate: bool = True,
+) -> Callable[[TrainState, dict, jax.Array], tuple[TrainState, dict]]:
+    """The jitted data-parallel `train_step(state, batch, rng) -> (state, metrics)`.
+
+    `batch` is a global batch split over `data` (see parallel.host_to_global); `state` and `rng`
+    are replicated. The state argument is donated.
+    """
+    step = functools.partial(
+        device_train_step,
+        model=model,
+        optimizer=optimizer,
+        loss_beta=train_cfg.loss_beta,
+        accumulation_steps=train_cfg.accumulation_steps,
+    )
+    return jax.jit(parallel.data_parallel(step, mesh), donate_argnums=(0,) if donate else ())
+
+
+# ----------------------------------------------------------------------------------- compile
+def setup_compilation_cache(directory: str | Path) -> None:
+    """Enable JAX's persistent compilation cache in `directory` (every compile is cached)."""
+    jax.config.update("jax_compilation_cache_dir", str(Path(directory).absolute()))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def compile_step(step_fn, state_struct, batch_struct, rng_struct):
+    """Lower on ShapeDtypeStructs and compile once; returns (compiled, seconds)."""
+    start = time.perf_counter()
+    compiled = step_fn.lower(state_struct, batch_struct, rng_struct).compile()
+    return compiled, time.perf_counter() - start
+
+
+def _struct(tree: Any, sharding) -> Any:
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), tree)
+
+
+# ----------------------------------------------------------------------------------- writers
+class MetricWriter:
+    """JSON lines (`metrics.jsonl`) and TensorBoard events (`tb/`), written by process 0 only."""
+
+    def __init__(self, workdir: Path):
+        self._active = jax.process_index() == 0
+        if self._active:
+            self._jsonl = open(workdir / "metrics.jsonl", "a", encoding="utf-8")  # noqa: SIM115
+            self._tb = SummaryWriter(str(workdir / "tb"))
+
+    def write(self, step: int, metrics: dict[str, float]) -> None:
+        if not self._active:
+            return
+        self._jsonl.write(json.dumps({"step": step, **metrics}) + "\n")
+        self._jsonl.flush()
+        for name, value in metrics.items():
+            self._tb.add_scalar(f"train/{name}", value, step)
+        self._tb.flush()
+
+    def close(self) -> None:
+        if self._active:
+            self._jsonl.close()
+            self._tb.close()
+
+
+class _Preemption:
+    """SIGTERM flag; with several processes, a process stops when any process got the signal."""
+
+    def __init__(self):
+        self.requested = False
+        self._previous = signal.signal(signal.SIGTERM, self._handle)
+
+    def _handle(self, signum, frame):
+        del signum, frame
+        self.requested = True
+
+    def any_requested(self) -> bool:
+        return _agree(self.requested)
+
+    def restore(self) -> None:
+        signal.signal(signal.SIGTERM, self._previous)
+
+
+# ----------------------------------------------------------------------------------- state
+def initial_state(
+    *,
+    cfg: ExperimentConfig,
+    model: nn.Module,
+    optimizer: optax.GradientTransformation,
+    mesh: jax.sharding.Mesh,
+    checkpointer: Checkpointer,
+    resume: bool,
+    resume_from: str | None,
+    init_from: str | None,
+) -> tuple[TrainState, jax.Array, dict | None, str]:
+    """(state, base rng, data state or None, origin) by the precedence rule.
+
+    Own latest checkpoint in the workdir > `resume_from` checkpoint directory > `init_from`
+    converted weights > fresh initialisation. `resume=True` without any checkpoint raises.
+    Nothing here catches a restore error.
+    """
+    image_size = cfg.data.crop_size
+    replicated = parallel.replicated(mesh)
+    init_fn = make_init_fn(model, optimizer, image_size)
+    base_rng = jax.random.PRNGKey(cfg.train.seed)
+    abstract = _struct(jax.eval_shape(init_fn, base_rng), replicated)
+    abstract_tree = {"train": abstract, "rng": _struct(base_rng, replicated)}
+
+    def restored(ckpt: Checkpointer, origin: str):
+        # orbax raises on any structure / shape / dtype difference from the abstract state
+        tree, data_state, _ = ckpt.restore(abstract_tree)
+        return tree["train"], tree["rng"], data_state, origin
+
+    if checkpointer.latest_step() is not None:
+        return restored(checkpointer, f"resumed {checkpointer.directory}")
+    if resume_from:
+        folder = Path(resume_from)
+        if not folder.is_dir():
+            raise CheckpointError(f"--resume: {resume_from} is not a directory")
+        if (folder / "checkpoints").is_dir():  # a run's workdir
+            folder = folder / "checkpoints"
+        other = Checkpointer(folder, max_to_keep=cfg.train.max_to_keep, async_save=False)
+        try:
+            return restored(other, f"resumed from {resume_from}")
+        finally:
+            other.close()
+    if resume:
+        raise CheckpointError(
+            f"--resume: no checkpoint under {checkpointer.directory} and no --resume PATH given"
+        )
+    state = jax.jit(init_fn, out_shardings=replicated)(base_rng)
+    if init_from:
+        state = _load_pretrained(state, init_from, mesh)
+        return state, jax.device_put(base_rng, replicated), None, f"init from {init_from}"
+    return state, jax.device_put(base_rng, replicated), None, "fresh initialisation"
+
+
+def _load_pretrained(state: TrainState, path: str, mesh) -> TrainState:
+    """Replace params / batch_stats of a fresh state by a converted checkpoint (strict)."""
+    variables = {"params": state.params, "batch_stats": state.batch_stats}
+    abstract = _struct(variables, parallel.replicated(mesh))
+    if not state.batch_stats:
+        abstract.pop("batch_stats")
+    loaded = load_converted(path, abstract).variables
+    return state.replace(
+        params=loaded["params"], batch_stats=loaded.get("batch_stats", state.batch_stats)
+    )
+
+
+# ----------------------------------------------------------------------------------- loop
+def _host_metrics(metrics: dict) -> dict[str, float]:
+    return {k: float(v) for k, v in jax.device_get(metrics).items()}
+
+
+def train(
+    cfg: ExperimentConfig,
+    workdir: str | Path,
+    *,
+    resume: bool = False,
+    resume_from: str | None = None,
+    init_from: str | None = None,
+    profile_steps: int | None = None,
+    source=None,
+    model: nn.Module | None = None,
+) -> dict[str, Any]:
+    """Train `cfg` in `workdir`; returns a summary dict (final step, last metrics, timings).
+
+    Writes `config.json` (resolved config), `checkpoints/`, `metrics.jsonl`, `tb/` and, with
+    profiling, `profile/`. `source` replaces the configured pair source and `model` the
+    configured One2Any (same call signature; tests and benchmarks).
+    Raises TrainingDiverged after `max_consecutive_skips` consecutive non-finite updates.
+    """
+    tc = cfg.train
+    workdir = Path(workdir).absolute()
+    workdir.mkdir(parents=True, exist_ok=True)
+    setup_compilation_cache(tc.compile_cache_dir or workdir / "jax_cache")
+    config_dict = to_dict(cfg)
+    if jax.process_index() == 0:
+        (workdir / "config.json").write_text(json.dumps(config_dict, indent=2) + "\n")
+
+    # mesh
+    mesh = parallel.make_mesh()
+    tc.check_devices(mesh.size)
+    log.info("mesh: %d devices over %d processes", mesh.size, jax.process_count())
+
+    # input
+    loader = make_loader(cfg, source)
+
+    # shapes
+    model = build_model(cfg) if model is None else model
+    optimizer = make_optimizer(tc, abstract_params(model, cfg.data.crop_size), FROZEN)
+    schedule = official_schedule(tc)
+
+    # shardings + checkpoint
+    checkpointer = Checkpointer(
+        workdir / "checkpoints", max_to_keep=tc.max_to_keep, async_save=tc.async_checkpoint
+    )
+    state, rng, data_state, origin = initial_state(
+        cfg=cfg,
+        model=model,
+        optimizer=optimizer,
+        mesh=mesh,
+        checkpointer=checkpointer,
+        resume=resume,
+        resume_from=resume_from,
+        init_from=init_from,
+    )
+    if data_state is not None:
+        loader.restore(data_state)
+    start_step = int(state.step)
+    log.info("state: %s at step %d", origin, start_step)
+
+    # step
+    step_fn = make_train_step(model=model, optimizer=optimizer, train_cfg=tc, mesh=mesh)
+    iterator: Iterator = iter(loader)
+    summary: dict[str, Any] = {"origin": origin, "start_step": start_step}
+    writer = MetricWriter(workdir)
+    preemption = _Preemption()
+    profile_steps = tc.profile_steps if profile_steps is None else profile_steps
+    profiling_until: int | None = None  # step at which to stop tracing; -1 once stopped
+    try:
+        compiled = None
+        window_start, window_steps, data_wait, last = time.perf_counter(), 0, 0.0, {}
+        loop_start = window_start
+        for step in range(start_step, tc.steps):
+            t_data = time.perf_counter()
+            batch = parallel.host_to_global(next(iterator), mesh)
+            data_wait += time.perf_counter() - t_data
+            if compiled is None:
+                batch_struct = _struct(batch, parallel.batch_sharding(mesh))
+                compiled, seconds = compile_step(
+                    step_fn,
+                    _struct(state, parallel.replicated(mesh)),
+                    batch_struct,
+                    _struct(rng, parallel.replicated(mesh)),
+                )
+                summary["compile_seconds"] = seconds
+                log.info("train step compiled in %.1f s", seconds)
+                window_start = loop_start = time.perf_counter()  # budgets exclude the compile
+            state, metrics = compiled(state, batch, rng)
+            window_steps += 1
+            host = _host_metrics(metrics)
+            done = step + 1
+            if profile_steps and profiling_until is None and step == start_step:
+                jax.profiler.start_trace(str(workdir / "profile"))
+                profiling_until = done + profile_steps
+            elif profiling_until is not None and done == profiling_until:
+                jax.profiler.stop_trace()
+                profiling_until = -1
+            if host["consecutive_skips"] >= tc.max_consecutive_skips:
+                raise TrainingDiverged(
+                    f"step {done}: {int(host['consecutive_skips'])} consecutive updates had a "
+                    f"non-finite loss or gradient (last loss {host['loss']}, grad_norm "
+                    f"{host['grad_norm']}); stopping (train.max_consecutive_skips="
+                    f"{tc.max_consecutive_skips})"
+                )
+            if done % tc.log_every == 0 or done == tc.steps:
+                elapsed = time.perf_counter() - window_start
+                rate = window_steps / max(elapsed, 1e-9)
+                updates = done - int(state.skipped)
+                host.update(
+                    lr=float(schedule(updates)),
+                    steps_per_sec=rate,
+                    pairs_per_sec=rate * tc.global_batch_size,
+                    data_wait_frac=data_wait / max(elapsed, 1e-9),
+                    skipped_total=float(state.skipped),
+                )
+                writer.write(done, host)
+                eta = (tc.steps - done) / max(rate, 1e-9)
+                log.info(
+                    "step %d/%d loss %.5f pairs/s %.1f ETA %s",
+                    done,
+                    tc.steps,
+                    host["loss"],
+                    host["pairs_per_sec"],
+                    _hms(eta),
+                )
+                window_start, window_steps, data_wait = time.perf_counter(), 0, 0.0
+            last = host
+            stop = preemption.any_requested()
+            out_of_time = bool(tc.max_train_seconds) and _agree(
+                time.perf_counter() - loop_start > tc.max_train_seconds
+            )
+            if done % tc.checkpoint_every == 0 or done == tc.steps or stop or out_of_time:
+                checkpointer.save(done, {"train": state, "rng": rng}, loader.state(), config_dict)
+            if stop or out_of_time:
+                reason = "SIGTERM" if stop else f"time budget {tc.max_train_seconds:g} s spent"
+                log.warning("%s: saved step %d, stopping", reason, done)
+                summary["stopped_early"] = reason
+                break
+        summary.update(final_step=int(state.step), last_metrics=last)
+    finally:
+        if profiling_until is not None and profiling_until >= 0:
+            jax.profiler.stop_trace()
+        preemption.restore()
+        checkpointer.close()
+        writer.close()
+        close = getattr(loader, "close", None)
+        if callable(close):
+            close()
+    summary["state"] = state
+    return summary
+
+
+def _agree(flag: bool) -> bool:
+    """True if `flag` is True on any process (every process calls; process-local otherwise)."""
+    if jax.process_count() == 1:
+        return flag
+    return bool(np.any(multihost_utils.process_allgather(np.asarray([flag], np.int32))))
+
+
+def _hms(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    s = int(round(seconds))
+    return f"{s // 3600:d}:{s % 3600 // 60:02d}:{s % 60:02d}"

@@ -1,0 +1,257 @@
+"""The data-parallel step on 8 simulated devices vs a single-device full-batch reference.
+
+The reference is written here with a Python loop over device groups (each group its own
+BatchNorm batch statistics, as on one device of the data-parallel run), summing loss sums and
+dividing by the total count. A gradient `pmean`-ed on top of shard_map's implicit sum would be
+8x too large and fails these comparisons.
+"""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from fake_model import FakeOne2Any, random_batch
+from jax.sharding import PartitionSpec as P
+
+from configs.tiny import get_config
+from o2a_jax import parallel
+from o2a_jax.config import apply_overrides
+from o2a_jax.data.loader import open_source
+from o2a_jax.losses import roc_loss_terms
+from o2a_jax.optim import make_optimizer
+from o2a_jax.train_config import TrainConfig
+from o2a_jax.train_lib import (
+    TrainingDiverged,
+    device_gradients,
+    make_init_fn,
+    make_train_step,
+    model_inputs,
+    train,
+)
+
+SIZE, BATCH = 16, 8
+
+
+@pytest.fixture(scope="module")
+def mesh8():
+    assert jax.device_count() == 8
+    return parallel.make_mesh()
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return random_batch(11, batch=BATCH, size=SIZE, max_symmetries=4)
+
+
+def _init(model, optimizer, seed=0, mesh=None):
+    """Fresh TrainState replicated over `mesh` (default all devices), the step's input sharding."""
+    init = make_init_fn(model, optimizer, SIZE)
+    mesh = parallel.make_mesh() if mesh is None else mesh
+    out = jax.jit(init, out_shardings=parallel.replicated(mesh))
+    return out(jax.random.PRNGKey(seed))
+
+
+def _reference(model, params, batch_stats, batch, groups):
+    """Single-device loss, grads and mean running stats of `groups` equal row groups."""
+
+    def loss(p):
+        sums, counts, stats = [], [], []
+        n = BATCH // groups
+        for g in range(groups):
+            micro = {k: jnp.asarray(v[g * n : (g + 1) * n]) for k, v in batch.items()}
+            out, upd = model.apply(
+                {"params": p, "batch_stats": batch_stats},
+                *model_inputs(micro),
+                train=True,
+                mutable=["batch_stats"],
+            )
+            s, c, _ = roc_loss_terms(out["pred_nocs"], micro)
+            sums.append(s)
+            counts.append(c)
+            stats.append(upd["batch_stats"])
+        mean_stats = jax.tree.map(lambda *xs: sum(xs) / len(xs), *stats)
+        return sum(sums) / sum(counts), mean_stats
+
+    (value, stats), grads = jax.value_and_grad(loss, has_aux=True)(params)
+    return value, grads, stats
+
+
+def _dp_gradients(model, mesh, state, batch, accumulation_steps=1):
+    fn = functools.partial(
+        device_gradients, model=model, loss_beta=0.1, accumulation_steps=accumulation_steps
+    )
+
+    def per_device(s, b, r):
+        loss, grads, stats, _ = fn(s, b, r)
+        return (loss, grads), stats
+
+    wrapped = jax.shard_map(
+        per_device, mesh=mesh, in_specs=(P(), P("data"), P()), out_specs=(P(), P())
+    )
+    gbatch = parallel.host_to_global(batch, mesh)
+    return jax.jit(wrapped)(state, gbatch, jax.random.PRNGKey(0))
+
+
+def _assert_trees_close(got, want, rtol=1e-5, atol=1e-7):
+    for (path, g), w in zip(
+        jax.tree_util.tree_leaves_with_path(got), jax.tree.leaves(want), strict=True
+    ):
+        np.testing.assert_allclose(
+            np.asarray(g), np.asarray(w), rtol=rtol, atol=atol, err_msg=jax.tree_util.keystr(path)
+        )
+
+
+def _without_vae(tree):
+    return {k: v for k, v in tree.items() if k != "vae"}
+
+
+def test_dp_gradient_equals_single_device_gradient_per_device_bn(mesh8, batch):
+    model = FakeOne2Any()
+    state = _init(model, optax.sgd(0.1))
+    (loss, grads), stats = _dp_gradients(model, mesh8, state, batch)
+    ref_loss, ref_grads, ref_stats = _reference(model, state.params, state.batch_stats, batch, 8)
+    assert float(loss) == pytest.approx(float(ref_loss), rel=1e-5)
+    _assert_trees_close(_without_vae(grads), _without_vae(ref_grads))
+    assert all(np.all(np.asarray(x) == 0) for x in jax.tree.leaves(grads["vae"]))
+    _assert_trees_close(stats, ref_stats)
+
+
+def test_dp_gradient_with_global_bn_equals_plain_full_batch_gradient(mesh8, batch):
+    model = FakeOne2Any(bn_axis_name=parallel.DATA_AXIS)
+    state = _init(FakeOne2Any(), optax.sgd(0.1))
+    (loss, grads), stats = _dp_gradients(model, mesh8, state, batch)
+    ref_loss, ref_grads, ref_stats = _reference(
+        FakeOne2Any(), state.params, state.batch_stats, batch, 1
+    )
+    assert float(loss) == pytest.approx(float(ref_loss), rel=1e-5)
+    _assert_trees_close(_without_vae(grads), _without_vae(ref_grads))
+    _assert_trees_close(stats, ref_stats)
+
+
+def test_accumulated_micro_batches_give_the_full_batch_gradient(batch):
+    mesh4 = parallel.make_mesh(jax.devices()[:4])  # 2 rows per device, 2 micro-batches of 1
+    model = FakeOne2Any()
+    state = _init(model, optax.sgd(0.1), mesh=mesh4)
+    (loss, grads), _ = _dp_gradients(model, mesh4, state, batch, accumulation_steps=2)
+    ref_loss, ref_grads, _ = _reference(model, state.params, state.batch_stats, batch, 8)
+    assert float(loss) == pytest.approx(float(ref_loss), rel=1e-5)
+    _assert_trees_close(_without_vae(grads), _without_vae(ref_grads))
+
+
+def test_one_sgd_step_matches_and_running_stats_are_identical_on_every_replica(mesh8, batch):
+    model = FakeOne2Any()
+    sgd = optax.sgd(0.5)
+    state = _init(model, sgd)
+    _, ref_grads, ref_stats = _reference(model, state.params, state.batch_stats, batch, 8)
+    want = jax.tree.map(lambda p, g: p - 0.5 * g, state.params, ref_grads)
+    want["vae"] = state.params["vae"]
+    step = make_train_step(
+        model=model, optimizer=sgd, train_cfg=TrainConfig(), mesh=mesh8, donate=False
+    )
+    new, metrics = step(state, parallel.host_to_global(batch, mesh8), jax.random.PRNGKey(0))
+    _assert_trees_close(new.params, want, rtol=1e-5, atol=1e-6)
+    for leaf in jax.tree.leaves(new.batch_stats):
+        shards = [np.asarray(s.data) for s in leaf.addressable_shards]
+        assert len(shards) == 8
+        for s in shards[1:]:
+            np.testing.assert_array_equal(s, shards[0])
+    _assert_trees_close(new.batch_stats, ref_stats)
+    assert float(metrics["valid_pixels"]) == float(batch["query_mask"].sum())
+    assert int(new.step) == 1
+
+
+def _host(tree):
+    return jax.tree.map(lambda x: np.array(x), tree)
+
+
+@pytest.fixture(scope="module")
+def adam_step(mesh8):
+    model = FakeOne2Any()
+    params = jax.eval_shape(
+        lambda r: model.init(r, *model_inputs(_variant(0)), train=False), jax.random.PRNGKey(0)
+    )["params"]
+    opt = make_optimizer(TrainConfig(max_lr=1e-2, min_lr=1e-3, steps=20), params)
+    step = make_train_step(model=model, optimizer=opt, train_cfg=TrainConfig(), mesh=mesh8)
+    return model, opt, step
+
+
+def _variant(seed, *, nan=False):
+    b = random_batch(seed, batch=BATCH, size=SIZE, max_symmetries=4)
+    rng = np.random.default_rng(seed)
+    b["sym_count"] = rng.integers(1, 5, size=BATCH).astype(np.int32)
+    b["query_mask"] &= rng.uniform(size=b["query_mask"].shape) < rng.uniform(0.1, 1.0)
+    if nan:
+        b["query_rgb"][3, 2, 2, 0] = np.nan
+    return b
+
+
+def test_non_finite_update_is_skipped_counted_and_compiles_once(mesh8, adam_step):
+    model, opt, step = adam_step
+    state = _init(model, opt)
+    compiles = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda name, secs, **kw: (
+            compiles.append(name) if name == "/jax/core/compile/backend_compile_duration" else None
+        )
+    )
+    key = jax.random.PRNGKey(1)
+    state, m = step(state, parallel.host_to_global(_variant(0), mesh8), key)
+    assert float(m["skipped"]) == 0 and np.isfinite(float(m["loss"]))
+    n_after_first = len(compiles)
+
+    before = _host((state.params, state.opt_state, state.batch_stats))
+    for i in range(2):
+        state, m = step(state, parallel.host_to_global(_variant(1 + i, nan=True), mesh8), key)
+        assert not np.isfinite(float(m["loss"]))
+        assert float(m["skipped"]) == 1 and float(m["consecutive_skips"]) == i + 1
+    after = _host((state.params, state.opt_state, state.batch_stats))
+    for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert int(state.skipped) == 2 and int(state.step) == 3
+
+    state, m = step(state, parallel.host_to_global(_variant(4), mesh8), key)
+    assert float(m["skipped"]) == 0 and float(m["consecutive_skips"]) == 0
+    assert int(state.skipped) == 2
+    moved = _host(state.params)
+    assert not np.array_equal(moved["decoder"]["kernel"], after[0]["decoder"]["kernel"])
+    # varying symmetry counts, valid pixels and skipped updates: no new compilation
+    assert len(compiles) == n_after_first
+    assert step._cache_size() == 1
+
+
+class _NaNSource:
+    """Synthetic pairs whose query image holds a NaN: every update is non-finite."""
+
+    def __init__(self, source):
+        self.source = source
+
+    def __len__(self):
+        return len(self.source)
+
+    def __getitem__(self, index):
+        record = dict(self.source[index])
+        record["query_rgb"] = record["query_rgb"].copy()
+        record["query_rgb"][0, 0, 0] = np.nan
+        return record
+
+
+def test_consecutive_non_finite_updates_stop_the_run_with_a_clear_message(tmp_path):
+    cfg = apply_overrides(
+        get_config(),
+        [
+            "train.steps=10",
+            "train.max_consecutive_skips=3",
+            "train.log_every=1",
+            "data.prefetch=0",
+            "train.warmup_steps=0",
+        ],
+    )
+    source = _NaNSource(open_source(cfg.data))
+    with pytest.raises(TrainingDiverged, match=r"step 3: 3 consecutive updates .*non-finite"):
+        train(cfg, tmp_path / "run", source=source, model=FakeOne2Any())
+    lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == 2  # steps 1 and 2 logged (skipped = 1), the run stopped at step 3
+    assert not list((tmp_path / "run" / "checkpoints").glob("[0-9]*"))

@@ -1,0 +1,181 @@
+"""Train One2Any: flags -> config -> o2a_jax.train_lib.train.
+
+Usage:
+  python train.py [--config configs/<name>] [--set key=value ...] [--workdir DIR] [--resume [PATH]]
+                  [--init-from CKPT] [--profile STEPS]
+                  [--coordinator HOST:PORT --num-processes N --process-id I]
+
+With no arguments it trains configs/tiny on the embedded synthetic pairs into ./workdir/tiny.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import logging
+import os
+import sys
+from pathlib import Path
+
+from o2a_jax.config import ConfigError, apply_overrides
+
+REPO = Path(__file__).resolve().parent
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument(
+        "--config",
+        default="configs/tiny",
+        help="config module: a path like configs/tiny[.py] or a name in configs/; it "
+        "defines get_config() -> ExperimentConfig",
+    )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config field, e.g. train.steps=100 or model.dtype=bfloat16 "
+        "(repeatable; values parsed as JSON, else as strings)",
+    )
+    p.add_argument(
+        "--workdir",
+        default=None,
+        help="run directory for checkpoints, metrics.jsonl, tb/, config.json "
+        "(default: ./workdir/<config name>)",
+    )
+    p.add_argument(
+        "--resume",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="PATH",
+        help="continue a run: the workdir's own latest checkpoint (required to exist "
+        "when PATH is omitted), else the checkpoint directory PATH. A workdir with "
+        "checkpoints always resumes from them",
+    )
+    p.add_argument(
+        "--init-from",
+        default=None,
+        metavar="CKPT",
+        help="initialise weights from a converted SD-1.5 / One2Any checkpoint "
+        "(o2a_jax.convert); ignored when a checkpoint to resume exists",
+    )
+    p.add_argument(
+        "--profile",
+        type=int,
+        default=None,
+        metavar="STEPS",
+        help="write a JAX profiler trace of STEPS steps after the first into "
+        "<workdir>/profile (default: train.profile_steps)",
+    )
+    p.add_argument(
+        "--coordinator",
+        default=os.environ.get("JAX_COORDINATOR_ADDRESS"),
+        metavar="HOST:PORT",
+        help="multi-process: coordinator address (env JAX_COORDINATOR_ADDRESS)",
+    )
+    p.add_argument(
+        "--num-processes",
+        type=int,
+        default=_env_int("JAX_NUM_PROCESSES"),
+        help="multi-process: number of processes (env JAX_NUM_PROCESSES)",
+    )
+    p.add_argument(
+        "--process-id",
+        type=int,
+        default=_env_int("JAX_PROCESS_ID"),
+        help="multi-process: this process's index (env JAX_PROCESS_ID)",
+    )
+    p.add_argument(
+        "--init-timeout",
+        type=int,
+        default=60,
+        metavar="SECONDS",
+        help="multi-process: jax.distributed initialization timeout",
+    )
+    p.add_argument(
+        "--heartbeat-timeout",
+        type=int,
+        default=20,
+        metavar="SECONDS",
+        help="multi-process: seconds without a peer heartbeat before aborting",
+    )
+    p.add_argument(
+        "--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING"], help="logging level"
+    )
+    return p
+
+
+def _env_int(name: str) -> int | None:
+    value = os.environ.get(name)
+    return int(value) if value else None
+
+
+def load_config(spec: str):
+    """Import the config module `spec` (path or name under configs/) and call get_config()."""
+    path = Path(spec)
+    candidates = [path, path.with_suffix(".py"), REPO / "configs" / f"{spec}.py"]
+    for candidate in candidates:
+        if candidate.is_file():
+            module_spec = importlib.util.spec_from_file_location(candidate.stem, candidate)
+            module = importlib.util.module_from_spec(module_spec)
+            module_spec.loader.exec_module(module)
+            return candidate.stem, module.get_config()
+    raise ConfigError(
+        f"--config: no config module at {spec!r} (tried {[str(c) for c in candidates]})"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(message)s")
+    logging.getLogger("absl").setLevel(max(logging.WARNING, logging.getLevelName(args.log_level)))
+    try:
+        name, cfg = load_config(args.config)
+        cfg = apply_overrides(cfg, args.overrides)
+    except ConfigError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        return 2
+
+    import jax  # after flags: distributed init must precede any device query
+
+    if args.coordinator or args.num_processes:
+        jax.distributed.initialize(
+            coordinator_address=args.coordinator,
+            num_processes=args.num_processes,
+            process_id=args.process_id,
+            initialization_timeout=args.init_timeout,
+            heartbeat_timeout_seconds=args.heartbeat_timeout,
+        )
+    try:
+        cfg.train.check_devices(jax.device_count())
+    except ConfigError as err:
+        print(f"config error: {err}", file=sys.stderr)
+        return 2
+
+    from o2a_jax import train_lib
+
+    workdir = args.workdir or str(Path("workdir") / name)
+    try:
+        summary = train_lib.train(
+            cfg,
+            workdir,
+            resume=args.resume is not None,
+            resume_from=args.resume or None,
+            init_from=args.init_from,
+            profile_steps=args.profile,
+        )
+    except train_lib.TrainingDiverged as err:
+        print(f"training stopped: {err}", file=sys.stderr)
+        return 3
+    logging.info("done: step %d (%s) in %s", summary["final_step"], summary["origin"], workdir)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
