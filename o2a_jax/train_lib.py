@@ -30,7 +30,7 @@ from tensorboardX import SummaryWriter
 
 from o2a_jax import parallel
 from o2a_jax.checkpoint import Checkpointer, CheckpointError
-from o2a_jax.config import ConfigError, to_dict
+from o2a_jax.config import to_dict
 from o2a_jax.convert.checkpoint import load_converted
 from o2a_jax.data.loader import PairLoader, loader_from_config, open_source
 from o2a_jax.losses import roc_loss_terms
@@ -88,11 +88,6 @@ def make_loader(cfg: ExperimentConfig, source=None) -> PairLoader:
 def build_model(cfg: ExperimentConfig) -> nn.Module:
     """One2Any from the model config (BatchNorm statistics per device or over `data`)."""
     if cfg.train.bn_stats == "global":
-        if "bn_axis_name" not in {f.name for f in dataclasses.fields(cfg.model)}:
-            raise ConfigError(
-                "config key 'train.bn_stats': 'global' needs a BatchNorm axis hook "
-                "(ModelConfig.bn_axis_name) that this model does not have"
-            )
         return One2Any(dataclasses.replace(cfg.model, bn_axis_name=parallel.DATA_AXIS))
     return One2Any(cfg.model)
 

@@ -69,6 +69,9 @@ class ModelConfig:
     param_dtype: DTypeName = "float32"
     remat: bool = False
     attention_impl: Literal["auto", "xla", "cudnn"] = "auto"
+    # Mapped axis over which training-mode BatchNorm pools its batch statistics (None: each
+    # device uses its own batch, as the official DDP training without SyncBatchNorm did).
+    bn_axis_name: str | None = None
 
     def __post_init__(self) -> None:
         self.validate()

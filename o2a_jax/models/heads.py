@@ -60,6 +60,7 @@ class Decoder(nn.Module):
     def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
         cfg = self.config
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        bn = dict(param_dtype=self.param_dtype, axis_name=cfg.bn_axis_name)
         for i, (filters, k) in enumerate(
             zip(cfg.decoder_num_filters, cfg.decoder_deconv_kernels, strict=True)
         ):
@@ -67,13 +68,9 @@ class Decoder(nn.Module):
             x = ConvTranspose2d(
                 filters, k, 2, pad, out_pad, use_bias=False, name=f"deconv_layers_{3 * i}", **kw
             )(x)
-            x = nn.relu(
-                BatchNorm(name=f"deconv_layers_{3 * i + 1}", param_dtype=self.param_dtype)(
-                    x, train=train
-                )
-            )
+            x = nn.relu(BatchNorm(name=f"deconv_layers_{3 * i + 1}", **bn)(x, train=train))
         x = Conv2d(cfg.embed_dim, 3, padding=1, name="conv_layers_0", **kw)(x)
-        x = nn.relu(BatchNorm(name="conv_layers_1", param_dtype=self.param_dtype)(x, train=train))
+        x = nn.relu(BatchNorm(name="conv_layers_1", **bn)(x, train=train))
         return upsample_bilinear(upsample_bilinear(x, 2), 2)
 
 

@@ -34,6 +34,7 @@ class ConvBNReLU(nn.Module):
     padding: int
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    bn_axis_name: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
@@ -41,7 +42,8 @@ class ConvBNReLU(nn.Module):
         x = Conv2d(self.features, self.kernel_size, self.stride, self.padding, name="net_0", **kw)(
             x
         )
-        return nn.relu(BatchNorm(name="net_1", param_dtype=self.param_dtype)(x, train=train))
+        bn = BatchNorm(name="net_1", param_dtype=self.param_dtype, axis_name=self.bn_axis_name)
+        return nn.relu(bn(x, train=train))
 
 
 class BasicBlock(nn.Module):
@@ -49,15 +51,17 @@ class BasicBlock(nn.Module):
 
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    bn_axis_name: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
         c = x.shape[-1]
         h = Conv2d(c, 3, padding=1, name="conv1", **kw)(x)
-        h = nn.relu(BatchNorm(name="bn1", param_dtype=self.param_dtype)(h, train=train))
+        bn = dict(param_dtype=self.param_dtype, axis_name=self.bn_axis_name)
+        h = nn.relu(BatchNorm(name="bn1", **bn)(h, train=train))
         h = Conv2d(c, 3, padding=1, name="conv2", **kw)(h)
-        h = BatchNorm(name="bn2", param_dtype=self.param_dtype)(h, train=train)
+        h = BatchNorm(name="bn2", **bn)(h, train=train)
         return nn.relu(h + x)
 
 
@@ -75,8 +79,10 @@ class ReferenceEncoder(nn.Module):
         widths = (cfg.roe_hidden_channels, cfg.roe_hidden_channels, cfg.roe_text_dim)
         x = ref_cond
         for i, (width, (k, s, p)) in enumerate(zip(widths, ROE_STAGES, strict=True)):
-            x = ConvBNReLU(width, k, s, p, name=f"cond_encoder_{i}", **kw)(x, train=train)
-        x = BasicBlock(name="cond_encoder_3", **kw)(x, train=train)
+            x = ConvBNReLU(
+                width, k, s, p, name=f"cond_encoder_{i}", bn_axis_name=cfg.bn_axis_name, **kw
+            )(x, train=train)
+        x = BasicBlock(name="cond_encoder_3", bn_axis_name=cfg.bn_axis_name, **kw)(x, train=train)
         b, h, w, c = x.shape
         n = h * w
         if n > cfg.roe_pos_max_len:

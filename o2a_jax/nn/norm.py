@@ -64,11 +64,14 @@ class BatchNorm(nn.Module):
     mean and biased batch variance over (B, H, W) and, outside `init`, update the running
     statistics as torch does: mean <- 0.9 mean + 0.1 batch_mean, var <- 0.9 var + 0.1 unbiased
     batch variance (n / (n - 1) correction). `momentum` here is torch's (weight of the new batch).
+    With `axis_name` (inside shard_map/pmap) the batch statistics pool over that mapped axis
+    (SyncBatchNorm; every device's batch has the same size).
     """
 
     momentum: float = 0.1
     epsilon: float = 1e-5
     param_dtype: Any = jnp.float32
+    axis_name: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
@@ -78,10 +81,17 @@ class BatchNorm(nn.Module):
         xf = x.astype(jnp.float32)
         if train:
             axes = tuple(range(x.ndim - 1))
+            pooled = self.axis_name is not None and not self.is_initializing()
             mean = jnp.mean(xf, axis=axes)
+            if pooled:  # equal per-device batches: the mean of means is the global mean
+                mean = jax.lax.pmean(mean, self.axis_name)
             var = jnp.mean(jnp.square(xf - mean), axis=axes)
+            if pooled:
+                var = jax.lax.pmean(var, self.axis_name)
             if not self.is_initializing():
                 n = xf.size // c
+                if pooled:
+                    n = n * jax.lax.psum(1, self.axis_name)
                 unbiased = var * (n / max(n - 1, 1))
                 m = self.momentum
                 ra_mean.value = (1 - m) * ra_mean.value + m * mean
