@@ -128,6 +128,33 @@ def _write_bop(root, broken_frame=True):
     return root
 
 
+def _assert_gt_roc_independent(record, ref_view=None):
+    """GT ROC of a reader's record vs float64 numpy of EVALUATION 8.2 written here: ref ROC =
+    S x + 0.5, query ROC = clip(S inv(T_rel) x_q + 0.5) on the masks (clip rule), S = [[sI, -sc],
+    [0, 1]] with c, s from the full-resolution reference cloud when the view is given."""
+    S = record["roc_scale"].astype(np.float64)
+    s = S[0, 0]
+    np.testing.assert_allclose(S[:3, :3], s * np.eye(3), atol=1e-7)
+    np.testing.assert_allclose(S[3], [0, 0, 0, 1])
+    if ref_view is not None:
+        v, u = np.nonzero(ref_view.mask & (ref_view.depth > 0.001))
+        z = ref_view.depth[v, u].astype(np.float64)
+        pix = np.stack([u, v, np.ones_like(u)], 0).astype(np.float64)
+        cloud = (np.linalg.inv(ref_view.K) @ pix * z).T
+        lo, hi = cloud.min(0), cloud.max(0)
+        assert s == pytest.approx(1.0 / (1.1 * (hi - lo).max()), rel=1e-5)
+        np.testing.assert_allclose(S[:3, 3], -s * (hi + lo) / 2, atol=1e-5)
+    rm, qm = record["ref_mask"], record["query_mask"]
+    assert rm.any() and qm.any()
+    x_ref = record["ref_points"][rm].astype(np.float64)
+    np.testing.assert_allclose(record["ref_roc"][rm], x_ref * s + S[:3, 3] + 0.5, atol=1e-5)
+    x_q = np.c_[record["query_points"][qm].astype(np.float64), np.ones(int(qm.sum()))]
+    in_ref = (np.linalg.inv(record["rel_pose"].astype(np.float64)) @ x_q.T).T[:, :3]
+    want = np.clip(in_ref * s + S[:3, 3] + 0.5, 0.0, 1.0)
+    np.testing.assert_allclose(record["query_roc"][qm], want, atol=1e-5)
+    assert not record["query_roc"][~qm].any() and not record["ref_roc"][~rm].any()
+
+
 @pytest.fixture
 def bop_root(tmp_path):
     return _write_bop(tmp_path / "lm")
@@ -157,6 +184,7 @@ def test_bop_views_poses_depth_scale_masks(bop_root):
     reader = BopReader(bop_root, "test", pair_kwargs=PAIR_KW)
     ref, query = reader.pair_instances(5)  # scene 2 (depth_scale 0.1), frames 1 and 2
     view = reader.view(query)
+    _assert_gt_roc_independent(reader[5], reader.view(ref))
     np.testing.assert_allclose(view.K, np.reshape(K_BOP, (3, 3)))
     np.testing.assert_allclose(view.pose[:3, :3], _rot(0.2, 0, 0.1), atol=1e-12)
     np.testing.assert_allclose(view.pose[:3, 3], [-0.004, 0.001, 0.91])
@@ -328,6 +356,7 @@ def test_foundationpose_camera_pose_flip_masks_and_occlusion(tmp_path):
     record = reader[1]
     rel = np.linalg.inv(cams["RenderProduct_Replicator"]) @ cams["RenderProduct_Replicator_01"]
     np.testing.assert_allclose(record["rel_pose"], rel, atol=1e-5)  # the scale cancels
+    _assert_gt_roc_independent(record)
     assert record["obj_id"] == 2
     with pytest.raises(SampleSkipped) as err:
         reader[0]  # box: occlusion 0.8 in the reference view
@@ -396,6 +425,7 @@ def test_real275_poses_without_scale_masks_depth_and_models(tmp_path):
     want_mask[25:45, 30:60] = True
     np.testing.assert_array_equal(view.mask, want_mask)
     record = reader[0]
+    _assert_gt_roc_independent(record)
     assert record["obj_id"] == 2
     assert record["diameter"] == pytest.approx(0.1)  # extreme-vertex rule: +-0.05 in x
     np.testing.assert_allclose(reader.model_points(1), [[0, 0, 0.1], [0, 0, -0.1]])

@@ -24,7 +24,7 @@ class SyntheticConfig:
     """
 
     seed: int = 0
-    num_objects: int = 64
+    num_objects: int = 300
     heldout_fraction: float = 0.25
     heldout_ids: tuple[int, ...] = ()
     # Virtual length of each split (pairs are generated on demand from the index).
