@@ -1,12 +1,25 @@
-"""Full-size One2Any forward on CPU: compile time, latency, throughput, achieved GFLOP/s.
+"""Full-size One2Any forward on CPU: compile time, latency (wall and CPU), throughput, GFLOP/s.
 
     python benchmarks/model_forward.py            # batch 1 and 4, float32 and bfloat16
     python benchmarks/model_forward.py --quick    # batch 1, float32 only
+    python benchmarks/model_forward.py --quiet-wait 60   # wait for a quiet machine before calls
 
-Random weights (host_init: no init compilation), 192 x 192 inputs, `train=False`. FLOPs per
-image: 279.68 GFLOPs (torch FlopCounterMode, convolutions and matmuls only; torch_baseline.md).
-Torch eager CPU baseline on this machine class (torch_baseline.md): 2787 ms at batch 1,
-8386 ms at batch 4. Prints a table, the machine, then one JSON object as the last line.
+Random weights (host_init: no init compilation), 192 x 192 inputs, `train=False`, the whole
+forward (query_rgb, ref_cond -> pred_nocs) under one `jax.jit`. Inputs and weights are placed on
+the device before timing; each timed call ends with `block_until_ready`, so a latency is the
+compiled forward alone (no host->device transfer, no tracing). FLOPs per image: 279.68 GFLOPs
+(torch FlopCounterMode, convolutions and matmuls only; torch_baseline.md). bfloat16 rows compute
+in bfloat16 (float32 accumulation, as `One2Any` documents) and, unless --f32-weights, also store
+the weights in bfloat16 (`param_dtype`), so no per-call weight cast.
+
+The torch numbers are QUOTED from /work/shared/reference/torch_baseline.md (official PyTorch
+One2Any, fp32 eager, 2 threads: 2787 ms at batch 1, 8386 ms at batch 4); no torch model runs
+here. That file records an Intel Xeon with AVX-512/AMX; compare the CPU model printed below.
+
+The machine is shared, so every timed call also records its CPU time (getrusage, all threads of
+this process) and the CPU time other processes used meanwhile (/proc/stat busy time minus ours,
+in cores). XLA flags: whatever XLA_FLAGS holds when this starts (none needed; printed).
+Prints a table, the machine, then one JSON object as the last line.
 """
 
 from __future__ import annotations
@@ -15,11 +28,11 @@ import argparse
 import json
 import os
 import platform
+import resource
 import statistics
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from o2a_jax.models.config import sd15
@@ -28,36 +41,134 @@ from o2a_jax.models.structure import host_init
 
 GFLOPS_PER_IMAGE = 279.68
 TORCH_MS = {1: 2787.0, 4: 8386.0}
+TORCH_SIZE = 192
+TARGET_RATIO = 0.7
+QUIET_CORES = 0.05
 
 
-def bench(model: One2Any, variables, batch: int, size: int, repeats: int) -> dict:
+def _own_cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _machine_busy_s() -> float:
+    """Busy CPU seconds of the whole machine since boot (/proc/stat, all cores)."""
+    with open("/proc/stat") as f:
+        fields = [int(v) for v in f.readline().split()[1:]]
+    idle = fields[3] + fields[4]  # idle + iowait
+    return (sum(fields[:8]) - idle) / os.sysconf("SC_CLK_TCK")
+
+
+def _others_cores(seconds: float) -> float:
+    """Mean number of cores other processes keep busy over `seconds` of sleeping."""
+    b0 = _machine_busy_s()
+    time.sleep(seconds)
+    return (_machine_busy_s() - b0) / seconds
+
+
+def wait_for_quiet(max_wait_s: float) -> tuple[float, bool]:
+    """Sleep until others use < QUIET_CORES cores for two 1 s windows, at most `max_wait_s`.
+
+    Returns (seconds waited, whether the quiet windows were seen before the limit).
+    """
+    t0 = time.perf_counter()
+    calm = 0
+    while calm < 2 and time.perf_counter() - t0 < max_wait_s:
+        calm = calm + 1 if _others_cores(1.0) < QUIET_CORES else 0
+    return time.perf_counter() - t0, calm >= 2
+
+
+def timed_call(compiled, *args) -> dict:
+    """One call: wall s, own CPU s, and cores used by other processes during it."""
+    b0, c0, t0 = _machine_busy_s(), _own_cpu_s(), time.perf_counter()
+    compiled(*args).block_until_ready()
+    wall, own = time.perf_counter() - t0, _own_cpu_s() - c0
+    others = max(_machine_busy_s() - b0 - own, 0.0)
+    return {"wall_s": wall, "cpu_s": own, "others_cores": others / wall}
+
+
+def bench(
+    model: One2Any, variables, batch: int, size: int, repeats: int, quiet_wait_s: float
+) -> dict:
     rng = np.random.default_rng(0)
-    q = jnp.asarray(rng.uniform(size=(batch, size, size, 3)).astype(np.float32))
-    r = jnp.asarray(rng.uniform(size=(batch, size, size, 7)).astype(np.float32))
+    q = jax.device_put(rng.uniform(size=(batch, size, size, 3)).astype(np.float32))
+    r = jax.device_put(rng.uniform(size=(batch, size, size, 7)).astype(np.float32))
     fn = jax.jit(lambda v, q, r: model.apply(v, q, r, train=False)["pred_nocs"])
     t0 = time.perf_counter()
     compiled = fn.lower(variables, q, r).compile()
     compile_s = time.perf_counter() - t0
     compiled(variables, q, r).block_until_ready()  # warm-up
-    times = []
+    calls, waited, quiet = [], 0.0, 0
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        compiled(variables, q, r).block_until_ready()
-        times.append(time.perf_counter() - t0)
-    med = statistics.median(times)
+        if quiet_wait_s > 0:
+            w, ok = wait_for_quiet(quiet_wait_s)
+            waited, quiet = waited + w, quiet + ok
+        calls.append(timed_call(compiled, variables, q, r))
+    walls = [c["wall_s"] for c in calls]
+    cpus = [c["cpu_s"] for c in calls]
+    med = statistics.median(walls)
     row = {
         "batch": batch,
         "compile_s": round(compile_s, 2),
         "median_ms": round(1e3 * med, 1),
-        "min_ms": round(1e3 * min(times), 1),
-        "max_ms": round(1e3 * max(times), 1),
+        "min_ms": round(1e3 * min(walls), 1),
+        "max_ms": round(1e3 * max(walls), 1),
+        "cpu_median_ms": round(1e3 * statistics.median(cpus), 1),
+        "cpu_min_ms": round(1e3 * min(cpus), 1),
+        "others_cores_median": round(statistics.median(c["others_cores"] for c in calls), 2),
+        "quiet_wait_s": round(waited, 1),
+        "calls_after_quiet_window": quiet,
         "images_per_s": round(batch / med, 3),
         "gflops_per_s": round(GFLOPS_PER_IMAGE * batch / med, 1),
+        "wall_ms_all": [round(1e3 * w, 1) for w in walls],
     }
-    if batch in TORCH_MS:
+    if batch in TORCH_MS and size == TORCH_SIZE:
         row["torch_ms"] = TORCH_MS[batch]
         row["ratio_to_torch"] = round(1e3 * med / TORCH_MS[batch], 3)
+        row["ratio_to_torch_min"] = round(1e3 * min(walls) / TORCH_MS[batch], 3)
     return row
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def cpu_isa() -> list[str]:
+    """The AVX-512 / AMX feature flags of /proc/cpuinfo (what XLA:CPU can use)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return sorted(
+                        v for v in line.split(":", 1)[1].split() if v.startswith(("avx512", "amx"))
+                    )
+    except OSError:
+        pass
+    return []
+
+
+def print_table(rows: list[dict]) -> None:
+    head = (
+        "| dtype | weights | batch | compile s | median ms | min-max ms | CPU ms (median) "
+        "| others' cores | images/s | GFLOP/s | x torch (median) |"
+    )
+    print(head)
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        ratio = f"{r['ratio_to_torch']:.3f}" if "ratio_to_torch" in r else "-"
+        print(
+            f"| {r['dtype']} | {r['weights']} | {r['batch']} | {r['compile_s']:.1f} | "
+            f"{r['median_ms']:.0f} | {r['min_ms']:.0f}-{r['max_ms']:.0f} | "
+            f"{r['cpu_median_ms']:.0f} | {r['others_cores_median']:.2f} | "
+            f"{r['images_per_s']:.3f} | {r['gflops_per_s']:.1f} | {ratio} |"
+        )
 
 
 def main() -> None:
@@ -65,40 +176,74 @@ def main() -> None:
     p.add_argument("--quick", action="store_true", help="batch 1, float32 only")
     p.add_argument("--batches", type=int, nargs="+", default=[1, 4])
     p.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"])
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--size", type=int, default=192)
+    p.add_argument(
+        "--f32-weights",
+        action="store_true",
+        help="bfloat16 rows keep float32 weights (cast inside the jit) instead of bfloat16 ones",
+    )
+    p.add_argument(
+        "--quiet-wait",
+        type=float,
+        default=0.0,
+        help="before each timed call wait up to this many s for other processes to go quiet",
+    )
     args = p.parse_args()
+    if args.repeats < 1:
+        raise ValueError(f"--repeats: expected >= 1, got {args.repeats}")
     batches, dtypes = ([1], ["float32"]) if args.quick else (args.batches, args.dtypes)
-
-    cfg = sd15()
-    t0 = time.perf_counter()
-    variables = host_init(cfg, seed=0, convert=jnp.asarray)
-    init_s = time.perf_counter() - t0
-    n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(variables["params"]))
-
-    rows = []
+    load_before = os.getloadavg()
+    rows, n_params, init_s = [], 0, 0.0
     for dtype in dtypes:
-        model = One2Any(cfg, dtype=jnp.dtype(dtype))
+        storage = "float32" if dtype == "float32" or args.f32_weights else dtype
+        cfg = sd15(dtype=dtype, param_dtype=storage)
+        t0 = time.perf_counter()
+        variables = host_init(cfg, seed=0, convert=jax.device_put)
+        init_s = time.perf_counter() - t0
+        n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(variables["params"]))
+        model = One2Any(cfg)
         for b in batches:
-            row = {"dtype": dtype, **bench(model, variables, b, args.size, args.repeats)}
-            rows.append(row)
+            row = bench(model, variables, b, args.size, args.repeats, args.quiet_wait)
+            rows.append({"dtype": dtype, "weights": storage, **row})
             print(
-                f"{dtype:>9} b{b}: compile {row['compile_s']:7.1f} s  median "
-                f"{row['median_ms']:8.1f} ms ({row['min_ms']:.0f}-{row['max_ms']:.0f})  "
-                f"{row['images_per_s']:6.3f} img/s  {row['gflops_per_s']:6.1f} GFLOP/s  "
-                f"x{row.get('ratio_to_torch', float('nan')):.3f} of torch",
+                f"{dtype:>9} b{b}: median {row['median_ms']:.0f} ms, CPU {row['cpu_median_ms']:.0f}"
+                f" ms, others {row['others_cores_median']:.2f} cores",
                 flush=True,
             )
+        del variables
     machine = {
         "platform": platform.platform(),
+        "cpu_model": cpu_model(),
+        "cpu_isa": cpu_isa(),
         "cpu_count": os.cpu_count(),
         "jax": jax.__version__,
         "device": str(jax.devices()[0]),
-        "load_avg_1m": os.getloadavg()[0],
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "load_avg_before": [round(v, 2) for v in load_before],
+        "load_avg_after": [round(v, 2) for v in os.getloadavg()],
     }
-    print(f"machine: {machine}")
+    print()
+    print_table(rows)
+    print()
+    for k, v in machine.items():
+        print(f"{k}: {v}")
     print(f"sd15 params: {n_params:,}; host init + transfer {init_s:.1f} s; size {args.size}")
-    print(json.dumps({"benchmark": "model_forward", "machine": machine, "results": rows}))
+    print(
+        "torch ms are quoted from torch_baseline.md (measured on an Intel Xeon, not here); "
+        f"target: float32 median <= {TARGET_RATIO} x torch"
+    )
+    print(
+        json.dumps(
+            {
+                "benchmark": "model_forward",
+                "torch_source": "torch_baseline.md (quoted, other machine)",
+                "target_ratio": TARGET_RATIO,
+                "machine": machine,
+                "results": rows,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":
