@@ -114,6 +114,9 @@ def test_bfloat16_stays_near_float32(config, variables, inputs, f32_outputs, ref
         rel_round = np.max(np.abs(weights_only[name] - reference[name])) / scale
         assert rel_bf16 <= max(2.0 * rel_round, 1e-2), (name, rel_bf16, rel_round)
     assert np.max(np.abs(bf16["pred_nocs"] - f32_outputs["pred_nocs"])) <= 0.1
+    # The final ROC map is within 1e-2 relative in the L2 sense (measured 0.94e-2).
+    diff = bf16["pred_nocs"].astype(np.float64) - reference["pred_nocs"]
+    assert np.linalg.norm(diff) / np.linalg.norm(reference["pred_nocs"]) <= 1e-2
 
 
 def _map(tree, fn):
