@@ -27,7 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from o2a_jax.convert.torch_layout import load_state_dict, torch_state_dict_to_flax
+from o2a_jax.convert.formats import load_state_dict
+from o2a_jax.convert.torch_layout import torch_state_dict_to_flax
 from o2a_jax.models.config import PRESETS, ModelConfig, preset
 from o2a_jax.models.one2any import One2Any
 
@@ -99,7 +100,11 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
         prog="python -m o2a_jax.compare", description=__doc__.split("\n")[0]
     )
     p.add_argument("--config", required=True, help="official config.json or preset name")
-    p.add_argument("--weights", required=True, help="torch-layout state dict (.npz/.safetensors)")
+    p.add_argument(
+        "--weights",
+        required=True,
+        help="torch-layout state dict (.npz, .safetensors, or .ckpt/.pth with the torch extra)",
+    )
     p.add_argument("--inputs", required=True, help="npz with query_rgb and ref_cond")
     p.add_argument("--reference", required=True, help="npz with reference outputs")
     p.add_argument("--tolerance", type=float, default=1e-4, help="max-abs bound on pred_nocs")

@@ -16,10 +16,10 @@ from reference_paths import FIXTURE_DIR
 
 from o2a_jax import compare
 from o2a_jax.convert import keys
+from o2a_jax.convert.formats import load_state_dict
 from o2a_jax.convert.torch_layout import (
     ConversionError,
     flax_to_torch_state_dict,
-    load_state_dict,
     torch_state_dict_to_flax,
 )
 from o2a_jax.models.config import ModelConfig, parity_tiny_a

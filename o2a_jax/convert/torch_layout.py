@@ -25,7 +25,6 @@ unused post_quant_conv) through. Keys come out in the official state-dict order.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -229,16 +228,3 @@ def flax_to_torch_state_dict(
             raise ConversionError(f"extras: {key} is produced from the variables already")
         out[key] = np.asarray(value)
     return {k: out[k] for k in sorted(out, key=keys.official_order_key)}
-
-
-def load_state_dict(path: str | Path) -> dict[str, np.ndarray]:
-    """Read a torch-layout state dict from .npz or .safetensors (numpy arrays, file key order)."""
-    path = Path(path)
-    if path.suffix == ".npz":
-        with np.load(path, allow_pickle=False) as f:
-            return {k: f[k] for k in f.files}
-    if path.suffix == ".safetensors":
-        from safetensors.numpy import load_file
-
-        return dict(load_file(str(path)))
-    raise ValueError(f"state dict {path}: expected a .npz or .safetensors file")
