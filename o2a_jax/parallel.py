@@ -36,6 +36,20 @@ def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, P())
 
 
+def host_to_replicated(tree: Any, sharding: NamedSharding) -> Any:
+    """Host numpy leaves -> global arrays with `sharding` (each process fills its own devices).
+
+    Every process must pass the same values (e.g. drawn from the same seed or read from the
+    same file); nothing is communicated.
+    """
+
+    def place(value: Any) -> jax.Array:
+        value = np.asarray(value)
+        return jax.make_array_from_callback(value.shape, sharding, lambda index: value[index])
+
+    return jax.tree.map(place, tree)
+
+
 def batch_sharding(mesh: Mesh) -> NamedSharding:
     """Sharding of batch arrays: split along the leading (batch) axis over `data`."""
     return NamedSharding(mesh, P(DATA_AXIS))

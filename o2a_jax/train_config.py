@@ -41,6 +41,10 @@ class TrainConfig:
     eps: float = 1e-8
     weight_decay: float = 0.05
     unet_lr_scale: float = 0.01
+    # The VAE encoder is frozen (no gradients, no optimizer state), as in the original, whose
+    # VAE is the pretrained SD-1.5 one. False trains it too: only for runs from scratch, where a
+    # frozen *random* VAE would leave the query only a random 4-channel latent at 1/8 scale.
+    freeze_vae: bool = True
     # Global-norm gradient clipping over the trainable parameters; 0 disables it.
     clip_grad_norm: float = 0.0
     # Micro-batches per step (sequential, exact full-batch gradient); 1 disables accumulation.
@@ -113,6 +117,11 @@ class TrainConfig:
                 f"config key 'train.accumulation_steps': the per-device batch {per_device} is not "
                 f"divisible by {self.accumulation_steps}"
             )
+
+    @property
+    def frozen_groups(self) -> tuple[str, ...]:
+        """Top-level parameter groups that get no gradient and no optimizer state."""
+        return ("vae",) if self.freeze_vae else ()
 
 
 @dataclass(frozen=True)

@@ -31,17 +31,20 @@ from tensorboardX import SummaryWriter
 from o2a_jax import parallel
 from o2a_jax.checkpoint import Checkpointer, CheckpointError
 from o2a_jax.config import to_dict
-from o2a_jax.convert.checkpoint import load_converted
+from o2a_jax.convert.init_from import load_init_weights
 from o2a_jax.data.loader import PairLoader, loader_from_config, open_source
 from o2a_jax.losses import roc_loss_terms
+from o2a_jax.models.config import ModelConfig
 from o2a_jax.models.one2any import One2Any
+from o2a_jax.models.structure import host_init
 from o2a_jax.optim import make_optimizer, official_schedule
 from o2a_jax.train_config import ExperimentConfig, TrainConfig
 
 log = logging.getLogger(__name__)
 
 FROZEN = ("vae",)
-"""Top-level parameter groups that are never trained (no gradients, no optimizer state)."""
+"""Default top-level parameter groups that are never trained (no gradients, no optimizer
+state); a run uses `TrainConfig.frozen_groups`."""
 
 
 class TrainingDiverged(RuntimeError):
@@ -115,6 +118,39 @@ def make_init_fn(
         )
 
     return init
+
+
+def host_initial_state(
+    model_config: ModelConfig, seed: int, optimizer: optax.GradientTransformation, sharding
+) -> TrainState:
+    """Fresh One2Any TrainState from `host_init` draws (numpy `seed`), placed with `sharding`.
+
+    Same distributions as the modules' initialisers (o2a_jax.models.structure) but drawn with
+    numpy on the host, so no XLA compilation of the model's init: on a 2-core CPU that compile
+    alone took about a minute for `tiny`. Every process draws the same values from the same
+    seed; each puts only its addressable shards.
+    """
+    variables = host_init(model_config, seed=seed)
+
+    params = parallel.host_to_replicated(variables["params"], sharding)
+    batch_stats = parallel.host_to_replicated(variables.get("batch_stats", {}), sharding)
+    opt_state = jax.jit(optimizer.init, out_shardings=sharding)(params)
+    return TrainState(  # three distinct counters: the step donates every buffer
+        step=parallel.host_to_replicated(np.zeros((), np.int32), sharding),
+        params=params,
+        batch_stats=batch_stats,
+        opt_state=opt_state,
+        skipped=parallel.host_to_replicated(np.zeros((), np.int32), sharding),
+        consecutive_skips=parallel.host_to_replicated(np.zeros((), np.int32), sharding),
+    )
+
+
+def _check_like(state: TrainState, abstract: TrainState) -> None:
+    """Raise if `state` differs from the traced init's tree, shapes or dtypes (a bug here)."""
+    got = jax.tree.map(lambda x: (x.shape, x.dtype), state)
+    want = jax.tree.map(lambda x: (tuple(x.shape), x.dtype), abstract)
+    if jax.tree.structure(got) != jax.tree.structure(want) or got != want:
+        raise AssertionError("host-drawn TrainState differs from the traced init's structure")
 
 
 def abstract_params(model: nn.Module, image_size: int) -> Any:
@@ -283,6 +319,7 @@ def make_train_step(
         optimizer=optimizer,
         loss_beta=train_cfg.loss_beta,
         accumulation_steps=train_cfg.accumulation_steps,
+        frozen=train_cfg.frozen_groups,
     )
     return jax.jit(parallel.data_parallel(step, mesh), donate_argnums=(0,) if donate else ())
 
@@ -396,22 +433,29 @@ def initial_state(
         raise CheckpointError(
             f"--resume: no checkpoint under {checkpointer.directory} and no --resume PATH given"
         )
-    state = jax.jit(init_fn, out_shardings=replicated)(base_rng)
+    if isinstance(model, One2Any):
+        state = host_initial_state(model.config, cfg.train.seed, optimizer, replicated)
+        _check_like(state, abstract)
+    else:  # another module (tests' stand-ins): its own jitted init
+        state = jax.jit(init_fn, out_shardings=replicated)(base_rng)
     if init_from:
-        state = _load_pretrained(state, init_from, mesh)
+        state = _load_pretrained(state, cfg, init_from, mesh)
         return state, jax.device_put(base_rng, replicated), None, f"init from {init_from}"
     return state, jax.device_put(base_rng, replicated), None, "fresh initialisation"
 
 
-def _load_pretrained(state: TrainState, path: str, mesh) -> TrainState:
-    """Replace params / batch_stats of a fresh state by a converted checkpoint (strict)."""
-    variables = {"params": state.params, "batch_stats": state.batch_stats}
-    abstract = _struct(variables, parallel.replicated(mesh))
-    if not state.batch_stats:
-        abstract.pop("batch_stats")
-    loaded = load_converted(path, abstract).variables
+def _load_pretrained(state: TrainState, cfg: ExperimentConfig, path: str, mesh) -> TrainState:
+    """A fresh state with params / batch_stats from `path` (o2a_jax.convert.init_from kinds).
+
+    The optimizer state stays the fresh one (zero moments): --init-from starts a new run.
+    """
+    fresh = jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
+    variables, what = load_init_weights(path, cfg.model, fresh)
+    log.info("init from %s", what)
+    sharding = parallel.replicated(mesh)
     return state.replace(
-        params=loaded["params"], batch_stats=loaded.get("batch_stats", state.batch_stats)
+        params=parallel.host_to_replicated(variables["params"], sharding),
+        batch_stats=parallel.host_to_replicated(variables.get("batch_stats", {}), sharding),
     )
 
 
@@ -456,7 +500,7 @@ def train(
 
     # shapes
     model = build_model(cfg) if model is None else model
-    optimizer = make_optimizer(tc, abstract_params(model, cfg.data.crop_size), FROZEN)
+    optimizer = make_optimizer(tc, abstract_params(model, cfg.data.crop_size), tc.frozen_groups)
     schedule = official_schedule(tc)
 
     # shardings + checkpoint

@@ -94,7 +94,7 @@ def _to_orbax(args: argparse.Namespace) -> str:
             sd, cfg, ignore_prefixes=args.ignore_prefix
         )
     else:
-        logger.info("initialising a fresh model (seed %d); compiling takes a while", args.seed)
+        logger.info("initialising a fresh model (seed %d)", args.seed)
         fresh = pipeline.init_variables(cfg, args.seed)
         variables, extras = pipeline.load_sd_pretrained(
             fresh,

@@ -57,7 +57,7 @@ def _checkpointer() -> ocp.Checkpointer:
     return ocp.Checkpointer(handler)
 
 
-def _flatten(tree: Any) -> dict[str, Any]:
+def flatten_variables(tree: Any) -> dict[str, Any]:
     """`{"a/b/kernel": leaf}` for a nested-dict variable tree (orbax metadata leaves included)."""
     flat, _ = jax.tree_util.tree_flatten_with_path(tree)
     return {"/".join(str(getattr(k, "key", k)) for k in path): leaf for path, leaf in flat}
@@ -121,7 +121,7 @@ def save_converted(
         ckptr.save(path, args=ocp.args.Composite(**items))
 
 
-def _mismatches(saved: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
+def variable_mismatches(saved: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
     """Every difference between two flat {path: leaf-with-shape-and-dtype} maps, in path order."""
     out = []
     for key in sorted(set(saved) | set(wanted)):
@@ -137,6 +137,12 @@ def _mismatches(saved: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
                     f"model {tuple(w.shape)} {np.dtype(w.dtype)}"
                 )
     return out
+
+
+def is_converted(path: str | os.PathLike[str]) -> bool:
+    """True when `path` is a directory written by `save_converted`."""
+    path = Path(path)
+    return (path / VARIABLES_ITEM).is_dir() and (path / CONFIG_ITEM).is_dir()
 
 
 def load_converted(
@@ -161,7 +167,7 @@ def load_converted(
       ValueError: `abstract_variables` does not match the saved tree (names, shapes, dtypes).
     """
     path = Path(path).absolute()
-    if not (path / VARIABLES_ITEM).is_dir() or not (path / CONFIG_ITEM).is_dir():
+    if not is_converted(path):
         raise FileNotFoundError(
             f"path: {path} is not a converted checkpoint (expected {VARIABLES_ITEM}/ and "
             f"{CONFIG_ITEM}/ inside)"
@@ -169,12 +175,12 @@ def load_converted(
     with _checkpointer() as ckptr:
         metadata = ckptr.metadata(path).item_metadata
         saved_tree = metadata[VARIABLES_ITEM].tree
-        saved = _flatten(saved_tree)
+        saved = flatten_variables(saved_tree)
         if abstract_variables is None:
             target = jax.tree.map(_host_array, saved_tree)
         else:
             _check_collections(abstract_variables, "abstract_variables")
-            problems = _mismatches(saved, _flatten(abstract_variables))
+            problems = variable_mismatches(saved, flatten_variables(abstract_variables))
             if problems:
                 raise ValueError(
                     f"checkpoint {path} does not match abstract_variables; first mismatch: "

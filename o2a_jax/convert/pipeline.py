@@ -21,31 +21,26 @@ from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from o2a_jax.convert import formats, keys, sd_layouts
 from o2a_jax.convert.torch_layout import flax_to_torch_state_dict, torch_state_dict_to_flax
 from o2a_jax.models.config import ModelConfig
-from o2a_jax.models.one2any import One2Any
+from o2a_jax.models.structure import host_init
 
 # Flax top-level modules filled from Stable Diffusion (keys.PREFIX_RULES: VAE encoder and
 # quant_conv -> "vae", diffusion_model -> "unet").
 SD_TOP_LEVEL: tuple[str, ...] = ("vae", "unet")
 SDLayout = Literal["compvis", "diffusers"]
-INIT_IMAGE_SIZE = 64  # smallest image side the model accepts; parameters do not depend on it
 
 
 def init_variables(config: ModelConfig, seed: int = 0) -> dict[str, Any]:
-    """Freshly initialised {"params", "batch_stats"} of `One2Any(config)` (jitted init).
+    """Freshly initialised {"params", "batch_stats"} of `One2Any(config)` as numpy arrays.
 
-    Compiling the init of the whole model takes minutes on a small CPU; the parameters do not
-    depend on the dummy input size.
+    Drawn on the host by `models.structure.host_init` (the modules' own distributions, no XLA
+    compilation: a jitted init of the full model takes minutes on a small CPU).
     """
-    model = One2Any(config)
-    query = jnp.zeros((1, INIT_IMAGE_SIZE, INIT_IMAGE_SIZE, 3), jnp.float32)
-    ref = jnp.zeros((1, INIT_IMAGE_SIZE, INIT_IMAGE_SIZE, 7), jnp.float32)
-    variables = jax.jit(lambda k: model.init(k, query, ref, train=False))(jax.random.key(seed))
+    variables = host_init(config, seed)
     return {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
 
 

@@ -25,7 +25,14 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from ..config import from_dict
-from ..convert.checkpoint import CONFIG_ITEM, VARIABLES_ITEM, _flatten, _mismatches, load_converted
+from ..convert.checkpoint import (
+    CONFIG_ITEM,
+    VARIABLES_ITEM,
+    flatten_variables,
+    is_converted,
+    load_converted,
+    variable_mismatches,
+)
 from ..models.config import ModelConfig
 from ..models.one2any import One2Any
 from ..train_config import ExperimentConfig
@@ -90,10 +97,6 @@ def random_variables(config: ModelConfig, *, seed: int = 0, std: float = 0.05) -
     return jax.tree_util.tree_map_with_path(leaf, abstract_variables(config))
 
 
-def is_converted_checkpoint(path: Path) -> bool:
-    return (path / VARIABLES_ITEM).is_dir() and (path / CONFIG_ITEM).is_dir()
-
-
 def _checkpoints_dir(path: Path) -> Path | None:
     if (path / TRAIN_CHECKPOINTS).is_dir():
         return path / TRAIN_CHECKPOINTS
@@ -107,7 +110,7 @@ def _check_against(saved: dict[str, Any], config: ModelConfig, where: str) -> No
     if not wanted["batch_stats"]:
         wanted.pop("batch_stats")
     saved = {k: v for k, v in saved.items() if k in ("params", "batch_stats") and v}
-    problems = _mismatches(_flatten(saved), _flatten(wanted))
+    problems = variable_mismatches(flatten_variables(saved), flatten_variables(wanted))
     if problems:
         raise ValueError(
             f"checkpoint {where} does not match the model config; first mismatch: {problems[0]}"
@@ -164,7 +167,7 @@ def load_model(path: str | Path, model_config: ModelConfig | None = None) -> Loa
             f"checkpoint: {path} does not exist (expected a train.py work directory or a "
             "converted checkpoint; run `python train.py` to make the default ./workdir/tiny)"
         )
-    if is_converted_checkpoint(path):
+    if is_converted(path):
         if model_config is None:
             saved = load_converted(path)
             config = from_dict(ModelConfig, saved.config)
