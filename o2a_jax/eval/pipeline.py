@@ -18,7 +18,12 @@ from ..render.rasterizer import NumpyRasterizer
 from ..train_config import ExperimentConfig
 from . import reports, scoring
 from .loading import load_model
-from .predictors import Predictor, model_predictor, model_tracking_predictor
+from .predictors import (
+    Predictor,
+    model_predictor,
+    model_tokens_predictor,
+    sequence_reference_tokens,
+)
 from .protocols import Protocol, get_protocol
 from .runner import make_pose_step, run_pairs
 from .solver import SolverSettings, make_solver
@@ -89,13 +94,17 @@ def evaluate(
         raise ValueError(f"--batch-size: expected >= 1, got {request.batch_size}")
     loaded = None
     variables = None
+    sequence_inputs = None
     if predictor is None:
         if request.checkpoint is None:
             raise ValueError("checkpoint: required unless a predictor is injected")
         loaded = load_model(request.checkpoint, None if config is None else config.model)
         variables = jax.device_put(loaded.variables)
-        make = model_tracking_predictor if protocol.tracking else model_predictor
-        predictor = make(loaded.model)
+        if protocol.tracking:  # the reference is encoded once per sequence
+            predictor = model_tokens_predictor(loaded.model)
+            sequence_inputs = sequence_reference_tokens(loaded.model, variables)
+        else:
+            predictor = model_predictor(loaded.model)
     experiment = config if config is not None else (loaded.experiment if loaded else None)
     if source is None:
         source, models, crop_size = _open_source(protocol, request, experiment, synthetic_config)
@@ -120,6 +129,7 @@ def evaluate(
         seed=request.seed,
         keep_roc=request.num_overlays,
         progress=request.progress,
+        sequence_inputs=sequence_inputs,
     )
     results = scoring.score_outcomes(
         run.outcomes, models, protocol, mode=mode, renderer=NumpyRasterizer()

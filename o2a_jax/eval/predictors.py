@@ -59,28 +59,6 @@ def model_predictor(model) -> Predictor:
 
 
 @functools.cache
-def model_tracking_predictor(model) -> Predictor:
-    """Like `model_predictor`, for batches whose pairs all share one reference (tracking).
-
-    The reference condition of the first row is encoded once (`encode_reference`) and its tokens
-    are broadcast to the batch (`predict_from_tokens`); the runner never mixes two sequences in
-    one batch.
-    """
-
-    def predict(variables, batch):
-        ref_cond = reference_condition(
-            batch["ref_rgb"][:1], batch["ref_roc"][:1], batch["ref_mask"][:1]
-        )
-        tokens = model.apply(variables, ref_cond, method="encode_reference")
-        query = jnp.asarray(batch["query_rgb"], jnp.float32)
-        tokens = jnp.broadcast_to(tokens, (query.shape[0],) + tokens.shape[1:])
-        out = model.apply(variables, query, tokens, train=False, method="predict_from_tokens")
-        return jnp.clip(out["pred_nocs"].astype(jnp.float32), 0.0, 1.0)
-
-    return predict
-
-
-@functools.cache
 def model_tokens_predictor(model) -> Predictor:
     """Predictor reading precomputed reference tokens from `batch["ref_tokens"]` (1, N, C).
 
@@ -102,3 +80,22 @@ def model_tokens_predictor(model) -> Predictor:
 def reference_encoder(model):
     """Jitted `encode(variables, ref_cond (B, H, W, 7)) -> tokens (B, N, C)` of `model`."""
     return jax.jit(lambda variables, cond: model.apply(variables, cond, method="encode_reference"))
+
+
+def sequence_reference_tokens(model, variables) -> Callable[[Any], dict[str, Any]]:
+    """Tracking inputs for `model_tokens_predictor`: `inputs(pair) -> {"ref_tokens": (1, N, C)}`.
+
+    `pair` is a `runner.EvalPair`; its record's reference (ref_rgb, ref_roc, ref_mask, no batch
+    axis) is encoded by the jitted `reference_encoder(model)`. `runner.run_pairs` calls it once
+    per tracking sequence (`sequence_inputs=`) and reuses the tokens for every frame.
+    """
+    encode = reference_encoder(model)
+
+    def inputs(pair) -> dict[str, Any]:
+        rec = pair.record
+        cond = reference_condition(
+            rec["ref_rgb"][None], rec["ref_roc"][None], rec["ref_mask"][None]
+        )
+        return {"ref_tokens": encode(variables, cond)}
+
+    return inputs

@@ -14,7 +14,8 @@ failure; its relative pose is then the identity (the official fallback, so its p
 `SampleSkipped`; they are counted by reason and the run goes on.
 
 Sources are random-access (`len` + `source[i] -> EvalPair`), so `max_pairs` and the progress
-bar's ETA are exact.
+bar's ETA are exact. A batch never mixes two tracking sequences (`PairMeta.sequence`); inputs
+shared by a sequence (its encoded reference) are computed once per sequence (`sequence_inputs`).
 """
 
 from __future__ import annotations
@@ -194,6 +195,7 @@ def run_pairs(
     keep_roc: int = 8,
     progress: bool = True,
     indices: Sequence[int] | None = None,
+    sequence_inputs: Callable[[EvalPair], Mapping[str, Any]] | None = None,
 ) -> RunOutput:
     """Run `step` (from `make_pose_step`) over `source` in fixed-size batches.
 
@@ -207,6 +209,10 @@ def run_pairs(
       keep_roc: keep the predicted ROC maps of the first `keep_roc` pairs (for pictures).
       progress: draw the progress bar on stderr.
       indices: explicit source indices (default `range(len(source))`).
+      sequence_inputs: tracking: `sequence_inputs(pair)` on the first pair of each sequence
+        (`PairMeta.sequence`) -> extra device inputs shared by all its pairs (the reference
+        tokens), computed once per sequence and added to each of its batches; the time is
+        counted in the sequence's first batch.
     Returns:
       RunOutput with one `PairOutcome` per evaluated (non-skipped) pair, in source order.
     """
@@ -222,7 +228,8 @@ def run_pairs(
     key = jax.random.key(seed)
     outcomes: list[PairOutcome] = []
     pending: list[tuple[int, EvalPair]] = []
-    state = {"batches": 0, "invalid": 0, "first": 0.0}
+    state = {"batches": 0, "invalid": 0, "first": 0.0, "carry_s": 0.0}
+    shared: dict[str, Any] = {"sequence": None, "inputs": {}}
     start = time.perf_counter()
 
     def flush() -> None:
@@ -230,9 +237,11 @@ def run_pairs(
             return
         t0 = time.perf_counter()
         batch = _batch_for_device(_pad([p.record for _, p in pending], batch_size))
+        batch.update(shared["inputs"])
         out = step(variables, batch, jax.random.fold_in(key, state["batches"]))
         out = jax.tree.map(np.asarray, out)
-        dt = time.perf_counter() - t0
+        dt = time.perf_counter() - t0 + state["carry_s"]
+        state["carry_s"] = 0.0
         if state["batches"] == 0:
             state["first"] = dt
         state["batches"] += 1
@@ -268,6 +277,10 @@ def run_pairs(
         _check_record(pair.record, index)
         if pending and _sequence_changes(pending[-1][1], pair):
             flush()
+        if sequence_inputs is not None and pair.meta.sequence != shared["sequence"]:
+            t0 = time.perf_counter()
+            shared.update(sequence=pair.meta.sequence, inputs=dict(sequence_inputs(pair)))
+            state["carry_s"] += time.perf_counter() - t0
         pending.append((index, pair))
         if len(pending) == batch_size:
             flush()

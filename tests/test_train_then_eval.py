@@ -1,0 +1,185 @@
+"""train.py then eval.py, as a user runs them: a 3-step tiny training run, evaluated on the
+held-out synthetic objects; every output file exists and every summary number of results.json
+and report.md is recomputed in float64 numpy from the per-pair results.
+
+The slowest test of the suite (two subprocesses, each compiling the tiny model: a few minutes on
+a contended 2-core CPU); it is the only one running the two command lines back to back.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from o2a_jax.config import from_dict
+from o2a_jax.data.synthetic.generator import SyntheticPairSource
+from o2a_jax.eval import reports
+from o2a_jax.eval.synthetic_source import MODEL_POINTS
+from o2a_jax.train_config import ExperimentConfig
+from tests.eval_helpers import add_ref, adds_ref, rotation_deg_ref, transform, vocap_ref
+
+REPO = Path(__file__).resolve().parents[1]
+STEPS = 3
+MAX_PAIRS = 8
+NUM_OVERLAYS = 6  # eval.py's default
+THETAS = np.arange(1, 11) * 0.05  # MSSD / VSD thresholds (fractions of the diameter)
+MSPD_PX = np.arange(1, 11) * 5.0  # px at a 640-pixel-wide image
+DEGREE_CM = ((5, 5), (10, 5), (15, 5), (10, 10))
+
+
+def _python(script: str, args: list[str], timeout: int) -> subprocess.CompletedProcess:
+    env = dict(
+        os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=1"
+    )
+    out = subprocess.run(
+        [sys.executable, str(REPO / script), *args],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    assert out.returncode == 0, f"{script} failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
+    return out
+
+
+def _table_reference(pairs: list[dict]) -> dict[str, dict[str, float]]:
+    """{row label: {column: value}} of the synthetic protocol's table, from the per-pair results:
+    per object, "mean" (mean over objects) and "pooled" (all pairs at once)."""
+
+    def entries(group: list[dict]) -> dict[str, float]:
+        row = {
+            "ADD(S)-0.1d": np.mean([p["adds_01d_m"] <= 0.1 * p["diameter_m"] for p in group]),
+            "ADD AUC": vocap_ref([p["add_m"] for p in group]),
+            "ADD-S AUC": vocap_ref([p["adds_m"] for p in group]),
+        }
+        for n, m in DEGREE_CM:
+            hits = [p["rot_deg"] <= n and p["trans_cm"] <= m for p in group]
+            row[f"{n}°{m} cm"] = np.mean(hits)
+        for column in ("AR", "AR_MSSD", "AR_MSPD", "AR_VSD"):
+            row[column] = np.mean([p[column.lower()] for p in group])
+        return row
+
+    by_obj: dict[int, list[dict]] = {}
+    for p in pairs:
+        by_obj.setdefault(p["obj_id"], []).append(p)
+    table = {f"obj_{o:06d}": entries(g) for o, g in sorted(by_obj.items())}
+    columns = next(iter(table.values()))
+    table["mean"] = {c: float(np.mean([table[f"obj_{o:06d}"][c] for o in by_obj])) for c in columns}
+    table["pooled"] = entries(pairs)  # per-pair means and AUCs over all pairs at once
+    return table
+
+
+def _check_pair(p: dict, points: np.ndarray) -> None:
+    """One pair's errors recomputed from its poses, and its AR parts from its errors."""
+    pred, gt = np.asarray(p["pred_pose"]), np.asarray(p["gt_pose"])
+    assert p["add_m"] == pytest.approx(add_ref(pred, gt, points), rel=1e-4, abs=1e-7)
+    assert p["adds_m"] == pytest.approx(adds_ref(pred, gt, points), rel=1e-4, abs=1e-7)
+    if p["symmetric"]:  # ADD-S in either direction (the metric mode decides which)
+        both = (adds_ref(pred, gt, points), adds_ref(gt, pred, points))
+        assert min(abs(p["adds_01d_m"] - v) for v in both) < 1e-6
+    else:
+        assert p["adds_01d_m"] == pytest.approx(p["add_m"], rel=1e-6)
+        mssd = 1000.0 * np.linalg.norm(transform(pred, points) - transform(gt, points), axis=1)
+        assert p["mssd_mm"] == pytest.approx(mssd.max(), rel=1e-4)
+    assert p["add_01d_correct"] == int(p["adds_01d_m"] <= 0.1 * p["diameter_m"])
+    assert p["rot_deg"] == pytest.approx(rotation_deg_ref(pred, gt), abs=1e-3)
+    assert p["trans_cm"] == pytest.approx(100.0 * np.linalg.norm(pred[:3, 3] - gt[:3, 3]))
+    d_mm = 1000.0 * p["diameter_m"]
+    vsd = np.asarray(p["vsd"], np.float64)
+    parts = [
+        np.mean(p["mssd_mm"] < THETAS * d_mm),
+        np.mean(p["mspd_px"] < MSPD_PX * p["image_width"] / 640),
+        np.mean(vsd[:, None] < THETAS[None, :]),
+    ]
+    for name, value in zip(("ar_mssd", "ar_mspd", "ar_vsd"), parts, strict=True):
+        assert p[name] == pytest.approx(value)
+    assert p["ar"] == pytest.approx(np.mean(parts))
+    for n, m in DEGREE_CM:
+        assert p[f"{n}deg{m}cm"] == int(p["rot_deg"] <= n and p["trans_cm"] <= m)
+
+
+def test_train_py_checkpoint_evaluated_by_eval_py_writes_every_file_and_numbers_recompute(
+    tmp_path,
+):
+    work = tmp_path / "train"
+    overrides = {
+        "train.steps": STEPS,
+        "train.global_batch_size": 2,
+        "train.checkpoint_every": STEPS,
+        "train.log_every": 1,
+        "train.compile_cache_dir": str(tmp_path / "xla_cache"),
+    }
+    sets = [arg for k, v in overrides.items() for arg in ("--set", f"{k}={v}")]
+    _python("train.py", ["--workdir", str(work), *sets], timeout=900)
+    logged = [json.loads(line) for line in (work / "metrics.jsonl").read_text().splitlines()]
+    steps = [r for r in logged if "loss" in r]
+    assert [r["step"] for r in steps] == [1, 2, 3]
+    assert all(np.isfinite(r["loss"]) for r in steps)
+    assert (work / "checkpoints" / str(STEPS)).is_dir()
+
+    out = tmp_path / "eval"
+    args = ["--checkpoint", str(work), "--workdir", str(out), "--max-pairs", str(MAX_PAIRS)]
+    printed = _python("eval.py", args, timeout=900).stdout
+
+    written = sorted(p for p in out.rglob("*") if p.is_file())
+    assert f"reports written to {out}: {len(written)} files" in printed
+    expected = (
+        [reports.RESULTS_JSON, reports.REPORT_MD, reports.BOP_CSV]
+        + list(reports.CURVE_FILES)
+        + list(reports.HIST_FILES)
+    )
+    for name in expected:
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    overlays = sorted((out / reports.OVERLAY_DIR).glob("*.png"))
+    assert len(overlays) == NUM_OVERLAYS and len(written) == len(expected) + NUM_OVERLAYS
+
+    data = json.loads((out / reports.RESULTS_JSON).read_text())
+    summary, pairs = data["summary"], data["pairs"]
+    assert summary["dataset"] == "synthetic" and summary["model"] == "One2Any"
+    assert summary["step"] == STEPS and str(work) in summary["checkpoint"]
+    assert summary["num_pairs"] == len(pairs) == MAX_PAIRS and summary["num_skipped"] == 0
+    assert summary["num_invalid"] == sum(not p["valid"] for p in pairs)
+
+    # The held-out objects of the run's own config, never seen in training.
+    config = from_dict(ExperimentConfig, json.loads((work / "config.json").read_text()))
+    heldout = set(config.data.synthetic.split_ids("heldout"))
+    assert {p["obj_id"] for p in pairs} <= heldout
+    assert not heldout & set(config.data.synthetic.split_ids("train"))
+    generator = SyntheticPairSource(config.data.synthetic, "heldout")
+    for p in pairs:
+        points = generator.model_points(p["obj_id"], MODEL_POINTS).astype(np.float64)
+        _check_pair(p, points)
+
+    reference = _table_reference(pairs)
+    table = summary["table"]
+    rows = {r["label"]: r for r in table["rows"] + table["summary"]}
+    assert list(rows) == list(reference)
+    assert table["columns"] == list(reference["mean"])
+    report = (out / reports.REPORT_MD).read_text().splitlines()
+    for label, values in reference.items():
+        assert rows[label]["values"] == pytest.approx(values, abs=1e-12), label
+        count = rows[label]["count"]
+        expected_count = sum(f"obj_{p['obj_id']:06d}" == label for p in pairs)
+        assert count == (expected_count if label.startswith("obj_") else len(pairs))
+        shown = f"**{label}**" if label in ("mean", "pooled") else label
+        cells = " | ".join(f"{100 * v:.1f}" for v in values.values())
+        assert f"| {shown} | {count} | {cells} |" in report, label
+    assert re.search(r"^- checkpoint: train work dir .* step 3$", "\n".join(report), re.M)
+
+    with open(out / reports.BOP_CSV) as f:
+        csv_rows = list(csv.DictReader(f))
+    assert len(csv_rows) == len(pairs)
+    for row, p in zip(csv_rows, pairs, strict=True):
+        R = np.array(row["R"].split(), float).reshape(3, 3)
+        t = np.array(row["t"].split(), float)
+        assert np.allclose(R, np.asarray(p["pred_pose"])[:3, :3], atol=1e-6)
+        assert np.allclose(t, 1000.0 * np.asarray(p["pred_pose"])[:3, 3], atol=1e-3)
