@@ -11,15 +11,13 @@ With no arguments it trains configs/tiny on the embedded synthetic pairs into ./
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import logging
 import os
 import sys
 from pathlib import Path
 
 from o2a_jax.config import ConfigError, apply_overrides
-
-REPO = Path(__file__).resolve().parent
+from o2a_jax.train_config import load_experiment
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -116,27 +114,12 @@ def _env_int(name: str) -> int | None:
     return int(value) if value else None
 
 
-def load_config(spec: str):
-    """Import the config module `spec` (path or name under configs/) and call get_config()."""
-    path = Path(spec)
-    candidates = [path, path.with_suffix(".py"), REPO / "configs" / f"{spec}.py"]
-    for candidate in candidates:
-        if candidate.is_file():
-            module_spec = importlib.util.spec_from_file_location(candidate.stem, candidate)
-            module = importlib.util.module_from_spec(module_spec)
-            module_spec.loader.exec_module(module)
-            return candidate.stem, module.get_config()
-    raise ConfigError(
-        f"--config: no config module at {spec!r} (tried {[str(c) for c in candidates]})"
-    )
-
-
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(message)s")
     logging.getLogger("absl").setLevel(max(logging.WARNING, logging.getLevelName(args.log_level)))
     try:
-        name, cfg = load_config(args.config)
+        name, cfg = load_experiment(args.config)
         cfg = apply_overrides(cfg, args.overrides)
     except ConfigError as err:
         print(f"config error: {err}", file=sys.stderr)

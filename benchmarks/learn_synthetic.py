@@ -41,7 +41,7 @@ from o2a_jax.geometry.ransac import batched_ransac_umeyama  # noqa: E402
 from o2a_jax.geometry.roc import roc_to_points  # noqa: E402
 from o2a_jax.metrics.add import add_or_adds_error, symmetric_from_count  # noqa: E402
 from o2a_jax.metrics.degree_cm import rotation_translation_errors  # noqa: E402
-from train import load_config  # noqa: E402
+from o2a_jax.train_config import load_experiment  # noqa: E402
 
 MODEL_POINTS = 500
 
@@ -112,7 +112,7 @@ def main() -> int:
     minutes = 1.0 if args.quick else args.minutes
     eval_pairs = 16 if args.quick else args.eval_pairs
 
-    _, cfg = load_config(args.config)
+    _, cfg = load_experiment(args.config)
     cfg = apply_overrides(
         cfg,
         [

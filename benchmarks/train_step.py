@@ -33,9 +33,9 @@ GIB = 1024**3
 def _config(name: str, overrides: list[str]):
     sys.path.insert(0, str(REPO))
     from o2a_jax.config import apply_overrides
-    from train import load_config
+    from o2a_jax.train_config import load_experiment
 
-    return apply_overrides(load_config(name)[1], overrides)
+    return apply_overrides(load_experiment(name)[1], overrides)
 
 
 def _setup(cfg):

@@ -7,10 +7,13 @@ naming the key). Steps count optimizer updates; one step consumes one global bat
 
 from __future__ import annotations
 
+import importlib.util
+import json
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
-from o2a_jax.config import ConfigError
+from o2a_jax.config import ConfigError, from_dict
 from o2a_jax.data.config import DataConfig
 from o2a_jax.models.config import ModelConfig
 
@@ -140,3 +143,37 @@ class ExperimentConfig:
         for name, cls in (("model", ModelConfig), ("data", DataConfig), ("train", TrainConfig)):
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"config key '{name}': expected a {cls.__name__}")
+
+
+CONFIGS_DIR = Path(__file__).resolve().parents[1] / "configs"
+"""The repository's `configs/` folder (experiment modules with a `get_config()`)."""
+
+
+def load_experiment(spec: str) -> tuple[str, ExperimentConfig]:
+    """(name, config) from `spec`: a config module path (with or without `.py`), a name in
+    `configs/` (the module's `get_config()` builds it), or a JSON file of `to_dict(config)`
+    (e.g. a run's resolved `config.json`). Raises ConfigError naming what was tried."""
+    path = Path(spec)
+    if path.suffix == ".json":
+        if not path.is_file():
+            raise ConfigError(f"--config: no JSON file at {spec!r}")
+        return path.stem, from_dict(ExperimentConfig, json.loads(path.read_text()))
+    candidates = [path, path.with_suffix(".py"), CONFIGS_DIR / f"{spec}.py"]
+    for candidate in candidates:
+        if candidate.is_file():
+            module_spec = importlib.util.spec_from_file_location(candidate.stem, candidate)
+            module = importlib.util.module_from_spec(module_spec)
+            module_spec.loader.exec_module(module)
+            get_config = getattr(module, "get_config", None)
+            if not callable(get_config):
+                raise ConfigError(f"--config: {candidate} has no get_config() function")
+            cfg = get_config()
+            if not isinstance(cfg, ExperimentConfig):
+                raise ConfigError(
+                    f"--config: {candidate} get_config() returned {type(cfg).__name__}, "
+                    "expected an ExperimentConfig"
+                )
+            return candidate.stem, cfg
+    raise ConfigError(
+        f"--config: no config module at {spec!r} (tried {[str(c) for c in candidates]})"
+    )

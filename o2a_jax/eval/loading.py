@@ -13,7 +13,6 @@ parameter with both shapes (then every other one). Nothing is ever re-initialise
 from __future__ import annotations
 
 import functools
-import importlib.util
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +34,7 @@ from ..convert.checkpoint import (
 )
 from ..models.config import ModelConfig
 from ..models.one2any import One2Any
-from ..train_config import ExperimentConfig
+from ..train_config import ExperimentConfig, load_experiment
 
 TRAIN_CHECKPOINTS = "checkpoints"
 TRAIN_CONFIG = "config.json"
@@ -200,29 +199,7 @@ def experiment_from_workdir(path: str | Path) -> ExperimentConfig | None:
     return from_dict(ExperimentConfig, json.loads(file.read_text()))
 
 
-def load_experiment_config(path: str | Path) -> ExperimentConfig:
-    """An ExperimentConfig from `configs/<name>.py` (its `get_config()`) or a config JSON.
-
-    Raises FileNotFoundError for a missing file and ValueError for a module without
-    `get_config()` or one that returns something else.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"--config: {path} does not exist")
-    if path.suffix == ".json":
-        return from_dict(ExperimentConfig, json.loads(path.read_text()))
-    spec = importlib.util.spec_from_file_location(f"o2a_config_{path.stem}", path)
-    if spec is None or spec.loader is None:
-        raise ValueError(f"--config: {path} is not a Python config module or JSON file")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    get_config = getattr(module, "get_config", None)
-    if not callable(get_config):
-        raise ValueError(f"--config: {path} has no get_config() function")
-    config = get_config()
-    if not isinstance(config, ExperimentConfig):
-        raise ValueError(
-            f"--config: {path}: get_config() returned {type(config).__name__}, "
-            "expected an ExperimentConfig"
-        )
-    return config
+def load_experiment_config(spec: str | Path) -> ExperimentConfig:
+    """An ExperimentConfig from `configs/<name>.py` (its `get_config()`) or a config JSON
+    (`o2a_jax.train_config.load_experiment`; ConfigError when it cannot be built)."""
+    return load_experiment(str(spec))[1]
