@@ -14,6 +14,7 @@ from o2a_jax.data.synthetic.bop_export import write_bop_dataset
 from o2a_jax.data.synthetic.config import SyntheticConfig
 from o2a_jax.data.synthetic.generator import SyntheticPairSource
 from o2a_jax.data.synthetic.objects import SYMMETRIC_KINDS, make_object
+from o2a_jax.data.synthetic.scenes import WORLD_UP, look_at
 from o2a_jax.geometry.symmetry import symmetry_transforms
 
 SMALL = SyntheticConfig(
@@ -246,3 +247,45 @@ def test_object_info_is_one_instance_per_object_with_the_objects_symmetries(trai
     )
     np.testing.assert_array_equal(syms, want)
     assert count == want_count > 1
+
+
+def _rotation_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def test_look_at_zero_roll_is_the_upright_camera_and_roll_turns_it_about_the_optical_axis():
+    eye, target = np.array([1.5, -0.7, 0.9]), np.array([0.02, 0.01, -0.03])
+    upright = look_at(eye, target, 0.0)
+    R = upright[:3, :3]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    assert np.isclose(np.linalg.det(R), 1.0)
+    np.testing.assert_allclose(upright[:3, :3] @ eye + upright[:3, 3], 0.0, atol=1e-12)
+    forward = (target - eye) / np.linalg.norm(target - eye)
+    np.testing.assert_allclose(R[2], forward, atol=1e-12)  # target on the optical axis
+    assert abs(R[0] @ WORLD_UP) < 1e-12  # image x axis horizontal
+    assert R[1] @ WORLD_UP < 0  # world up points up in the image (camera y is down)
+    for roll_deg in (-170.0, -30.0, 12.5, 90.0):
+        rolled = look_at(eye, target, np.deg2rad(roll_deg))[:3, :3]
+        delta = rolled @ R.T  # camera-to-camera rotation: a rotation about the optical axis
+        assert np.isclose(_rotation_deg(delta), abs(roll_deg), atol=1e-6)
+        np.testing.assert_allclose(delta[2], [0.0, 0.0, 1.0], atol=1e-12)
+    straight_down = look_at(np.array([0.0, 0.0, 2.0]), np.zeros(3), 0.0)[:3, :3]
+    assert np.all(np.isfinite(straight_down)) and np.isclose(np.linalg.det(straight_down), 1.0)
+
+
+def test_inplane_and_view_angle_limits_bound_the_relative_rotation():
+    """Zero roll and zero view change leave only the aim jitter: <= 2 atan(0.1 sqrt(3) / 1.6)."""
+    still = dataclasses.replace(
+        SMALL, inplane_max_deg=0.0, view_angle_min_deg=0.0, view_angle_max_deg=0.0
+    )
+    free = dataclasses.replace(SMALL, inplane_max_deg=180.0)
+    bound = 2.0 * np.degrees(np.arctan(0.1 * np.sqrt(3.0) / SMALL.distance_min))
+    angles = {}
+    for name, cfg in (("still", still), ("free", free)):
+        source = SyntheticPairSource(cfg, "train")
+        angles[name] = [
+            _rotation_deg(rec["rel_pose"][:3, :3].astype(np.float64))
+            for rec in (source[i] for i in range(8))
+        ]
+    assert max(angles["still"]) <= bound + 0.01
+    assert np.mean(angles["free"]) > 3 * bound  # the roll knob is what limits the rotation

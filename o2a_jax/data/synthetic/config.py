@@ -39,8 +39,9 @@ class SyntheticConfig:
     # Relative viewpoint change between reference and query (angle between viewing directions).
     view_angle_min_deg: float = 20.0
     view_angle_max_deg: float = 150.0
-    # In-plane rotation of each camera about its optical axis, uniform in [-x, x].
-    inplane_max_deg: float = 180.0
+    # In-plane rotation of each camera about its optical axis away from upright (object +z up
+    # in the image, scenes.look_at), uniform in [-x, x]; 180 = any roll.
+    inplane_max_deg: float = 45.0
     # Object size range (diameter, metres) and triangle budget per object.
     diameter_min: float = 0.05
     diameter_max: float = 0.30

@@ -68,11 +68,22 @@ def rotate_direction(direction: np.ndarray, angle: float, rng: np.random.Generat
     return np.cos(angle) * direction + np.sin(angle) * np.cross(axis, direction)
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, inplane: float, rng) -> np.ndarray:
-    """(4, 4) world -> camera pose of a camera at `eye` looking at `target`, rolled by `inplane`
-    radians about its optical axis (from an arbitrary start orientation drawn by `rng`)."""
+WORLD_UP = np.array([0.0, 0.0, 1.0])
+"""Object/world +z: an upright camera (zero in-plane rotation) shows it pointing up."""
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, inplane: float) -> np.ndarray:
+    """(4, 4) world -> camera pose (OpenCV axes: x right, y down, z forward) of a camera at `eye`
+    looking at `target`, rolled by `inplane` radians about its optical axis.
+
+    `inplane = 0` is the upright camera: its x axis is horizontal (orthogonal to WORLD_UP) and
+    WORLD_UP points up in the image (negative camera y). Looking straight along WORLD_UP, world
+    +y stands in for it. So the roll between two views is exactly the difference of their
+    `inplane` angles, plus what the change of viewing direction implies.
+    """
     z = _unit(target - eye)
-    y0 = _unit(np.cross(z, random_unit(rng)))
+    up = WORLD_UP if np.linalg.norm(np.cross(z, WORLD_UP)) > 1e-6 else np.array([0.0, 1.0, 0.0])
+    y0 = _unit(-(up - np.dot(up, z) * z))
     x0 = np.cross(y0, z)
     c, s = np.cos(inplane), np.sin(inplane)
     x, y = c * x0 + s * y0, -s * x0 + c * y0
@@ -141,7 +152,7 @@ def sample_camera(
     dist = diameter * rng.uniform(config.distance_min, config.distance_max)
     aim = diameter * rng.uniform(-0.1, 0.1, 3)
     inplane = np.deg2rad(rng.uniform(-config.inplane_max_deg, config.inplane_max_deg))
-    return look_at(dist * direction, aim, inplane, rng)
+    return look_at(dist * direction, aim, inplane)
 
 
 def query_direction(
