@@ -8,8 +8,15 @@ with RANSAC-Umeyama (o2a_jax.geometry.ransac); the scored pose is `T_rel_hat T_r
 (EVALUATION 1.3). Metrics: ADD(S)-0.1d recall, 5 deg 5 cm accuracy and mean rotation error,
 next to the trivial baseline (identity relative rotation + centroid translation).
 
+From-scratch settings (`FROM_SCRATCH`, applied before `--set`): the official recipe fine-tunes
+a pretrained SD-1.5 VAE + UNet (VAE frozen, UNet lr x 0.01); from random weights a frozen VAE
+would leave the query only a random 4-channel latent at 1/8 scale and the UNet (which carries
+the cross-attention to the reference) would barely move, so here both train at the full rate.
+300 objects; views at most 60 deg apart with +-30 deg camera roll (the default 20-150 deg /
++-45 deg pairs are far harder than a 20-minute CPU budget can show).
+
 usage: python benchmarks/learn_synthetic.py [--minutes 20] [--config tiny] [--eval-pairs 64]
-         [--workdir DIR] [--quick]
+         [--workdir DIR] [--quick] [--set KEY=VALUE ...]
 Prints a table, the machine, then one JSON object as the last line.
 """
 
@@ -44,6 +51,14 @@ from o2a_jax.metrics.degree_cm import rotation_translation_errors  # noqa: E402
 from o2a_jax.train_config import load_experiment  # noqa: E402
 
 MODEL_POINTS = 500
+FROM_SCRATCH = (
+    "train.unet_lr_scale=1.0",
+    "train.freeze_vae=false",
+    "data.synthetic.num_objects=300",
+    "data.synthetic.view_angle_min_deg=0",
+    "data.synthetic.view_angle_max_deg=60",
+    "data.synthetic.inplane_max_deg=30",
+)
 
 
 def centroid_baseline(batch: dict) -> np.ndarray:
@@ -124,6 +139,7 @@ def main() -> int:
             "train.log_every=20",
             "train.checkpoint_every=1000000",
             f"train.max_train_seconds={60 * minutes}",
+            *FROM_SCRATCH,
         ]
         + args.overrides,
     )
@@ -152,9 +168,28 @@ def main() -> int:
         batch = {k: np.concatenate([b[k] for _, b in parts]) for k in parts[0][1]}
         results[name] = score(rel, batch, heldout)
 
+    logged = [
+        json.loads(line)
+        for line in (Path(workdir) / "metrics.jsonl").read_text().splitlines()
+        if '"loss"' in line
+    ]
+    losses = [m["loss"] for m in logged]
+    k = max(1, len(losses) // 10)
+    loss_curve = {
+        "first_tenth": float(np.mean(losses[:k])),
+        "last_tenth": float(np.mean(losses[-k:])),
+    }
+    syn = cfg.data.synthetic
+    print(
+        f"data: {syn.num_objects} objects, crop {cfg.data.crop_size}, views "
+        f"{syn.view_angle_min_deg:g}-{syn.view_angle_max_deg:g} deg apart, roll +-"
+        f"{syn.inplane_max_deg:g} deg; unet_lr_scale {cfg.train.unet_lr_scale:g}, freeze_vae "
+        f"{cfg.train.freeze_vae}; settings: {list(FROM_SCRATCH) + args.overrides}"
+    )
     print(
         f"trained {summary['final_step']} steps ({summary.get('stopped_early', 'done')}), "
-        f"{train_s:.0f} s incl. compile; last loss {summary['last_metrics'].get('loss'):.4f}"
+        f"{train_s:.0f} s incl. compile; mean logged loss over the first tenth "
+        f"{loss_curve['first_tenth']:.4f}, last tenth {loss_curve['last_tenth']:.4f}"
     )
     print(f"{'':10s} {'ADD(S)-0.1d':>11s} {'5deg5cm':>8s} {'rot err deg':>11s} {'trans cm':>8s}")
     for name, r in results.items():
@@ -178,6 +213,8 @@ def main() -> int:
                 "steps": summary["final_step"],
                 "eval_pairs": eval_pairs,
                 "final_loss": summary["last_metrics"].get("loss"),
+                "settings": list(FROM_SCRATCH) + args.overrides,
+                "loss_curve": loss_curve,
                 "machine": machine,
                 **results,
             }
