@@ -11,9 +11,34 @@ Speed on XLA:CPU: a k x k convolution with at most `IM2COL_MAX_ROWS` output pixe
 whole batch (B * H' * W'; at 192 x 192 input the UNet's 6 x 6 and 3 x 3 levels, and its 12 x 12
 level at batch 1) runs as an explicit im2col (k * k shifted slices concatenated on the channel
 axis) followed by one matmul, which XLA:CPU executes 1.1-4x faster than its convolution kernel
-at these shapes (few pixels, many channels: the cost is streaming the kernel); larger outputs
-use `lax.conv_general_dilated`, which is faster there. Both sum the same products in float32
-(only the summation order differs).
+at these shapes (few pixels, many channels: the cost is streaming the kernel). Larger float32
+3 x 3 stride-1 convs with at least `WINOGRAD_MIN_CHANNELS` input and output channels run as
+Winograd minimal filtering (o2a_jax.nn.winograd): F(4x4, 3x3) (4x fewer multiplies) from
+`WINOGRAD_F4_MIN_ROWS` output pixels in the batch and `WINOGRAD_F4_MIN_SIDE` output rows and
+columns, else F(2x2, 3x3) (2.25x fewer). Everything else uses `lax.conv_general_dilated`.
+Measured on the 2-core AMD EPYC (Zen 4) of this project (benchmarks/conv_algorithms.py, min
+of 5 calls, with another job keeping ~1 core busy throughout, so times are roughly one core's
+and vary by up to +-30% between runs), XLA convolution -> this module's choice:
+  192 x 192, 128 -> 128 (VAE)   b1 113 -> 55 ms F(4)    b4  472 -> 297 ms F(4)
+  96 x 96, 256 -> 256 (VAE)     b1 107 -> 51 ms F(4)    b4  436 -> 255 ms F(4)
+  48 x 48, 512 -> 512 (VAE)     b1 111 -> 84 ms F(4)    b4  458 -> 207 ms F(4)
+  24 x 24, 512 -> 512 (VAE)     b1  32 -> 21 ms F(2)    b4  111 ->  75 ms F(4)
+  24 x 24, 320 -> 320 (UNet)    b1  11 ->  6 ms F(2)    b4   42 ->  20 ms F(4)
+  12 x 12, 640 -> 640 (UNet)    b1  12 -> 12 ms im2col  b4   43 ->  38 ms F(2)
+  192 x 192, 192 -> 192 (ROC)   b1 209 -> 137 ms F(4)   b4 1230 -> 545 ms F(4)
+F(4) beat F(2) from 144 F(4) tiles on (below that its transformed kernel, 36 Cin O floats,
+costs more than it saves: 12 x 12 x 640 at b4 81 vs 35 ms); Winograd lost on narrow convs
+(192 x 192, 32 -> 32: 7.5 vs 9.4 ms; 3 -> 128 and 192 -> 3: 1.5-15x slower) and at 6 x 6.
+Winograd sums different products in float32 (error bounds: winograd module docstring); with a
+bfloat16 compute dtype it is not used, because rounding the transformed tiles to bf16 (with
+F(2x2) alone) pushed the bf16 parity fixture's pred_nocs over its 1e-2 relative L2 bound
+(1.04e-2; 0.94e-2 without).
+Gradients of a Winograd conv are computed as those of XLA's convolution (a custom VJP): autodiff
+through the Winograd transforms made forward + input gradient 2.4x slower than XLA's at
+192 x 192 x 128 (547 vs 227 ms); with the custom VJP forward + both gradients take 520 vs
+667 ms. (A custom VJP has no forward-mode rule: `jax.jvp` through such a conv raises.)
+`WINOGRAD = False` turns it off everywhere. These constants are read when a function is
+traced: a function already jitted keeps the algorithms it was traced with.
 
 Precision policy: inputs and kernels are cast to `dtype` (the compute dtype, e.g. bfloat16),
 products accumulate in float32 and the output is float32 (bias added in float32). So only the
@@ -22,6 +47,7 @@ operands of convolutions / matmuls are rounded to `dtype`; activations stay floa
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any
 
@@ -30,9 +56,17 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from o2a_jax.nn.winograd import winograd_conv3x3
+
 Padding = int | tuple[tuple[int, int], tuple[int, int]]
 _DIMS = ("NHWC", "HWIO", "NHWC")
 IM2COL_MAX_ROWS = 256
+# Winograd for float32 3 x 3 stride-1 convs (module docstring). WINOGRAD = False restores the
+# im2col / XLA-convolution choice for every conv (read when a function is traced).
+WINOGRAD = True
+WINOGRAD_MIN_CHANNELS = 64
+WINOGRAD_F4_MIN_ROWS = 2304  # B * H' * W' (144 F(4x4) tiles) ...
+WINOGRAD_F4_MIN_SIDE = 12  # ... and min(H', W'), else F(2x2)
 
 
 def torch_uniform_init(fan_in: int):
@@ -83,6 +117,55 @@ def _im2col_conv(
     )
 
 
+def _xla_conv(
+    x: jax.Array,
+    kernel: jax.Array,
+    stride: int,
+    padding: tuple[tuple[int, int], tuple[int, int]],
+) -> jax.Array:
+    """XLA's convolution, float32 accumulation and output."""
+    return lax.conv_general_dilated(
+        x,
+        kernel,
+        window_strides=(stride, stride),
+        padding=padding,
+        dimension_numbers=_DIMS,
+        preferred_element_type=jnp.float32,
+    )
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _winograd_conv(x, kernel, padding, tile):
+    """Winograd forward; gradients are those of XLA's convolution (module docstring: why)."""
+    return winograd_conv3x3(x, kernel, padding, tile=tile)
+
+
+def _winograd_conv_fwd(x, kernel, padding, tile):
+    return winograd_conv3x3(x, kernel, padding, tile=tile), (x, kernel)
+
+
+def _winograd_conv_bwd(padding, tile, residuals, cotangent):
+    x, kernel = residuals
+    _, vjp = jax.vjp(lambda x, k: _xla_conv(x, k, 1, padding), x, kernel)
+    return vjp(cotangent)
+
+
+_winograd_conv.defvjp(_winograd_conv_fwd, _winograd_conv_bwd)
+
+
+def _winograd_tile(x: jax.Array, kernel: jax.Array, stride: int, ho: int, wo: int) -> int:
+    """The Winograd tile (2 or 4) for this conv, or 0 for none (module docstring: the rule)."""
+    k, cin, cout = kernel.shape[0], kernel.shape[2], kernel.shape[3]
+    if not WINOGRAD or k != 3 or kernel.shape[1] != 3 or stride != 1:
+        return 0
+    if x.dtype != jnp.float32 or kernel.dtype != jnp.float32:
+        return 0
+    if x.shape[0] * ho * wo <= IM2COL_MAX_ROWS or min(cin, cout) < WINOGRAD_MIN_CHANNELS:
+        return 0
+    f4 = x.shape[0] * ho * wo >= WINOGRAD_F4_MIN_ROWS and min(ho, wo) >= WINOGRAD_F4_MIN_SIDE
+    return 4 if f4 else 2
+
+
 def conv2d_nhwc(
     x: jax.Array,
     kernel: jax.Array,
@@ -92,22 +175,23 @@ def conv2d_nhwc(
     """Zero-padded cross-correlation, x (B, H, W, Cin) NHWC, kernel (k, k, Cin, O) HWIO.
 
     Returns (B, H', W', O) float32 (products accumulated in float32). Picks im2col + matmul when
-    B * H' * W' <= IM2COL_MAX_ROWS, else XLA's convolution (module docstring).
+    B * H' * W' <= IM2COL_MAX_ROWS, Winograd for larger float32 3 x 3 stride-1 convs with at
+    least WINOGRAD_MIN_CHANNELS input and output channels (F(4x4) from WINOGRAD_F4_MIN_ROWS
+    output pixels and WINOGRAD_F4_MIN_SIDE rows and columns, else F(2x2)), XLA's convolution
+    otherwise (module docstring). The choice is made when tracing, from the module constants at
+    that time.
     """
     k = kernel.shape[0]
     h = x.shape[1] + sum(padding[0])
     w = x.shape[2] + sum(padding[1])
-    rows = x.shape[0] * ((h - k) // stride + 1) * ((w - k) // stride + 1)
+    ho, wo = (h - k) // stride + 1, (w - k) // stride + 1
+    rows = x.shape[0] * ho * wo
+    tile = _winograd_tile(x, kernel, stride, ho, wo)
+    if tile:
+        return _winograd_conv(x, kernel, (tuple(padding[0]), tuple(padding[1])), tile)
     if k > 1 and rows <= IM2COL_MAX_ROWS:
         return _im2col_conv(x, kernel, stride, padding)
-    return lax.conv_general_dilated(
-        x,
-        kernel,
-        window_strides=(stride, stride),
-        padding=padding,
-        dimension_numbers=_DIMS,
-        preferred_element_type=jnp.float32,
-    )
+    return _xla_conv(x, kernel, stride, padding)
 
 
 class Conv2d(nn.Module):
