@@ -99,10 +99,13 @@ def _scale_by_tree(scales: Any) -> optax.GradientTransformation:
 
 
 def make_optimizer(
-    cfg: TrainConfig, params: Any, frozen: tuple[str, ...] = ("vae",)
+    cfg: TrainConfig, params: Any, frozen: tuple[str, ...] | None = None
 ) -> optax.GradientTransformation:
-    """AdamW + groups for parameter tree `params` (shapes only are read; arrays or structs)."""
-    labels = group_labels(params, frozen)
+    """AdamW + groups for parameter tree `params` (shapes only are read; arrays or structs).
+
+    `frozen` top-level groups get no update and no state; default `cfg.frozen_groups`.
+    """
+    labels = group_labels(params, cfg.frozen_groups if frozen is None else frozen)
     train_params = _select(params, labels, TRAIN)
     steps: list[optax.GradientTransformation] = []
     if cfg.clip_grad_norm > 0:

@@ -232,12 +232,17 @@ def device_gradients(
         grads_acc = jax.tree.map(jnp.add, grads_acc, grads)
         return (grads_acc, loss_acc + loss, stats, selected_acc + selected), None
 
-    zeros = jax.tree.map(jnp.zeros_like, trainable)
-    init = (zeros, jnp.zeros((), jnp.float32), state.batch_stats, jnp.zeros((), jnp.float32))
-    micro = _micro_batches(batch, accumulation_steps)
-    (grads, loss, batch_stats, selected), _ = jax.lax.scan(
-        micro_step, init, (micro, jnp.arange(accumulation_steps))
-    )
+    if accumulation_steps == 1:  # no loop: XLA sees (and fuses across) the whole step
+        (loss, (batch_stats, selected)), grads = grad_fn(
+            trainable, state.batch_stats, batch, jax.random.fold_in(rng, 0)
+        )
+    else:
+        zeros = jax.tree.map(jnp.zeros_like, trainable)
+        init = (zeros, jnp.zeros((), jnp.float32), state.batch_stats, jnp.zeros((), jnp.float32))
+        micro = _micro_batches(batch, accumulation_steps)
+        (grads, loss, batch_stats, selected), _ = jax.lax.scan(
+            micro_step, init, (micro, jnp.arange(accumulation_steps))
+        )
     grads = {**grads, **jax.tree.map(jnp.zeros_like, fixed)}
     num_samples = jax.lax.psum(jnp.float32(batch["query_mask"].shape[0]), axis)
     aux = {"valid_pixels": count / 3.0, "sym_selected": selected / num_samples}
@@ -500,7 +505,7 @@ def train(
 
     # shapes
     model = build_model(cfg) if model is None else model
-    optimizer = make_optimizer(tc, abstract_params(model, cfg.data.crop_size), tc.frozen_groups)
+    optimizer = make_optimizer(tc, abstract_params(model, cfg.data.crop_size))
     schedule = official_schedule(tc)
 
     # shardings + checkpoint
