@@ -7,8 +7,11 @@ Parts (each measurement in its own subprocess with its own XLA_FLAGS device coun
               the synthetic stream (measured in the throughput rows) and for shard files
               written from it (target < 5 %);
   sd15        the full-size train step lowered and compiled (never executed) at batch 12 per
-              device: XLA's memory analysis per device for float32, bf16, bf16 + remat
-              (target: bf16 + remat within 16 GB, a TPU v5e chip).
+              device: XLA's memory analysis per device for float32, bf16, bf16 + remat on one
+              device, and bf16 + remat on 8 simulated devices with a replicated optimizer
+              state and with ZeRO-2 (train.shard_optimizer_state: moments and gradients
+              split over `data`) (target: bf16 + remat within 16 GB, a TPU v5e chip). The
+              figures are XLA:CPU's buffer assignment; a TPU compile plans its own.
 
 usage: python benchmarks/train_step.py [--quick] [--parts throughput,data,sd15] [--steps N]
 Prints a table, the machine, then one JSON object as the last line.
@@ -52,16 +55,19 @@ def _setup(cfg):
     step = train_lib.make_train_step(
         model=model, optimizer=optimizer, train_cfg=cfg.train, mesh=mesh
     )
-    return jax, mesh, init, step
+    shapes = jax.eval_shape(init, jax.random.PRNGKey(0))
+    shardings = train_lib.state_shardings(shapes, mesh, cfg.train.shard_optimizer_state)
+    return jax, mesh, init, step, shardings
 
 
-def _structs(jax, mesh, init, batch_shapes):
+def _structs(jax, mesh, init, shardings, batch_shapes):
     from o2a_jax import parallel
 
     rep, split = parallel.replicated(mesh), parallel.batch_sharding(mesh)
     state = jax.tree.map(
-        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=rep),
+        lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh),
         jax.eval_shape(init, jax.random.PRNGKey(0)),
+        shardings,
     )
     batch = {k: jax.ShapeDtypeStruct(s, d, sharding=split) for k, (s, d) in batch_shapes.items()}
     rng = jax.ShapeDtypeStruct((2,), "uint32", sharding=rep)
@@ -71,7 +77,7 @@ def _structs(jax, mesh, init, batch_shapes):
 def worker_throughput(spec: dict) -> dict:
     """Compiled-step throughput on one fixed batch, then with the loader (data-wait share)."""
     cfg = _config(spec["config"], spec.get("overrides", []))
-    jax, mesh, init, step = _setup(cfg)
+    jax, mesh, init, step, shardings = _setup(cfg)
     from o2a_jax import parallel, train_lib
     from o2a_jax.data.loader import open_source
     from o2a_jax.data.shards import ShardedPairSource, write_shards
@@ -90,10 +96,12 @@ def worker_throughput(spec: dict) -> dict:
         )
         source = ShardedPairSource(folder)
     loader = train_lib.make_loader(cfg, source)
-    state = jax.jit(init, out_shardings=parallel.replicated(mesh))(jax.random.PRNGKey(0))
+    state = jax.jit(init, out_shardings=shardings)(jax.random.PRNGKey(0))
     rng = jax.device_put(jax.random.PRNGKey(0), parallel.replicated(mesh))
     first = parallel.host_to_global(next(loader), mesh)
-    structs = _structs(jax, mesh, init, {k: (v.shape, v.dtype) for k, v in first.items()})
+    structs = _structs(
+        jax, mesh, init, shardings, {k: (v.shape, v.dtype) for k, v in first.items()}
+    )
     compiled, compile_s = train_lib.compile_step(step, *structs)
     state, m = compiled(state, first, rng)
     jax.block_until_ready(m)
@@ -128,7 +136,7 @@ def worker_memory(spec: dict) -> dict:
     """Compile (no execution) the sd15 step at batch 12 per device; XLA memory per device."""
     overrides = [f"train.global_batch_size={12 * spec['devices']}", *spec["overrides"]]
     cfg = _config("sd15", overrides)
-    jax, mesh, init, step = _setup(cfg)
+    jax, mesh, init, step, shardings = _setup(cfg)
     from o2a_jax.data.record import PAIR_FIELDS
 
     b, h, s = cfg.train.global_batch_size, cfg.data.crop_size, cfg.data.max_symmetries
@@ -138,7 +146,7 @@ def worker_memory(spec: dict) -> dict:
         for k, f in PAIR_FIELDS.items()
     }
     t0 = time.perf_counter()
-    lowered = step.lower(*_structs(jax, mesh, init, shapes))
+    lowered = step.lower(*_structs(jax, mesh, init, shardings, shapes))
     compiled = lowered.compile()
     mem = compiled.memory_analysis()
     fields = (
@@ -156,7 +164,7 @@ def worker_memory(spec: dict) -> dict:
         + out["output_size_in_bytes"]
         - out["alias_size_in_bytes"]
     )
-    out.update(compile_s=time.perf_counter() - t0, variant=spec["variant"])
+    out.update(compile_s=time.perf_counter() - t0, variant=spec["variant"], devices=mesh.size)
     return out
 
 
@@ -221,13 +229,16 @@ def main() -> int:
         spec = {"config": "tiny", "steps": steps, "source": "shards", "fixed": False}
         results["data"].append(_run_worker("throughput", spec, 1, args.timeout, args.cache))
     if "sd15" in parts:
-        for variant, ov in (
-            ("bf16+remat", ["model.dtype=bfloat16", "model.remat=true"]),
-            ("bf16", ["model.dtype=bfloat16", "model.remat=false"]),
-            ("float32", ["model.dtype=float32", "model.remat=false"]),
+        bf16_remat = ["model.dtype=bfloat16", "model.remat=true"]
+        for variant, devices, ov in (
+            ("bf16+remat", 1, bf16_remat),
+            ("bf16", 1, ["model.dtype=bfloat16", "model.remat=false"]),
+            ("float32", 1, ["model.dtype=float32", "model.remat=false"]),
+            ("bf16+remat", 8, bf16_remat + ["train.shard_optimizer_state=false"]),
+            ("bf16+remat+zero2", 8, bf16_remat + ["train.shard_optimizer_state=true"]),
         ):
-            spec = {"devices": 1, "overrides": ov, "variant": variant}
-            results["sd15"].append(_run_worker("memory", spec, 1, args.timeout, args.cache))
+            spec = {"devices": devices, "overrides": ov, "variant": variant}
+            results["sd15"].append(_run_worker("memory", spec, devices, args.timeout, args.cache))
 
     print(
         f"{'config':8s} {'dev':>3s} {'compile s':>9s} {'steps/s':>8s} {'pairs/s':>8s} "
@@ -248,7 +259,8 @@ def main() -> int:
             print(f"sd15 {r.get('variant')}: error: {r['error']}")
             continue
         print(
-            f"sd15 {r['variant']:10s} batch 12/device: peak {r['peak_bytes'] / GIB:6.2f} GiB "
+            f"sd15 {r['variant']:16s} {r['devices']} dev, batch 12/device: peak "
+            f"{r['peak_bytes'] / GIB:6.2f} GiB "
             f"(args {r['argument_size_in_bytes'] / GIB:.2f}, temp "
             f"{r['temp_size_in_bytes'] / GIB:.2f}) fits 16 GB: "
             f"{r['peak_bytes'] < 16e9}"

@@ -1,8 +1,10 @@
 """Data parallelism: the `data` mesh, host-local -> global batches, and the per-device wrapper.
 
-One mesh axis, `data`, spans every device of every process. The training state is replicated,
-the batch is split along its leading axis. `data_parallel(fn, mesh)` runs `fn(state, batch, rng)`
-per device under `jax.shard_map` (pmap semantics) inside the caller's `jax.jit`.
+One mesh axis, `data`, spans every device of every process. Parameters and BatchNorm statistics
+are replicated, the batch is split along its leading axis, and the optimizer state is either
+replicated or sharded over `data` (`zero_sharding`, ZeRO stage 1: each device keeps 1 / N of
+every AdamW moment). `data_parallel(fn, mesh)` runs `fn(state, batch, rng)` per device under
+`jax.shard_map` (pmap semantics) inside the caller's `jax.jit`.
 
 Gradient rule (measured trap, see /work/shared/reference/README.md): under shard_map's default
 `check_vma`, the gradient of a replicated (axis-invariant) parameter comes out already summed over
@@ -34,6 +36,32 @@ def make_mesh(devices: list | None = None) -> Mesh:
 def replicated(mesh: Mesh) -> NamedSharding:
     """Sharding of the training state: a full copy on every device."""
     return NamedSharding(mesh, P())
+
+
+def sharded_spec(shape: tuple[int, ...], num_devices: int) -> P:
+    """Spec splitting the largest axis of `shape` divisible by `num_devices` over `data`.
+
+    The first such axis wins a tie; `P()` (replicated) when no axis divides evenly, e.g. the
+    scalar step counts of Adam or a (4,) bias on 8 devices.
+    """
+    best = None
+    for axis, size in enumerate(shape):
+        if size >= num_devices and size % num_devices == 0:
+            if best is None or size > shape[best]:
+                best = axis
+    if best is None or num_devices == 1:
+        return P()
+    return P(*([None] * best), DATA_AXIS)
+
+
+def zero_sharding(tree: Any, mesh: Mesh) -> Any:
+    """Per-leaf NamedShardings that split every leaf of `tree` over `data` (`sharded_spec`).
+
+    `tree` holds arrays or ShapeDtypeStructs. Used for the optimizer state (ZeRO stage 1): each
+    device stores and updates 1 / N of the AdamW moments; XLA slices the replicated gradient
+    locally and all-gathers the parameter update.
+    """
+    return jax.tree.map(lambda x: NamedSharding(mesh, sharded_spec(x.shape, mesh.size)), tree)
 
 
 def host_to_replicated(tree: Any, sharding: NamedSharding) -> Any:
@@ -92,19 +120,30 @@ def global_batch_struct(
     }
 
 
-def data_parallel(fn: Callable[..., tuple[Any, Any]], mesh: Mesh) -> Callable[..., tuple[Any, Any]]:
-    """Run `fn(state, batch, rng) -> (state, metrics)` per device over `data`.
+def data_parallel(fn: Callable[..., Any], mesh: Mesh, out_specs: Any = None) -> Callable[..., Any]:
+    """Run `fn(state, batch, rng) -> outputs` per device over `data`.
 
-    `state` and `rng` are replicated (`P()`), `batch` is split (`P('data')`), and both outputs
-    must be axis-invariant (replicated): `fn` reduces its metrics and running statistics with
-    `psum` / `pmean` over `DATA_AXIS`. Use inside `jax.jit`.
+    `state` and `rng` are replicated (`P()`), `batch` is split (`P('data')`). By default every
+    output leaf must be axis-invariant (replicated): `fn` reduces its metrics and running
+    statistics with `psum` / `pmean` over `DATA_AXIS`; `out_specs` (a spec tree prefix of the
+    outputs) declares outputs split over `data` instead, such as reduce-scattered gradients.
+    Use inside `jax.jit`.
     """
-    return jax.shard_map(
-        fn,
-        mesh=mesh,
-        in_specs=(P(), P(DATA_AXIS), P()),
-        out_specs=(P(), P()),
-    )
+    out_specs = P() if out_specs is None else out_specs
+    return jax.shard_map(fn, mesh=mesh, in_specs=(P(), P(DATA_AXIS), P()), out_specs=out_specs)
+
+
+def reduce_scatter_gradient(grad: jax.Array) -> jax.Array:
+    """Sum one device's gradient contribution over `data`, keeping this device's slice.
+
+    Inside `data_parallel`. The slice is the one `sharded_spec` assigns (so the result is the
+    local block of a global array with `zero_sharding`); leaves with no evenly divisible axis
+    are summed whole (`psum`) and stay replicated.
+    """
+    spec = sharded_spec(grad.shape, jax.lax.axis_size(DATA_AXIS))
+    if spec == P():
+        return jax.lax.psum(grad, DATA_AXIS)
+    return jax.lax.psum_scatter(grad, DATA_AXIS, scatter_dimension=len(spec) - 1, tiled=True)
 
 
 def device_rng(rng: jax.Array) -> jax.Array:

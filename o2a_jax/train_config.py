@@ -57,6 +57,12 @@ class TrainConfig:
     # BatchNorm batch statistics: per device (the original, DDP without SyncBatchNorm) or over
     # the whole `data` axis. Running statistics are averaged over devices either way.
     bn_stats: Literal["per_device", "global"] = "per_device"
+    # ZeRO stage 2: gradients reduce-scattered and the AdamW moments split over the `data` axis
+    # (each device stores and updates 1 / N of them; the parameter update is all-gathered).
+    # Same numbers as replicated state up to float rounding (the reduce-scatter sums the
+    # devices' contributions in another order). sd15 on 8 devices: 7.06 GB -> 0.88 GB of
+    # moments and 3.53 GB -> 0.44 GB of gradients per device.
+    shard_optimizer_state: bool = True
     # Robustness: stop after this many consecutive non-finite (skipped) updates.
     max_consecutive_skips: int = 5
     # Observability and checkpoints (intervals in steps).

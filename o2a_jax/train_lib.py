@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from jax.experimental import multihost_utils
+from jax.sharding import PartitionSpec as P
 from tensorboardX import SummaryWriter
 
 from o2a_jax import parallel
@@ -53,7 +54,11 @@ class TrainingDiverged(RuntimeError):
 
 @flax.struct.dataclass
 class TrainState:
-    """Replicated training state. `step` counts batches consumed (skipped updates included)."""
+    """Training state. `step` counts batches consumed (skipped updates included).
+
+    Everything is replicated over `data` except, with `train.shard_optimizer_state`, the
+    optimizer state (ZeRO stage 1, `state_shardings`).
+    """
 
     step: jax.Array  # () int32
     params: Any
@@ -120,21 +125,42 @@ def make_init_fn(
     return init
 
 
+def state_shardings(state: TrainState, mesh: jax.sharding.Mesh, shard_optimizer_state: bool):
+    """TrainState of NamedShardings for `state` (arrays or ShapeDtypeStructs) on `mesh`.
+
+    Everything replicated; with `shard_optimizer_state` the optimizer state split over `data`
+    (parallel.zero_sharding: per device 1 / N of the AdamW moments, e.g. 7.06 GB -> 0.88 GB for
+    sd15 on 8 devices).
+    """
+    replicated = parallel.replicated(mesh)
+    shardings = jax.tree.map(lambda _: replicated, state)
+    if shard_optimizer_state:
+        shardings = shardings.replace(opt_state=parallel.zero_sharding(state.opt_state, mesh))
+    return shardings
+
+
 def host_initial_state(
-    model_config: ModelConfig, seed: int, optimizer: optax.GradientTransformation, sharding
+    model_config: ModelConfig,
+    seed: int,
+    optimizer: optax.GradientTransformation,
+    mesh: jax.sharding.Mesh,
+    shard_optimizer_state: bool,
 ) -> TrainState:
-    """Fresh One2Any TrainState from `host_init` draws (numpy `seed`), placed with `sharding`.
+    """Fresh One2Any TrainState from `host_init` draws (numpy `seed`), laid out on `mesh`.
 
     Same distributions as the modules' initialisers (o2a_jax.models.structure) but drawn with
     numpy on the host, so no XLA compilation of the model's init: on a 2-core CPU that compile
     alone took about a minute for `tiny`. Every process draws the same values from the same
-    seed; each puts only its addressable shards.
+    seed; each puts only its addressable shards. Shardings: `state_shardings`.
     """
+    sharding = parallel.replicated(mesh)
     variables = host_init(model_config, seed=seed)
 
     params = parallel.host_to_replicated(variables["params"], sharding)
     batch_stats = parallel.host_to_replicated(variables.get("batch_stats", {}), sharding)
-    opt_state = jax.jit(optimizer.init, out_shardings=sharding)(params)
+    opt_shapes = jax.eval_shape(optimizer.init, params)
+    opt_sharding = parallel.zero_sharding(opt_shapes, mesh) if shard_optimizer_state else sharding
+    opt_state = jax.jit(optimizer.init, out_shardings=opt_sharding)(params)
     return TrainState(  # three distinct counters: the step donates every buffer
         step=parallel.host_to_replicated(np.zeros((), np.int32), sharding),
         params=params,
@@ -183,6 +209,7 @@ def device_gradients(
     loss_beta: float,
     accumulation_steps: int,
     frozen: tuple[str, ...] = FROZEN,
+    scatter_gradients: bool = False,
 ) -> tuple[jax.Array, Any, Any, dict]:
     """Global loss and its gradient from one device's rows (run under `parallel.data_parallel`).
 
@@ -192,13 +219,20 @@ def device_gradients(
     (their backward pass is never computed) and a zero gradient. Micro-batches (accumulation)
     run sequentially in a scan, each with its own BatchNorm batch statistics.
 
+    With `scatter_gradients` (ZeRO-2) the trainable parameters are cast to device-varying
+    before differentiation, so each device gets its own contribution, and
+    `parallel.reduce_scatter_gradient` sums them over `data` keeping only this device's slice:
+    the gradients come out as the local blocks of `parallel.zero_sharding` arrays (their global
+    value is the same full-batch gradient), and no device holds a whole summed gradient.
+
     Args:
-      state: replicated TrainState.
+      state: replicated TrainState; its opt_state is never read (the step passes None, so a
+        sharded optimizer state is not gathered into shard_map).
       batch: this device's rows of a pair batch (o2a_jax.data.record fields).
       rng: replicated base key; the step uses `fold_in(fold_in(rng, step), device index)`.
     Returns:
       (loss, grads, new batch_stats averaged over devices, aux) with aux = {"valid_pixels",
-      "sym_selected"}, all replicated.
+      "sym_selected"}; all replicated except, with `scatter_gradients`, the trainable grads.
     """
     axis = parallel.DATA_AXIS
     rng = parallel.device_rng(jax.random.fold_in(rng, state.step))
@@ -206,6 +240,8 @@ def device_gradients(
     denom = jnp.maximum(count, 1.0)
     trainable, fixed = _split_frozen(state.params, frozen)
     fixed = jax.lax.stop_gradient(fixed)
+    if scatter_gradients:
+        trainable = jax.lax.pcast(trainable, axis, to="varying")
 
     def loss_fn(train_params, batch_stats, micro, key):
         variables = {"params": {**train_params, **fixed}, "batch_stats": batch_stats}
@@ -243,55 +279,56 @@ def device_gradients(
         (grads, loss, batch_stats, selected), _ = jax.lax.scan(
             micro_step, init, (micro, jnp.arange(accumulation_steps))
         )
+    if scatter_gradients:
+        grads = jax.tree.map(parallel.reduce_scatter_gradient, grads)
     grads = {**grads, **jax.tree.map(jnp.zeros_like, fixed)}
     num_samples = jax.lax.psum(jnp.float32(batch["query_mask"].shape[0]), axis)
     aux = {"valid_pixels": count / 3.0, "sym_selected": selected / num_samples}
     return loss, grads, batch_stats, aux
 
 
-def device_train_step(
+def apply_gradients(
     state: TrainState,
-    batch: dict,
-    rng: jax.Array,
+    loss: jax.Array,
+    grads: Any,
+    batch_stats: Any,
+    aux: dict,
     *,
-    model: nn.Module,
     optimizer: optax.GradientTransformation,
-    loss_beta: float,
-    accumulation_steps: int,
-    frozen: tuple[str, ...] = FROZEN,
+    mesh: jax.sharding.Mesh,
+    shard_optimizer_state: bool,
 ) -> tuple[TrainState, dict]:
-    """One update from one device's rows (run under `parallel.data_parallel`).
+    """The optax update from replicated `device_gradients` outputs (global view, GSPMD).
 
-    Gradients from `device_gradients`. A non-finite loss or gradient norm skips the whole update
-    (params, batch_stats and opt_state unchanged, selected with `jnp.where`) and counts it.
+    Runs outside `shard_map`. With `shard_optimizer_state` (ZeRO-1) the moments are split over
+    `data` (parallel.zero_sharding) and XLA's partitioner runs their update on each device's
+    slice, slicing the replicated gradient locally. A non-finite loss or
+    gradient norm skips the whole update (params, batch_stats and opt_state unchanged,
+    selected with `jnp.where`) and counts it. The new state has the layout of
+    `state_shardings(state, mesh, shard_optimizer_state)`.
 
     Returns:
       (new state, metrics): replicated float32 scalars loss, grad_norm, param_norm,
       update_norm, valid_pixels, sym_selected (fraction of samples whose target is a symmetry
       candidate), skipped (0/1), consecutive_skips.
     """
-    loss, grads, batch_stats, aux = device_gradients(
-        state,
-        batch,
-        rng,
-        model=model,
-        loss_beta=loss_beta,
-        accumulation_steps=accumulation_steps,
-        frozen=frozen,
-    )
     grad_norm = optax.tree.norm(grads)
-    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-    params = optax.apply_updates(state.params, updates)
+    params = state.params
+    updates, opt_state = optimizer.update(grads, state.opt_state, params)
+    new_params = optax.apply_updates(params, updates)
 
     ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
     keep = functools.partial(jax.tree.map, lambda new, old: jnp.where(ok, new, old))
     new_state = TrainState(
         step=state.step + 1,
-        params=keep(params, state.params),
+        params=keep(new_params, params),
         batch_stats=keep(batch_stats, state.batch_stats),
         opt_state=keep(opt_state, state.opt_state),
         skipped=state.skipped + (~ok).astype(jnp.int32),
         consecutive_skips=jnp.where(ok, 0, state.consecutive_skips + 1).astype(jnp.int32),
+    )
+    new_state = jax.lax.with_sharding_constraint(
+        new_state, state_shardings(new_state, mesh, shard_optimizer_state)
     )
     metrics = {
         "loss": loss,
@@ -305,6 +342,19 @@ def device_train_step(
     return new_state, metrics
 
 
+def _gradient_specs(params: dict, frozen: tuple[str, ...], num_devices: int) -> dict:
+    """Specs of reduce-scattered gradients: trainable leaves as `sharded_spec`, frozen P()."""
+    return {
+        group: jax.tree.map(
+            lambda x, split=group not in frozen: (
+                parallel.sharded_spec(x.shape, num_devices) if split else P()
+            ),
+            tree,
+        )
+        for group, tree in params.items()
+    }
+
+
 def make_train_step(
     *,
     model: nn.Module,
@@ -315,18 +365,44 @@ def make_train_step(
 ) -> Callable[[TrainState, dict, jax.Array], tuple[TrainState, dict]]:
     """The jitted data-parallel `train_step(state, batch, rng) -> (state, metrics)`.
 
-    `batch` is a global batch split over `data` (see parallel.host_to_global); `state` and `rng`
-    are replicated. The state argument is donated.
+    `batch` is a global batch split over `data` (see parallel.host_to_global); `rng` is
+    replicated and `state` laid out as `state_shardings(state, mesh,
+    train_cfg.shard_optimizer_state)` (host_initial_state and checkpoint restores give that
+    layout; the new state keeps it). Gradients per device under shard_map (`device_gradients`,
+    which never sees the optimizer state), then `apply_gradients`. With
+    `train_cfg.shard_optimizer_state` on more than one device this is ZeRO stage 2: gradients
+    are reduce-scattered to the optimizer state's layout inside shard_map, each device updates
+    its slice of the moments, and the parameter update is all-gathered. The state is donated.
     """
-    step = functools.partial(
-        device_train_step,
+    zero = train_cfg.shard_optimizer_state and mesh.size > 1
+    per_device = functools.partial(
+        device_gradients,
         model=model,
-        optimizer=optimizer,
         loss_beta=train_cfg.loss_beta,
         accumulation_steps=train_cfg.accumulation_steps,
         frozen=train_cfg.frozen_groups,
+        scatter_gradients=zero,
     )
-    return jax.jit(parallel.data_parallel(step, mesh), donate_argnums=(0,) if donate else ())
+
+    def train_step(state: TrainState, batch: dict, rng: jax.Array):
+        out_specs = None
+        if zero:
+            grad_specs = _gradient_specs(state.params, train_cfg.frozen_groups, mesh.size)
+            out_specs = (P(), grad_specs, P(), P())
+        gradients = parallel.data_parallel(per_device, mesh, out_specs)
+        loss, grads, batch_stats, aux = gradients(state.replace(opt_state=None), batch, rng)
+        return apply_gradients(
+            state,
+            loss,
+            grads,
+            batch_stats,
+            aux,
+            optimizer=optimizer,
+            mesh=mesh,
+            shard_optimizer_state=train_cfg.shard_optimizer_state,
+        )
+
+    return jax.jit(train_step, donate_argnums=(0,) if donate else ())
 
 
 # ----------------------------------------------------------------------------------- compile
@@ -346,6 +422,13 @@ def compile_step(step_fn, state_struct, batch_struct, rng_struct):
 
 def _struct(tree: Any, sharding) -> Any:
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), tree)
+
+
+def _struct_like(tree: Any, shardings: Any) -> Any:
+    """ShapeDtypeStructs of `tree` with the matching leaf of the `shardings` tree."""
+    return jax.tree.map(
+        lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh), tree, shardings
+    )
 
 
 # ----------------------------------------------------------------------------------- writers
@@ -413,7 +496,9 @@ def initial_state(
     replicated = parallel.replicated(mesh)
     init_fn = make_init_fn(model, optimizer, image_size)
     base_rng = jax.random.PRNGKey(cfg.train.seed)
-    abstract = _struct(jax.eval_shape(init_fn, base_rng), replicated)
+    shapes = jax.eval_shape(init_fn, base_rng)
+    shardings = state_shardings(shapes, mesh, cfg.train.shard_optimizer_state)
+    abstract = _struct_like(shapes, shardings)
     abstract_tree = {"train": abstract, "rng": _struct(base_rng, replicated)}
 
     def restored(ckpt: Checkpointer, origin: str):
@@ -439,10 +524,12 @@ def initial_state(
             f"--resume: no checkpoint under {checkpointer.directory} and no --resume PATH given"
         )
     if isinstance(model, One2Any):
-        state = host_initial_state(model.config, cfg.train.seed, optimizer, replicated)
+        state = host_initial_state(
+            model.config, cfg.train.seed, optimizer, mesh, cfg.train.shard_optimizer_state
+        )
         _check_like(state, abstract)
     else:  # another module (tests' stand-ins): its own jitted init
-        state = jax.jit(init_fn, out_shardings=replicated)(base_rng)
+        state = jax.jit(init_fn, out_shardings=shardings)(base_rng)
     if init_from:
         state = _load_pretrained(state, cfg, init_from, mesh)
         return state, jax.device_put(base_rng, replicated), None, f"init from {init_from}"
@@ -547,7 +634,7 @@ def train(
                 batch_struct = _struct(batch, parallel.batch_sharding(mesh))
                 compiled, seconds = compile_step(
                     step_fn,
-                    _struct(state, parallel.replicated(mesh)),
+                    _struct_like(state, jax.tree.map(lambda x: x.sharding, state)),
                     batch_struct,
                     _struct(rng, parallel.replicated(mesh)),
                 )

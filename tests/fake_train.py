@@ -36,9 +36,19 @@ class RecordingSource:
 
 
 def flat_state(state) -> dict:
-    """{path: host array} of params, batch_stats, opt_state, step (first local replica)."""
+    """{path: host array} of params, batch_stats, opt_state, step (whole global values).
+
+    Every process must call it: leaves split over processes (the ZeRO-sharded optimizer state)
+    are all-gathered.
+    """
     import jax
     import numpy as np
+    from jax.experimental import multihost_utils
+
+    def whole(x):
+        if x.is_fully_replicated:
+            return np.asarray(x.addressable_data(0))
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
 
     tree = {
         "params": state.params,
@@ -47,7 +57,7 @@ def flat_state(state) -> dict:
         "step": state.step,
     }
     flat, _ = jax.tree_util.tree_flatten_with_path(tree)
-    return {jax.tree_util.keystr(p): np.asarray(x.addressable_data(0)) for p, x in flat}
+    return {jax.tree_util.keystr(p): whole(x) for p, x in flat}
 
 
 def main() -> int:

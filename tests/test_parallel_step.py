@@ -29,6 +29,7 @@ from o2a_jax.train_lib import (
     make_init_fn,
     make_train_step,
     model_inputs,
+    state_shardings,
     train,
 )
 
@@ -46,11 +47,12 @@ def batch():
     return random_batch(11, batch=BATCH, size=SIZE, max_symmetries=4)
 
 
-def _init(model, optimizer, seed=0, mesh=None):
-    """Fresh TrainState replicated over `mesh` (default all devices), the step's input sharding."""
+def _init(model, optimizer, seed=0, mesh=None, shard_optimizer_state=True):
+    """Fresh TrainState on `mesh` (default all devices) in the step's layout (state_shardings)."""
     init = make_init_fn(model, optimizer, SIZE)
     mesh = parallel.make_mesh() if mesh is None else mesh
-    out = jax.jit(init, out_shardings=parallel.replicated(mesh))
+    shapes = jax.eval_shape(init, jax.random.PRNGKey(seed))
+    out = jax.jit(init, out_shardings=state_shardings(shapes, mesh, shard_optimizer_state))
     return out(jax.random.PRNGKey(seed))
 
 
@@ -220,6 +222,79 @@ def test_non_finite_update_is_skipped_counted_and_compiles_once(mesh8, adam_step
     # varying symmetry counts, valid pixels and skipped updates: no new compilation
     assert len(compiles) == n_after_first
     assert step._cache_size() == 1
+
+
+def test_sharded_optimizer_state_gives_the_replicated_step_and_one_nth_per_device(mesh8):
+    """ZeRO-1: the AdamW moments live split over 8 devices, and 3 Adam steps give the parameters
+    and moments of the same steps with a replicated optimizer state (up to float rounding: the
+    reduce-scatter sums the devices' gradient contributions in another order)."""
+    model = FakeOne2Any()
+    params = jax.eval_shape(
+        lambda r: model.init(r, *model_inputs(_variant(0)), train=False), jax.random.PRNGKey(0)
+    )["params"]
+    opt = make_optimizer(TrainConfig(max_lr=1e-2, min_lr=1e-3, steps=20), params)
+    results = {}
+    for zero in (True, False):
+        cfg = TrainConfig(shard_optimizer_state=zero)
+        step = make_train_step(model=model, optimizer=opt, train_cfg=cfg, mesh=mesh8)
+        state = _init(model, opt, shard_optimizer_state=zero)
+        for i in range(3):
+            b = parallel.host_to_global(_variant(10 + i), mesh8)
+            state, _ = step(state, b, jax.random.PRNGKey(i))
+        results[zero] = state
+    sharded, replicated = results[True], results[False]
+    moments = jax.tree.leaves(sharded.opt_state)
+    split = 0
+    for leaf in moments:
+        spec = parallel.sharded_spec(leaf.shape, 8)
+        shard_shape = leaf.addressable_shards[0].data.shape
+        if spec == P():
+            assert shard_shape == leaf.shape
+        else:
+            axis = len(spec) - 1
+            assert shard_shape[axis] * 8 == leaf.shape[axis]
+            split += 1
+    assert split >= 4, "the fake model's kernels and biases must be split"
+    for got, want in zip(
+        jax.tree.leaves((sharded.params, sharded.opt_state, sharded.batch_stats)),
+        jax.tree.leaves((replicated.params, replicated.opt_state, replicated.batch_stats)),
+        strict=True,
+    ):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=2e-5, atol=1e-8)
+    for leaf in jax.tree.leaves(sharded.params):
+        assert leaf.sharding.is_fully_replicated
+
+
+def test_sharded_update_with_accumulation_matches_the_replicated_one():
+    """Reduce-scattered gradients summed over 2 micro-batches per device (4 devices) give the
+    replicated optimizer state's update (SGD with momentum: linear in the gradient, so float
+    rounding stays small; Adam's sign-like steps amplify it where a gradient is ~0)."""
+    mesh4 = parallel.make_mesh(jax.devices()[:4])
+    model = FakeOne2Any()
+    opt = optax.sgd(0.1, momentum=0.9)
+    results = {}
+    for zero in (True, False):
+        cfg = TrainConfig(shard_optimizer_state=zero, accumulation_steps=2)
+        step = make_train_step(model=model, optimizer=opt, train_cfg=cfg, mesh=mesh4)
+        state = _init(model, opt, mesh=mesh4, shard_optimizer_state=zero)
+        for i in range(2):
+            state, _ = step(
+                state, parallel.host_to_global(_variant(20 + i), mesh4), jax.random.PRNGKey(i)
+            )
+        results[zero] = jax.tree.map(np.asarray, (state.params, state.opt_state))
+    for got, want in zip(
+        jax.tree.leaves(results[True]), jax.tree.leaves(results[False]), strict=True
+    ):
+        np.testing.assert_allclose(got, want, rtol=2e-5, atol=1e-8)
+
+
+def test_sharded_spec_splits_the_largest_divisible_axis():
+    assert parallel.sharded_spec((3, 3, 320, 640), 8) == P(None, None, None, "data")
+    assert parallel.sharded_spec((3, 3, 320, 4), 8) == P(None, None, "data")
+    assert parallel.sharded_spec((4,), 8) == P()
+    assert parallel.sharded_spec((), 8) == P()
+    assert parallel.sharded_spec((64, 64), 8) == P("data")
+    assert parallel.sharded_spec((640,), 1) == P()
 
 
 class _NaNSource:
