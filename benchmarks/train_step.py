@@ -10,8 +10,9 @@ Parts (each measurement in its own subprocess with its own XLA_FLAGS device coun
               device: XLA's memory analysis per device for float32, bf16, bf16 + remat on one
               device, and bf16 + remat on 8 simulated devices with a replicated optimizer
               state and with ZeRO-2 (train.shard_optimizer_state: moments and gradients
-              split over `data`) (target: bf16 + remat within 16 GB, a TPU v5e chip). The
-              figures are XLA:CPU's buffer assignment; a TPU compile plans its own.
+              split over `data`), the last also compiled with XLA:CPU's memory-oriented
+              scheduler (MEMORY_SCHEDULER) (target: bf16 + remat within 16 GB, a TPU v5e
+              chip). The figures are XLA:CPU's buffer assignment; a TPU compile plans its own.
 
 usage: python benchmarks/train_step.py [--quick] [--parts throughput,data,sd15] [--steps N]
 Prints a table, the machine, then one JSON object as the last line.
@@ -31,6 +32,11 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 GIB = 1024**3
+# XLA:CPU's default scheduler orders the step for thread concurrency and starts the
+# rematerialised recomputations of several UNet blocks early, so they are live at once (5.2 GB
+# of the sd15 bf16 + remat peak, measured from the buffer live ranges); this flag selects its
+# memory-oriented order, as an accelerator backend's memory-aware scheduler would.
+MEMORY_SCHEDULER = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 
 
 def _config(name: str, overrides: list[str]):
@@ -169,10 +175,11 @@ def worker_memory(spec: dict) -> dict:
 
 
 def _run_worker(kind: str, spec: dict, devices: int, timeout: int, cache: str) -> dict:
+    flags = f"--xla_force_host_platform_device_count={devices} {spec.get('xla_flags', '')}"
     env = dict(
         os.environ,
         JAX_PLATFORMS="cpu",
-        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+        XLA_FLAGS=flags.strip(),
         JAX_COMPILATION_CACHE_DIR=cache,
         JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
     )
@@ -236,8 +243,11 @@ def main() -> int:
             ("float32", 1, ["model.dtype=float32", "model.remat=false"]),
             ("bf16+remat", 8, bf16_remat + ["train.shard_optimizer_state=false"]),
             ("bf16+remat+zero2", 8, bf16_remat + ["train.shard_optimizer_state=true"]),
+            ("bf16+remat+zero2/memsched", 8, bf16_remat + ["train.shard_optimizer_state=true"]),
         ):
             spec = {"devices": devices, "overrides": ov, "variant": variant}
+            if variant.endswith("/memsched"):
+                spec["xla_flags"] = MEMORY_SCHEDULER
             results["sd15"].append(_run_worker("memory", spec, devices, args.timeout, args.cache))
 
     print(
