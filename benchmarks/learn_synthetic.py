@@ -1,12 +1,18 @@
-"""Does it learn? Train from scratch on synthetic pairs for a wall-clock budget, then evaluate.
+"""Does it learn? Train from scratch on synthetic pairs for a time or step budget, then evaluate.
 
 Training: `python train.py`'s library on the chosen config (default `tiny`) with a constant
-learning rate for `--minutes` of training after the first compile. Evaluation: held-out synthetic
-objects (split "heldout", disjoint from the training objects); the predicted query ROC is
-turned back into reference-camera points (`roc_to_points`) and matched to the query point map
-with RANSAC-Umeyama (o2a_jax.geometry.ransac); the scored pose is `T_rel_hat T_ref`
-(EVALUATION 1.3). Metrics: ADD(S)-0.1d recall, 5 deg 5 cm accuracy and mean rotation error,
-next to the trivial baseline (identity relative rotation + centroid translation).
+learning rate (after `--warmup` linear warm-up steps) for `--minutes` of training after the
+first compile, or for exactly `--steps` steps (no time limit: use it to compare settings on a
+machine whose speed varies). Evaluation: held-out synthetic objects (split "heldout", disjoint
+from the training objects); the predicted query ROC is turned back into reference-camera points
+(`roc_to_points`) and matched to the query point map with RANSAC-Umeyama
+(o2a_jax.geometry.ransac); the scored pose is `T_rel_hat T_ref` (EVALUATION 1.3). Metrics:
+ADD(S)-0.1d recall, 5 deg 5 cm accuracy, mean rotation and translation error, and the held-out
+symmetry-aware ROC loss (o2a_jax.losses.roc_loss), for three rows: the model; the model given
+another pair's reference ("shuffled ref": each pair's reference RGB/ROC/mask is the next pair's
+in its evaluation batch, everything else stays the pair's own), which shows whether the model
+uses the reference at all; and the trivial baseline (identity relative rotation + centroid
+translation).
 
 From-scratch settings (`FROM_SCRATCH`, applied before `--set`): the official recipe fine-tunes
 a pretrained SD-1.5 VAE + UNet (VAE frozen, UNet lr x 0.01); from random weights a frozen VAE
@@ -15,8 +21,15 @@ the cross-attention to the reference) would barely move, so here both train at t
 300 objects; views at most 60 deg apart with +-30 deg camera roll (the default 20-150 deg /
 +-45 deg pairs are far harder than a 20-minute CPU budget can show).
 
-usage: python benchmarks/learn_synthetic.py [--minutes 20] [--config tiny] [--eval-pairs 64]
-         [--workdir DIR] [--quick] [--set KEY=VALUE ...]
+Measured (tiny, 64 px, batch 8, lr 1e-3, 2-core CPU, `--steps 3200`, 64 held-out pairs): the
+model uses the reference (held-out ROC loss 0.082 vs 0.088 with shuffled references; ADD(S)-0.1d
+0.17 vs 0.13) but does not yet beat the baseline (ADD(S)-0.1d 0.23, 45 deg, 1.3 cm vs the
+model's 48 deg, 2.4 cm): it learns the position prior plus a reference-dependent translation,
+not the relative rotation.
+
+usage: python benchmarks/learn_synthetic.py [--minutes 20 | --steps N] [--config tiny]
+         [--eval-pairs 64] [--lr 1e-3] [--warmup 0] [--workdir DIR] [--quick]
+         [--set KEY=VALUE ...]
 Prints a table, the machine, then one JSON object as the last line.
 """
 
@@ -46,11 +59,15 @@ from o2a_jax.data.loader import open_source  # noqa: E402
 from o2a_jax.data.record import stack_records  # noqa: E402
 from o2a_jax.geometry.ransac import batched_ransac_umeyama  # noqa: E402
 from o2a_jax.geometry.roc import roc_to_points  # noqa: E402
+from o2a_jax.losses import roc_loss  # noqa: E402
 from o2a_jax.metrics.add import add_or_adds_error, symmetric_from_count  # noqa: E402
 from o2a_jax.metrics.degree_cm import rotation_translation_errors  # noqa: E402
 from o2a_jax.train_config import load_experiment  # noqa: E402
 
 MODEL_POINTS = 500
+REFERENCE_INPUTS = ("ref_rgb", "ref_roc", "ref_mask")
+LR = 1e-3
+WARMUP_STEPS = 0
 FROM_SCRATCH = (
     "train.unet_lr_scale=1.0",
     "train.freeze_vae=false",
@@ -71,18 +88,46 @@ def centroid_baseline(batch: dict) -> np.ndarray:
     return out
 
 
-def predict_relative(model, variables, batch: dict, key) -> np.ndarray:
-    """(B, 4, 4) relative poses from the model's ROC + RANSAC-Umeyama (ref cam -> query cam)."""
+def shuffle_reference(batch: dict) -> dict:
+    """The batch with every pair's reference (RGB, ROC, mask) taken from the next pair.
+
+    Only the model input changes: the scoring fields (ROC scale, poses, query points) stay the
+    pair's own, so the model is scored on its query with another object's reference.
+    """
+    return {k: np.roll(v, 1, axis=0) if k in REFERENCE_INPUTS else v for k, v in batch.items()}
+
+
+def predict_relative(
+    model, variables, batch: dict, key, *, model_batch: dict | None = None
+) -> tuple[np.ndarray, float]:
+    """Relative poses (B, 4, 4) from the model's ROC + RANSAC-Umeyama, and the ROC loss.
+
+    `model_batch` (default `batch`) supplies the model inputs; the ROC scale, query points and
+    loss targets always come from `batch`. Returns (poses ref cam -> query cam, float64;
+    the batch's symmetry-aware smooth-L1 ROC loss of the clipped prediction).
+    """
     jb = {k: jnp.asarray(v) for k, v in batch.items()}
-    out = jax.jit(lambda v, q, r: model.apply(v, q, r, train=False))(
-        variables, *train_lib.model_inputs(jb)
+    inputs = train_lib.model_inputs(
+        jb if model_batch is None else {k: jnp.asarray(v) for k, v in model_batch.items()}
     )
+    out = _forward(model)(variables, *inputs)
+    loss = float(roc_loss(out["pred_nocs"], jb))
     b, h, w, _ = out["pred_nocs"].shape
     src = roc_to_points(out["pred_nocs"], jb["roc_scale"]).reshape(b, h * w, 3)
     tgt = jb["query_points"].reshape(b, h * w, 3)
     valid = jb["query_mask"].reshape(b, h * w)
     fit = batched_ransac_umeyama(key, src, tgt, valid)
-    return np.asarray(fit.pose, np.float64)
+    return np.asarray(fit.pose, np.float64), loss
+
+
+_FORWARDS: dict = {}
+
+
+def _forward(model):
+    """One jitted eval-mode forward per model (compiled once for every evaluation batch)."""
+    if id(model) not in _FORWARDS:
+        _FORWARDS[id(model)] = jax.jit(lambda v, q, r: model.apply(v, q, r, train=False))
+    return _FORWARDS[id(model)]
 
 
 def score(rel: np.ndarray, batch: dict, source) -> dict:
@@ -105,12 +150,44 @@ def score(rel: np.ndarray, batch: dict, source) -> dict:
     }
 
 
+def evaluate(model, variables, heldout, eval_pairs: int, batch_size: int) -> dict:
+    """Score the model (true and shuffled references) and the baseline on held-out pairs.
+
+    Returns {row: metrics} for rows "model", "model, shuffled ref" and "baseline"; model rows
+    also carry "roc_loss", the mean held-out ROC loss over the evaluation batches.
+    """
+    parts: dict[str, list] = {"model": [], "model, shuffled ref": [], "baseline": []}
+    losses: dict[str, list] = {"model": [], "model, shuffled ref": []}
+    key = jax.random.PRNGKey(0)
+    for start in range(0, eval_pairs, batch_size):
+        batch = stack_records(
+            [heldout[i] for i in range(start, min(start + batch_size, eval_pairs))]
+        )
+        k = jax.random.fold_in(key, start)
+        for name, inputs in (("model", batch), ("model, shuffled ref", shuffle_reference(batch))):
+            rel, loss = predict_relative(model, variables, batch, k, model_batch=inputs)
+            parts[name].append((rel, batch))
+            losses[name].append(loss)
+        parts["baseline"].append((centroid_baseline(batch), batch))
+    results = {}
+    for name, rows in parts.items():
+        rel = np.concatenate([r for r, _ in rows])
+        batch = {k: np.concatenate([b[k] for _, b in rows]) for k in rows[0][1]}
+        results[name] = score(rel, batch, heldout)
+        if name in losses:
+            results[name]["roc_loss"] = float(np.mean(losses[name]))
+    return results
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--minutes", type=float, default=20.0, help="training budget after compile")
+    budget = p.add_mutually_exclusive_group()
+    budget.add_argument("--minutes", type=float, default=20.0, help="training budget after compile")
+    budget.add_argument("--steps", type=int, default=None, help="step budget (no time limit)")
     p.add_argument("--config", default="tiny", help="config module (as train.py --config)")
     p.add_argument("--eval-pairs", type=int, default=64, help="held-out pairs evaluated")
-    p.add_argument("--lr", type=float, default=1e-3, help="constant learning rate")
+    p.add_argument("--lr", type=float, default=LR, help="peak (constant) learning rate")
+    p.add_argument("--warmup", type=int, default=WARMUP_STEPS, help="linear warm-up steps")
     p.add_argument("--workdir", default=None, help="run directory (default: a temp dir)")
     p.add_argument("--quick", action="store_true", help="1 minute, 16 evaluation pairs")
     p.add_argument(
@@ -125,20 +202,28 @@ def main() -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", force=True)
     logging.getLogger("absl").setLevel(logging.WARNING)
     minutes = 1.0 if args.quick else args.minutes
+    steps = None if args.quick else args.steps
     eval_pairs = 16 if args.quick else args.eval_pairs
+    budget = (
+        [f"train.steps={steps}", "train.max_train_seconds=0"]
+        if steps
+        else [
+            "train.steps=1000000",
+            f"train.max_train_seconds={60 * minutes}",
+        ]
+    )
 
     _, cfg = load_experiment(args.config)
     cfg = apply_overrides(
         cfg,
         [
-            "train.steps=1000000",
+            *budget,
             "train.schedule=constant",
-            "train.warmup_steps=0",
+            f"train.warmup_steps={args.warmup}",
             f"train.max_lr={args.lr}",
             f"train.min_lr={args.lr}",
             "train.log_every=20",
             "train.checkpoint_every=1000000",
-            f"train.max_train_seconds={60 * minutes}",
             *FROM_SCRATCH,
         ]
         + args.overrides,
@@ -150,23 +235,13 @@ def main() -> int:
     state = summary["state"]
 
     heldout = open_source(dataclasses.replace(cfg.data, split="heldout"))
-    model = train_lib.build_model(cfg)
-    variables = {"params": state.params, "batch_stats": state.batch_stats}
-    rows = {"model": [], "baseline": []}
-    batch_size = cfg.train.global_batch_size
-    key = jax.random.PRNGKey(0)
-    for start in range(0, eval_pairs, batch_size):
-        idx = range(start, min(start + batch_size, eval_pairs))
-        batch = stack_records([heldout[i] for i in idx])
-        rows["model"].append(
-            (predict_relative(model, variables, batch, jax.random.fold_in(key, start)), batch)
-        )
-        rows["baseline"].append((centroid_baseline(batch), batch))
-    results = {}
-    for name, parts in rows.items():
-        rel = np.concatenate([r for r, _ in parts])
-        batch = {k: np.concatenate([b[k] for _, b in parts]) for k in parts[0][1]}
-        results[name] = score(rel, batch, heldout)
+    results = evaluate(
+        train_lib.build_model(cfg),
+        {"params": state.params, "batch_stats": state.batch_stats},
+        heldout,
+        eval_pairs,
+        cfg.train.global_batch_size,
+    )
 
     logged = [
         json.loads(line)
@@ -180,22 +255,28 @@ def main() -> int:
         "last_tenth": float(np.mean(losses[-k:])),
     }
     syn = cfg.data.synthetic
+    settings = list(FROM_SCRATCH) + args.overrides
     print(
         f"data: {syn.num_objects} objects, crop {cfg.data.crop_size}, views "
         f"{syn.view_angle_min_deg:g}-{syn.view_angle_max_deg:g} deg apart, roll +-"
-        f"{syn.inplane_max_deg:g} deg; unet_lr_scale {cfg.train.unet_lr_scale:g}, freeze_vae "
-        f"{cfg.train.freeze_vae}; settings: {list(FROM_SCRATCH) + args.overrides}"
+        f"{syn.inplane_max_deg:g} deg; lr {args.lr:g} ({args.warmup} warm-up steps), batch "
+        f"{cfg.train.global_batch_size}; settings: {settings}"
     )
     print(
         f"trained {summary['final_step']} steps ({summary.get('stopped_early', 'done')}), "
         f"{train_s:.0f} s incl. compile; mean logged loss over the first tenth "
         f"{loss_curve['first_tenth']:.4f}, last tenth {loss_curve['last_tenth']:.4f}"
     )
-    print(f"{'':10s} {'ADD(S)-0.1d':>11s} {'5deg5cm':>8s} {'rot err deg':>11s} {'trans cm':>8s}")
+    print(f"held-out pairs: {eval_pairs}")
+    print(
+        f"{'':20s} {'ADD(S)-0.1d':>11s} {'5deg5cm':>8s} {'rot err deg':>11s} {'trans cm':>8s} "
+        f"{'ROC loss':>8s}"
+    )
     for name, r in results.items():
+        loss = f"{r['roc_loss']:8.4f}" if "roc_loss" in r else f"{'':8s}"
         print(
-            f"{name:10s} {r['adds_0.1d']:11.3f} {r['5deg5cm']:8.3f} {r['mean_rot_deg']:11.1f} "
-            f"{r['mean_trans_cm']:8.2f}"
+            f"{name:20s} {r['adds_0.1d']:11.3f} {r['5deg5cm']:8.3f} {r['mean_rot_deg']:11.1f} "
+            f"{r['mean_trans_cm']:8.2f} {loss}"
         )
     machine = {
         "platform": platform.platform(),
@@ -209,14 +290,20 @@ def main() -> int:
             {
                 "benchmark": "learn_synthetic",
                 "config": args.config,
-                "minutes": minutes,
+                "minutes": None if steps else minutes,
+                "step_budget": steps,
                 "steps": summary["final_step"],
+                "train_seconds": train_s,
                 "eval_pairs": eval_pairs,
+                "lr": args.lr,
+                "warmup_steps": args.warmup,
                 "final_loss": summary["last_metrics"].get("loss"),
-                "settings": list(FROM_SCRATCH) + args.overrides,
+                "settings": settings,
                 "loss_curve": loss_curve,
                 "machine": machine,
-                **results,
+                "model": results["model"],
+                "model_shuffled_ref": results["model, shuffled ref"],
+                "baseline": results["baseline"],
             }
         )
     )
