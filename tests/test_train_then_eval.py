@@ -35,9 +35,13 @@ MSPD_PX = np.arange(1, 11) * 5.0  # px at a 640-pixel-wide image
 DEGREE_CM = ((5, 5), (10, 5), (15, 5), (10, 10))
 
 
-def _python(script: str, args: list[str], timeout: int) -> subprocess.CompletedProcess:
+def _python(
+    script: str, args: list[str], timeout: int, devices: int = 1
+) -> subprocess.CompletedProcess:
     env = dict(
-        os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=1"
+        os.environ,
+        JAX_PLATFORMS="cpu",
+        XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
     )
     out = subprocess.run(
         [sys.executable, str(REPO / script), *args],
@@ -119,7 +123,8 @@ def test_train_py_checkpoint_evaluated_by_eval_py_writes_every_file_and_numbers_
         "train.compile_cache_dir": str(tmp_path / "xla_cache"),
     }
     sets = [arg for k, v in overrides.items() for arg in ("--set", f"{k}={v}")]
-    _python("train.py", ["--workdir", str(work), *sets], timeout=900)
+    # trained on 2 devices (ZeRO-split optimizer state in the checkpoint), evaluated on 1
+    _python("train.py", ["--workdir", str(work), *sets], timeout=900, devices=2)
     logged = [json.loads(line) for line in (work / "metrics.jsonl").read_text().splitlines()]
     steps = [r for r in logged if "loss" in r]
     assert [r["step"] for r in steps] == [1, 2, 3]

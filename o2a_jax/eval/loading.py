@@ -118,15 +118,29 @@ def _check_against(saved: dict[str, Any], config: ModelConfig, where: str) -> No
 
 
 def _load_workdir(ckpt_dir: Path, model_config: ModelConfig | None) -> LoadedModel:
-    manager = ocp.CheckpointManager(ckpt_dir, item_names=("state", "data", "config"))
+    manager = ocp.CheckpointManager(
+        ckpt_dir,
+        item_names=("state", "config"),
+        item_handlers={
+            "state": ocp.StandardCheckpointHandler(),
+            "config": ocp.JsonCheckpointHandler(),
+        },
+    )
     try:
         step = manager.latest_step()
         if step is None:
             raise FileNotFoundError(f"checkpoint: no complete training step under {ckpt_dir}")
+        # Restore onto this process's first device whatever mesh saved it (a run on 8 devices
+        # with its ZeRO-split optimizer state, evaluated by a 1-device process).
+        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        target = jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
+            manager.item_metadata(step)["state"],
+        )
         out = manager.restore(
             step,
             args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(), config=ocp.args.JsonRestore()
+                state=ocp.args.StandardRestore(target), config=ocp.args.JsonRestore()
             ),
         )
     finally:
