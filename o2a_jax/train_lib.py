@@ -300,9 +300,10 @@ def apply_gradients(
 ) -> tuple[TrainState, dict]:
     """The optax update from replicated `device_gradients` outputs (global view, GSPMD).
 
-    Runs outside `shard_map`. With `shard_optimizer_state` (ZeRO-1) the moments are split over
-    `data` (parallel.zero_sharding) and XLA's partitioner runs their update on each device's
-    slice, slicing the replicated gradient locally. A non-finite loss or
+    Runs outside `shard_map`. With `shard_optimizer_state` the moments are split over `data`
+    (parallel.zero_sharding) and so are the gradients (reduce-scattered by `device_gradients`
+    on more than one device), so XLA's partitioner runs the update on each device's slice and
+    all-gathers the new parameters (replicated). A non-finite loss or
     gradient norm skips the whole update (params, batch_stats and opt_state unchanged,
     selected with `jnp.where`) and counts it. The new state has the layout of
     `state_shardings(state, mesh, shard_optimizer_state)`.
@@ -313,15 +314,14 @@ def apply_gradients(
       candidate), skipped (0/1), consecutive_skips.
     """
     grad_norm = optax.tree.norm(grads)
-    params = state.params
-    updates, opt_state = optimizer.update(grads, state.opt_state, params)
-    new_params = optax.apply_updates(params, updates)
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    new_params = optax.apply_updates(state.params, updates)
 
     ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
     keep = functools.partial(jax.tree.map, lambda new, old: jnp.where(ok, new, old))
     new_state = TrainState(
         step=state.step + 1,
-        params=keep(new_params, params),
+        params=keep(new_params, state.params),
         batch_stats=keep(batch_stats, state.batch_stats),
         opt_state=keep(opt_state, state.opt_state),
         skipped=state.skipped + (~ok).astype(jnp.int32),
