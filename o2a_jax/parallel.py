@@ -2,9 +2,10 @@
 
 One mesh axis, `data`, spans every device of every process. Parameters and BatchNorm statistics
 are replicated, the batch is split along its leading axis, and the optimizer state is either
-replicated or sharded over `data` (`zero_sharding`, ZeRO stage 1: each device keeps 1 / N of
-every AdamW moment). `data_parallel(fn, mesh)` runs `fn(state, batch, rng)` per device under
-`jax.shard_map` (pmap semantics) inside the caller's `jax.jit`.
+replicated or sharded over `data` (`zero_sharding`, ZeRO stage 2: each device keeps 1 / N of
+every AdamW moment and of the reduce-scattered gradient). `data_parallel(fn, mesh)` runs
+`fn(state, batch, rng)` per device under `jax.shard_map` (pmap semantics) inside the caller's
+`jax.jit`.
 
 Gradient rule (measured trap, see /work/shared/reference/README.md): under shard_map's default
 `check_vma`, the gradient of a replicated (axis-invariant) parameter comes out already summed over
@@ -57,9 +58,9 @@ def sharded_spec(shape: tuple[int, ...], num_devices: int) -> P:
 def zero_sharding(tree: Any, mesh: Mesh) -> Any:
     """Per-leaf NamedShardings that split every leaf of `tree` over `data` (`sharded_spec`).
 
-    `tree` holds arrays or ShapeDtypeStructs. Used for the optimizer state (ZeRO stage 1): each
-    device stores and updates 1 / N of the AdamW moments; XLA slices the replicated gradient
-    locally and all-gathers the parameter update.
+    `tree` holds arrays or ShapeDtypeStructs. Used for the optimizer state and gradients (ZeRO
+    stage 2): each device stores and updates 1 / N of the AdamW moments from its slice of the
+    reduce-scattered gradient (`reduce_scatter_gradient`); the new parameters are all-gathered.
     """
     return jax.tree.map(lambda x: NamedSharding(mesh, sharded_spec(x.shape, mesh.size)), tree)
 

@@ -57,7 +57,7 @@ class TrainState:
     """Training state. `step` counts batches consumed (skipped updates included).
 
     Everything is replicated over `data` except, with `train.shard_optimizer_state`, the
-    optimizer state (ZeRO stage 1, `state_shardings`).
+    optimizer state (ZeRO stage 2, `state_shardings`).
     """
 
     step: jax.Array  # () int32
