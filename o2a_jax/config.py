@@ -111,31 +111,64 @@ def _parse_value(raw: str) -> Any:
 
 
 def apply_overrides(cfg: Any, overrides: list[str] | tuple[str, ...]) -> Any:
-    """Return `cfg` with `key.sub=value` overrides applied (values parsed as JSON, else str)."""
+    """Return `cfg` with `key.sub=value` overrides applied (values parsed as JSON, else str).
+
+    All overrides are applied together: each config dataclass is rebuilt once with every
+    field of it that an override names, and only then validated, so fields that must change
+    together (a model width and the widths derived from it) can be set in one call. A later
+    override of the same key wins.
+    """
+    tree: dict[str, Any] = {}
     for item in overrides:
         if "=" not in item:
             raise ConfigError(f"override {item!r} is not of the form key=value")
         key, raw = item.split("=", 1)
-        cfg = _replace_path(cfg, key.strip().split("."), _parse_value(raw.strip()), key.strip())
-    return cfg
+        key = key.strip()
+        path = key.split(".")
+        node = tree
+        for i, name in enumerate(path[:-1]):
+            child = node.setdefault(name, {})
+            if isinstance(child, _Leaf):
+                raise ConfigError(
+                    f"config key '{key}': '{'.'.join(path[: i + 1])}' is also set as a whole"
+                )
+            node = child
+        if isinstance(node.get(path[-1]), dict):
+            raise ConfigError(f"config key '{key}': its fields are also set one by one")
+        node[path[-1]] = _Leaf(_parse_value(raw.strip()), key)
+    return _apply_tree(cfg, tree, "")
 
 
-def _replace_path(obj: Any, path: list[str], value: Any, full_key: str) -> Any:
+@dataclasses.dataclass(frozen=True)
+class _Leaf:
+    """One override's parsed value and the key it was given as."""
+
+    value: Any
+    key: str
+
+
+def _apply_tree(obj: Any, tree: dict[str, Any], prefix: str) -> Any:
+    """`obj` with the overrides in `tree` ({field: _Leaf | subtree}) applied, validated once."""
     if not dataclasses.is_dataclass(obj):
-        raise ConfigError(f"config key '{full_key}': '{path[0]}' is below a non-config value")
-    names = {f.name for f in dataclasses.fields(obj)}
-    head = path[0]
-    if head not in names:
+        first = next(iter(tree))
         raise ConfigError(
-            f"unknown config key '{full_key}' ('{head}' not in {type(obj).__name__}: "
-            f"{sorted(names)})"
+            f"config key '{prefix}{first}': '{prefix.rstrip('.')}' is not a config section"
         )
+    names = {f.name for f in dataclasses.fields(obj)}
     hints = _field_types(type(obj))
-    if len(path) == 1:
-        new = _coerce(value, hints[head], full_key)
-    else:
-        new = _replace_path(getattr(obj, head), path[1:], value, full_key)
-    out = dataclasses.replace(obj, **{head: new})
+    changes = {}
+    for head, sub in tree.items():
+        full = sub.key if isinstance(sub, _Leaf) else prefix + head
+        if head not in names:
+            raise ConfigError(
+                f"unknown config key '{full}' ('{head}' not in {type(obj).__name__}: "
+                f"{sorted(names)})"
+            )
+        if isinstance(sub, _Leaf):
+            changes[head] = _coerce(sub.value, hints[head], sub.key)
+        else:
+            changes[head] = _apply_tree(getattr(obj, head), sub, f"{prefix}{head}.")
+    out = dataclasses.replace(obj, **changes)
     validate = getattr(out, "validate", None)
     if callable(validate):
         validate()

@@ -40,3 +40,40 @@ def test_wrong_type_is_an_error_naming_the_key():
 def test_json_round_trip():
     cfg = apply_overrides(_Outer(), ["inner.name=sgd"])
     assert from_dict(_Outer, to_dict(cfg)) == cfg
+
+
+@dataclasses.dataclass(frozen=True)
+class _Linked:
+    """Two fields that must agree (as a model width and a width derived from it)."""
+
+    width: int = 32
+    derived: int = 64
+
+    def __post_init__(self):
+        if self.derived != 2 * self.width:
+            raise ConfigError(f"derived {self.derived} must be 2 * width {self.width}")
+
+
+@dataclasses.dataclass(frozen=True)
+class _Holder:
+    linked: _Linked = _Linked()
+    steps: int = 1
+
+
+def test_overrides_that_must_change_together_apply_in_one_call():
+    cfg = apply_overrides(_Holder(), ["linked.width=48", "steps=3", "linked.derived=96"])
+    assert (cfg.linked.width, cfg.linked.derived, cfg.steps) == (48, 96, 3)
+    # one of them alone leaves the section inconsistent: the section's own check says so
+    with pytest.raises(ConfigError, match="must be 2 \\* width 48"):
+        apply_overrides(_Holder(), ["linked.width=48"])
+
+
+def test_later_override_of_the_same_key_wins():
+    assert apply_overrides(_Outer(), ["steps=3", "steps=5"]).steps == 5
+
+
+def test_setting_a_section_and_its_field_is_an_error():
+    with pytest.raises(ConfigError, match="inner"):
+        apply_overrides(_Outer(), ['inner={"lr": 0.1}', "inner.lr=0.2"])
+    with pytest.raises(ConfigError, match="steps.x"):
+        apply_overrides(_Outer(), ["steps.x=1"])
