@@ -1,10 +1,11 @@
 """Does it learn? Train from scratch on synthetic pairs for a time or step budget, then evaluate.
 
-Training: `python train.py`'s library on the chosen config (default `tiny`) with a constant
-learning rate (after `--warmup` linear warm-up steps) for `--minutes` of training after the
-first compile, or for exactly `--steps` steps (no time limit: use it to compare settings on a
-machine whose speed varies). Evaluation: held-out synthetic objects (split "heldout", disjoint
-from the training objects); the predicted query ROC is turned back into reference-camera points
+Training: `python train.py`'s library on the chosen config (default `configs/learn`: its
+docstring gives the model, the from-scratch settings and the pairs) with a constant learning
+rate (after `--warmup` linear warm-up steps) for `--minutes` of training after the first
+compile, or for exactly `--steps` steps (no time limit: use it to compare settings on a machine
+whose speed varies). Evaluation: held-out synthetic objects (split "heldout", disjoint from the
+training objects); the predicted query ROC is turned back into reference-camera points
 (`roc_to_points`) and matched to the query point map with RANSAC-Umeyama
 (o2a_jax.geometry.ransac); the scored pose is `T_rel_hat T_ref` (EVALUATION 1.3). Metrics:
 ADD(S)-0.1d recall, 5 deg 5 cm accuracy, mean rotation and translation error, and the held-out
@@ -14,21 +15,25 @@ in its evaluation batch, everything else stays the pair's own), which shows whet
 uses the reference at all; and the trivial baseline (identity relative rotation + centroid
 translation).
 
-From-scratch settings (`FROM_SCRATCH`, applied before `--set`): the official recipe fine-tunes
-a pretrained SD-1.5 VAE + UNet (VAE frozen, UNet lr x 0.01); from random weights a frozen VAE
-would leave the query only a random 4-channel latent at 1/8 scale and the UNet (which carries
-the cross-attention to the reference) would barely move, so here both train at the full rate.
-300 objects; views at most 60 deg apart with +-30 deg camera roll (the default 20-150 deg /
-+-45 deg pairs are far harder than a 20-minute CPU budget can show).
+Measured with the defaults (`python benchmarks/learn_synthetic.py`: configs/learn, batch 8,
+lr 1e-3, 20 minutes = 3165 steps after a 100 s compile, 2-core AMD EPYC CPU, 128 held-out pairs):
+                      ADD(S)-0.1d  5deg5cm  rot err deg  trans cm  ROC loss
+  model                     0.680    0.188         14.5      1.03    0.0219
+  model, shuffled ref       0.039    0.008         46.4      3.00    0.0722
+  baseline                  0.398    0.094         32.0      0.40
+The training loss fell from 0.055 (first tenth) to 0.030 (last tenth) and was still falling.
+At a constant learning rate the end point varies: a `--steps 3000` run of the same config gave
+ADD(S)-0.1d 0.430, 5deg5cm 0.102, 14.8 deg, 1.53 cm (still above the baseline on all three).
+What did not learn in the same budget (the model's map stays the query-independent mean map,
+at or above the baseline's rotation error): views up to 60 deg apart with +-30 deg roll
+(cluttered scenes, `tiny`, 3200 steps: 48.5 vs 45.1 deg) and views up to 30 deg apart with
++-60 deg roll (clean scenes, configs/learn, 3000 steps: 53.2 vs 50.2 deg). With the relative
+rotation set to none (same view, no roll) the same model reaches a loss of 0.02 in 600 steps,
+so the network reads the query geometry quickly; learning to take a large relative rotation
+from one reference is what needs the longer runs of the real recipe.
 
-Measured (tiny, 64 px, batch 8, lr 1e-3, 2-core CPU, `--steps 3200`, 64 held-out pairs): the
-model uses the reference (held-out ROC loss 0.082 vs 0.088 with shuffled references; ADD(S)-0.1d
-0.17 vs 0.13) but does not yet beat the baseline (ADD(S)-0.1d 0.23, 45 deg, 1.3 cm vs the
-model's 48 deg, 2.4 cm): it learns the position prior plus a reference-dependent translation,
-not the relative rotation.
-
-usage: python benchmarks/learn_synthetic.py [--minutes 20 | --steps N] [--config tiny]
-         [--eval-pairs 64] [--lr 1e-3] [--warmup 0] [--workdir DIR] [--quick]
+usage: python benchmarks/learn_synthetic.py [--minutes 20 | --steps N] [--config configs/learn]
+         [--eval-pairs 128] [--lr 1e-3] [--warmup 0] [--workdir DIR] [--quick]
          [--set KEY=VALUE ...]
 Prints a table, the machine, then one JSON object as the last line.
 """
@@ -68,14 +73,6 @@ MODEL_POINTS = 500
 REFERENCE_INPUTS = ("ref_rgb", "ref_roc", "ref_mask")
 LR = 1e-3
 WARMUP_STEPS = 0
-FROM_SCRATCH = (
-    "train.unet_lr_scale=1.0",
-    "train.freeze_vae=false",
-    "data.synthetic.num_objects=300",
-    "data.synthetic.view_angle_min_deg=0",
-    "data.synthetic.view_angle_max_deg=60",
-    "data.synthetic.inplane_max_deg=30",
-)
 
 
 def centroid_baseline(batch: dict) -> np.ndarray:
@@ -184,8 +181,8 @@ def main() -> int:
     budget = p.add_mutually_exclusive_group()
     budget.add_argument("--minutes", type=float, default=20.0, help="training budget after compile")
     budget.add_argument("--steps", type=int, default=None, help="step budget (no time limit)")
-    p.add_argument("--config", default="tiny", help="config module (as train.py --config)")
-    p.add_argument("--eval-pairs", type=int, default=64, help="held-out pairs evaluated")
+    p.add_argument("--config", default="configs/learn", help="config module (as train.py --config)")
+    p.add_argument("--eval-pairs", type=int, default=128, help="held-out pairs evaluated")
     p.add_argument("--lr", type=float, default=LR, help="peak (constant) learning rate")
     p.add_argument("--warmup", type=int, default=WARMUP_STEPS, help="linear warm-up steps")
     p.add_argument("--workdir", default=None, help="run directory (default: a temp dir)")
@@ -224,7 +221,6 @@ def main() -> int:
             f"train.min_lr={args.lr}",
             "train.log_every=20",
             "train.checkpoint_every=1000000",
-            *FROM_SCRATCH,
         ]
         + args.overrides,
     )
@@ -255,12 +251,12 @@ def main() -> int:
         "last_tenth": float(np.mean(losses[-k:])),
     }
     syn = cfg.data.synthetic
-    settings = list(FROM_SCRATCH) + args.overrides
+    settings = args.overrides
     print(
         f"data: {syn.num_objects} objects, crop {cfg.data.crop_size}, views "
         f"{syn.view_angle_min_deg:g}-{syn.view_angle_max_deg:g} deg apart, roll +-"
         f"{syn.inplane_max_deg:g} deg; lr {args.lr:g} ({args.warmup} warm-up steps), batch "
-        f"{cfg.train.global_batch_size}; settings: {settings}"
+        f"{cfg.train.global_batch_size}; --set overrides: {settings}"
     )
     print(
         f"trained {summary['final_step']} steps ({summary.get('stopped_early', 'done')}), "
