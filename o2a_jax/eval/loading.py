@@ -122,7 +122,7 @@ def _load_workdir(ckpt_dir: Path, model_config: ModelConfig | None) -> LoadedMod
         ckpt_dir,
         item_names=("state", "config"),
         item_handlers={
-            "state": ocp.StandardCheckpointHandler(),
+            "state": ocp.PyTreeCheckpointHandler(),
             "config": ocp.JsonCheckpointHandler(),
         },
     )
@@ -130,17 +130,27 @@ def _load_workdir(ckpt_dir: Path, model_config: ModelConfig | None) -> LoadedMod
         step = manager.latest_step()
         if step is None:
             raise FileNotFoundError(f"checkpoint: no complete training step under {ckpt_dir}")
-        # Restore onto this process's first device whatever mesh saved it (a run on 8 devices
-        # with its ZeRO-split optimizer state, evaluated by a 1-device process).
+        # Only params and batch_stats are read (partial restore): the optimizer moments are
+        # twice the parameters (7 GB for sd15). They go onto this process's first device
+        # whatever mesh saved them (a run on 8 devices evaluated by a 1-device process).
+        saved = manager.item_metadata(step)["state"]
+        saved = getattr(saved, "tree", saved)["train"]
+        wanted = {"train": {k: saved[k] for k in ("params", "batch_stats") if saved.get(k)}}
         device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
         target = jax.tree.map(
-            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
-            manager.item_metadata(step)["state"],
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), wanted
         )
         out = manager.restore(
             step,
             args=ocp.args.Composite(
-                state=ocp.args.StandardRestore(target), config=ocp.args.JsonRestore()
+                state=ocp.args.PyTreeRestore(
+                    item=target,
+                    restore_args=jax.tree.map(
+                        lambda _: ocp.ArrayRestoreArgs(sharding=device), target
+                    ),
+                    partial_restore=True,
+                ),
+                config=ocp.args.JsonRestore(),
             ),
         )
     finally:
