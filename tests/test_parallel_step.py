@@ -282,10 +282,14 @@ def test_sharded_update_with_accumulation_matches_the_replicated_one():
                 state, parallel.host_to_global(_variant(20 + i), mesh4), jax.random.PRNGKey(i)
             )
         results[zero] = jax.tree.map(np.asarray, (state.params, state.opt_state))
+    # Float32 sums in another order (reduce-scatter vs all-reduce, and XLA:CPU's collectives add
+    # in arrival order) differ by ~eps x the sum of |terms|, so an element that is a small
+    # difference of large terms needs an absolute bound on the scale of its leaf.
     for got, want in zip(
         jax.tree.leaves(results[True]), jax.tree.leaves(results[False]), strict=True
     ):
-        np.testing.assert_allclose(got, want, rtol=2e-5, atol=1e-8)
+        scale = float(np.max(np.abs(want))) if want.size else 0.0
+        np.testing.assert_allclose(got, want, rtol=2e-5, atol=2e-5 * scale + 1e-12)
 
 
 def test_sharded_spec_splits_the_largest_divisible_axis():
