@@ -15,6 +15,7 @@ import argparse
 import logging
 import sys
 
+from o2a_jax import host_memory
 from o2a_jax.eval.loading import load_experiment_config
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
 from o2a_jax.eval.protocols import get_protocol, known_protocols
@@ -73,4 +74,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    host_memory.reexec_with_huge_pages()  # once, before any XLA buffer exists
     sys.exit(main())

@@ -16,6 +16,7 @@ import os
 import sys
 from pathlib import Path
 
+from o2a_jax import host_memory
 from o2a_jax.config import ConfigError, apply_overrides
 from o2a_jax.train_config import load_experiment
 
@@ -125,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"config error: {err}", file=sys.stderr)
         return 2
 
+    logging.info("%s", host_memory.describe())
     import jax  # after flags: distributed init must precede any device query
 
     if args.coordinator or args.num_processes:
@@ -161,4 +163,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    host_memory.reexec_with_huge_pages()  # once, before any XLA buffer exists
     sys.exit(main())

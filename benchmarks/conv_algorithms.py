@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from o2a_jax import host_memory
 from o2a_jax.nn import conv
 from o2a_jax.nn.winograd import winograd_conv3x3
 
@@ -166,6 +167,7 @@ def main() -> None:
         "jax": jax.__version__,
         "device": str(jax.devices()[0]),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "host_memory": host_memory.describe(),
         "load_avg": [round(v, 2) for v in os.getloadavg()],
     }
     print()
@@ -175,4 +177,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    host_memory.reexec_with_huge_pages()  # once, before any XLA buffer exists
     main()

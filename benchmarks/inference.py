@@ -29,6 +29,7 @@ import time
 import jax
 import numpy as np
 
+from o2a_jax import host_memory
 from o2a_jax.data.synthetic.config import SyntheticConfig
 from o2a_jax.data.synthetic.generator import SyntheticPairSource
 from o2a_jax.estimator import Frame, PoseEstimator
@@ -186,6 +187,7 @@ def main() -> None:
     )
     machine = {
         "platform": platform.platform(),
+        "host_memory": host_memory.describe(),
         "cpu_count": os.cpu_count(),
         "jax": jax.__version__,
         "device": str(jax.devices()[0]),
@@ -207,4 +209,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    host_memory.reexec_with_huge_pages()  # once, before any XLA buffer exists
     main()

@@ -58,7 +58,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from o2a_jax import train_lib  # noqa: E402
+from o2a_jax import host_memory, train_lib  # noqa: E402
 from o2a_jax.config import apply_overrides  # noqa: E402
 from o2a_jax.data.loader import open_source  # noqa: E402
 from o2a_jax.data.record import stack_records  # noqa: E402
@@ -276,6 +276,7 @@ def main() -> int:
         )
     machine = {
         "platform": platform.platform(),
+        "host_memory": host_memory.describe(),
         "cpus": os.cpu_count(),
         "jax": jax.__version__,
         "device": str(jax.devices()[0]),
@@ -307,4 +308,5 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    host_memory.reexec_with_huge_pages()  # once, before any XLA buffer exists
     sys.exit(main())

@@ -19,6 +19,8 @@ here. That file records an Intel Xeon with AVX-512/AMX; compare the CPU model pr
 The machine is shared, so every timed call also records its CPU time (getrusage, all threads of
 this process) and the CPU time other processes used meanwhile (/proc/stat busy time minus ours,
 in cores). XLA flags: whatever XLA_FLAGS holds when this starts (none needed; printed).
+Like train.py and eval.py it first re-executes itself with glibc's huge-page tunable
+(o2a_jax.host_memory; ~10-25% faster here); `O2A_HUGE_PAGES=0` times the process without it.
 Prints a table, the machine, then one JSON object as the last line.
 """
 
@@ -35,6 +37,7 @@ import time
 import jax
 import numpy as np
 
+from o2a_jax import host_memory
 from o2a_jax.models.config import sd15
 from o2a_jax.models.one2any import One2Any
 from o2a_jax.models.structure import host_init
@@ -220,6 +223,7 @@ def main() -> None:
         "jax": jax.__version__,
         "device": str(jax.devices()[0]),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "host_memory": host_memory.describe(),
         "load_avg_before": [round(v, 2) for v in load_before],
         "load_avg_after": [round(v, 2) for v in os.getloadavg()],
     }
@@ -247,4 +251,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    host_memory.reexec_with_huge_pages()  # once, before any XLA buffer exists
     main()

@@ -30,6 +30,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from o2a_jax import host_memory
+
 REPO = Path(__file__).resolve().parents[1]
 GIB = 1024**3
 # XLA:CPU's default scheduler orders the step for thread concurrency and starts the
@@ -287,4 +289,5 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    host_memory.reexec_with_huge_pages()  # once, before any XLA buffer exists
     sys.exit(main())

@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from o2a_jax import host_memory
 from o2a_jax.convert.formats import load_state_dict
 from o2a_jax.convert.torch_layout import torch_state_dict_to_flax
 from o2a_jax.models.config import PRESETS, ModelConfig, preset
@@ -142,4 +143,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    host_memory.reexec_with_huge_pages()  # once, before any XLA buffer exists
     sys.exit(main())
