@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from o2a_jax import host_memory
-from o2a_jax.config import ConfigError, apply_overrides
+from o2a_jax.config import ConfigError, add_override_flag, apply_overrides
 from o2a_jax.train_config import load_experiment
 
 
@@ -32,15 +32,7 @@ def _parser() -> argparse.ArgumentParser:
         help="config module: a path like configs/tiny[.py] or a name in configs/; it "
         "defines get_config() -> ExperimentConfig",
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config field, e.g. train.steps=100 or model.dtype=bfloat16 "
-        "(repeatable; values parsed as JSON, else as strings)",
-    )
+    add_override_flag(p, "train.steps=100 or model.dtype=bfloat16")
     p.add_argument(
         "--workdir",
         default=None,

@@ -59,7 +59,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from o2a_jax import host_memory, train_lib  # noqa: E402
-from o2a_jax.config import apply_overrides  # noqa: E402
+from o2a_jax.config import add_override_flag, apply_overrides  # noqa: E402
 from o2a_jax.data.loader import open_source  # noqa: E402
 from o2a_jax.data.record import stack_records  # noqa: E402
 from o2a_jax.geometry.ransac import batched_ransac_umeyama  # noqa: E402
@@ -187,14 +187,7 @@ def main() -> int:
     p.add_argument("--warmup", type=int, default=WARMUP_STEPS, help="linear warm-up steps")
     p.add_argument("--workdir", default=None, help="run directory (default: a temp dir)")
     p.add_argument("--quick", action="store_true", help="1 minute, 16 evaluation pairs")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config override, as train.py --set (repeatable)",
-    )
+    add_override_flag(p)
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", force=True)
     logging.getLogger("absl").setLevel(logging.WARNING)

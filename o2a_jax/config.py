@@ -8,6 +8,7 @@ give the JSON form that is saved into every checkpoint.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import types
@@ -108,6 +109,20 @@ def _parse_value(raw: str) -> Any:
         return json.loads(raw)
     except json.JSONDecodeError:
         return raw  # bare strings such as bfloat16 or a path
+
+
+def add_override_flag(parser: argparse.ArgumentParser, example: str = "train.steps=100") -> None:
+    """Add the repeatable `--set KEY=VALUE` flag (into `args.overrides`) that `apply_overrides`
+    takes, so every command spells and documents config overrides the same way."""
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=f"override a config field, e.g. {example} (repeatable; values parsed as JSON, "
+        "else as strings; all overrides are applied together, then validated)",
+    )
 
 
 def apply_overrides(cfg: Any, overrides: list[str] | tuple[str, ...]) -> Any:

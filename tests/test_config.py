@@ -1,10 +1,11 @@
 """Config overrides: typed, validated, unknown keys rejected (no silent new keys)."""
 
+import argparse
 import dataclasses
 
 import pytest
 
-from o2a_jax.config import ConfigError, apply_overrides, from_dict, to_dict
+from o2a_jax.config import ConfigError, add_override_flag, apply_overrides, from_dict, to_dict
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,3 +78,13 @@ def test_setting_a_section_and_its_field_is_an_error():
         apply_overrides(_Outer(), ['inner={"lr": 0.1}', "inner.lr=0.2"])
     with pytest.raises(ConfigError, match="steps.x"):
         apply_overrides(_Outer(), ["steps.x=1"])
+
+
+def test_the_shared_set_flag_collects_repeated_overrides_in_order():
+    parser = argparse.ArgumentParser()
+    add_override_flag(parser)
+    args = parser.parse_args(["--set", "steps=3", "--set", "inner.name=sgd", "--set", "steps=4"])
+    assert args.overrides == ["steps=3", "inner.name=sgd", "steps=4"]
+    cfg = apply_overrides(_Outer(), args.overrides)
+    assert cfg.steps == 4 and cfg.inner.name == "sgd"
+    assert parser.parse_args([]).overrides == []

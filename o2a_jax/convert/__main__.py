@@ -31,7 +31,7 @@ import sys
 import time
 from pathlib import Path
 
-from o2a_jax.config import apply_overrides, from_dict
+from o2a_jax.config import add_override_flag, apply_overrides, from_dict
 from o2a_jax.convert import checkpoint, formats, pipeline
 from o2a_jax.models.config import PRESETS, ModelConfig, preset
 
@@ -76,7 +76,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--input-unet", help="diffusers only: the UNet file")
     p.add_argument("--out", required=True, help="new checkpoint directory, or a weight file")
     p.add_argument("--config", help="preset name or JSON file (required with --from)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    add_override_flag(p, "unet_model_channels=64 (a model config field)")
     p.add_argument("--ignore-prefix", action="append", default=[], metavar="P")
     p.add_argument("--seed", type=int, default=0, help="init seed of the non-SD parts")
     return p
