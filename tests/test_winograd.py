@@ -25,6 +25,7 @@ from o2a_jax.convert.torch_layout import torch_state_dict_to_flax
 from o2a_jax.models.config import ModelConfig
 from o2a_jax.models.one2any import One2Any
 from o2a_jax.nn import conv as conv_module
+from o2a_jax.nn import winograd
 from o2a_jax.nn.winograd import transform_matrices, winograd_conv3x3
 
 RNG = np.random.default_rng(7)
@@ -252,3 +253,20 @@ def test_conv2d_winograd_path_uses_xla_convolution_gradients(monkeypatch):
         np.testing.assert_array_equal(g, w)  # the same XLA computation
     y = jax.jit(lambda x, k: conv_module.conv2d_nhwc(x, k, 1, pads))(x, k)
     assert _rel_l2(y, _direct(x, k, pads)) <= F32_BOUND[2]
+
+
+def test_default_chunks_hold_4_mib_or_twice_a_larger_transformed_kernel():
+    """Hand-derived plans: a chunk of R tile rows holds 36 R tw Cin floats (F(4): n = 6)."""
+    # 192 x 192, 128 -> 128: kernel 36 x 128 x 128 x 4 B = 2.36 MB < 4 MiB, so 4 MiB chunks:
+    # 4 MiB / (36 x 48 x 128 x 4 B) = 4.7 -> 4 tile rows, 12 chunks per image.
+    assert winograd.chunk_plan(192, 192, 128, 128, 4) == (4, 12)
+    # 192 x 192, 64 -> 64: 4 MiB / (36 x 48 x 64 x 4 B) = 9.5 -> 9 rows, 6 chunks, balanced to 8.
+    assert winograd.chunk_plan(192, 192, 64, 64, 4) == (8, 6)
+    # 96 x 96, 256 -> 256: kernel 9.4 MB > 4 MiB: 2 x 9.4 MB / (36 x 24 x 256 x 4 B) = 21.3 rows
+    # of 24 -> 2 chunks of 12.
+    assert winograd.chunk_plan(96, 96, 256, 256, 4) == (12, 2)
+    # 48 x 48, 512 -> 512: kernel 37.7 MB, twice that over 36 x 12 x 512 x 4 B = 85 rows, more
+    # than the 12 tile rows: one chunk per image (the kernel is read once per image).
+    assert winograd.chunk_plan(48, 48, 512, 512, 4) == (12, 1)
+    # An explicit budget is used as given (1 byte: one tile row per chunk).
+    assert winograd.chunk_plan(192, 192, 128, 128, 4, chunk_bytes=1) == (1, 48)

@@ -18,13 +18,19 @@ transform is small-integer adds on the activations; every transform is written o
 linear combinations of strided slices, which XLA fuses into elementwise loops.
 
 Layout for XLA:CPU (measured, benchmarks/conv_algorithms.py): the map is processed in chunks of
-whole tile rows of one image (`lax.map`), each with about `chunk_bytes` (default 4 MiB) of
-transformed input, so the transformed tiles and products stay in cache; one pass over the whole
-map made F(2x2) slower than XLA's convolution at 192 x 192 x 128 (the 4x larger transformed
-input goes through DRAM, and buffers above 32 MB are page-faulted afresh on every call). The
-(m + 2)^2 matmuls are separate `dot_general`s rather than one batched dot over a stacked
-array: stacking costs one more copy, and one stacked transformed kernel (36 Cin O floats for
-F(4x4), 38 MB at 512 -> 512) is such a page-faulted buffer (F(4x4) at 192 x 192 x 128: 52 ms
+whole tile rows of one image (`lax.map`), each with about `chunk_bytes` of transformed input
+(default: 4 MiB, or twice the transformed kernel's n * n * Cin * O floats where the kernel alone
+is more than 4 MiB), so the transformed tiles and products stay in cache while every chunk's
+matmuls read the transformed kernel once: with 4 MiB chunks at 48 x 48, 512 -> 512 (a 38 MB
+transformed kernel, four tile rows per chunk) the kernel reads dominated, and the default rule
+took that conv at batch 4 from 157-166 to 100-115 ms (2-core EPYC, huge pages; at 96 x 96 x 256
+and 192 x 192 x 192 the same time within noise; at 192 x 192 x 128, whose 2.4 MB kernel stays
+under the floor, 4.7 MB chunks measured slower than 4 MiB ones: 220 vs 178 ms); one pass over
+the whole map made F(2x2) slower than XLA's convolution at 192 x 192 x 128 (the 4x larger
+transformed input goes through DRAM, and buffers above 32 MB are page-faulted afresh on every
+call). The (m + 2)^2 matmuls are separate `dot_general`s rather than one batched dot over a
+stacked array: stacking costs one more copy, and one stacked transformed kernel (36 Cin O floats
+for F(4x4), 38 MB at 512 -> 512) is such a page-faulted buffer (F(4x4) at 192 x 192 x 128: 52 ms
 separate vs 62 ms stacked).
 
 Precision (the policy of `o2a_jax.nn.conv`): x and kernel arrive in the compute dtype; both
@@ -55,7 +61,8 @@ TILES = (2, 4)
 # 2 gives a 1.5x smaller float32 error (measured: 2.1e-6 vs 3.2e-6 relative L2 at 48 x 48,
 # 256 -> 64) at the same speed; Barabasz et al. (2020) study such choices.
 _POINTS = {2: (0, 1, -1), 4: (0, 1, -1, Fraction(1, 2), -2)}
-CHUNK_BYTES = 4 << 20
+CHUNK_BYTES = 4 << 20  # transformed input per chunk, unless the transformed kernel is larger:
+KERNEL_REUSE = 2  # then this many times the transformed kernel's bytes
 
 
 def _evaluation(points: tuple[int | Fraction, ...], k: int) -> list[list[Fraction]]:
@@ -166,12 +173,27 @@ def _chunk_rows(th: int, tw: int, n: int, cin: int, budget_bytes: int) -> tuple[
     return -(-th // count), count
 
 
+def chunk_plan(
+    ho: int, wo: int, cin: int, cout: int, tile: int, chunk_bytes: int | None = None
+) -> tuple[int, int]:
+    """(tile rows per chunk, chunks per image) for an (ho, wo) output map, Cin -> O, F(tile).
+
+    chunk_bytes None: CHUNK_BYTES, or KERNEL_REUSE x the transformed kernel's bytes where the
+    kernel alone is larger than CHUNK_BYTES (module docstring: measurements).
+    """
+    n = tile + 2
+    if chunk_bytes is None:
+        kernel_bytes = 4 * n * n * cin * cout
+        chunk_bytes = KERNEL_REUSE * kernel_bytes if kernel_bytes > CHUNK_BYTES else CHUNK_BYTES
+    return _chunk_rows(-(-ho // tile), -(-wo // tile), n, cin, chunk_bytes)
+
+
 def winograd_conv3x3(
     x: jax.Array,
     kernel: jax.Array,
     padding: tuple[tuple[int, int], tuple[int, int]],
     tile: int = 2,
-    chunk_bytes: int = CHUNK_BYTES,
+    chunk_bytes: int | None = None,
 ) -> jax.Array:
     """3 x 3 stride-1 cross-correlation by Winograd F(tile x tile, 3 x 3).
 
@@ -181,7 +203,8 @@ def winograd_conv3x3(
       padding: explicit zero padding ((top, bottom), (left, right)), non-negative.
       tile: output block side m, 2 or 4 (see the module docstring for accuracy).
       chunk_bytes: the map is processed in chunks of whole tile rows of one image, each with
-        about this many bytes of transformed input (module docstring: why).
+        about this many bytes of transformed input; None: the rule of `chunk_plan` (module
+        docstring: why).
 
     Returns:
       (B, H', W', O) float32, H' = H + top + bottom - 2, W' = W + left + right - 2; equal to
@@ -193,8 +216,8 @@ def winograd_conv3x3(
     m, n = tile, tile + 2
     b, h, w, cin = x.shape
     cout = kernel.shape[3]
-    th, tw = -(-ho // m), -(-wo // m)
-    rows, count = _chunk_rows(th, tw, n, cin, chunk_bytes)
+    tw = -(-wo // m)
+    rows, count = chunk_plan(ho, wo, cin, cout, tile, chunk_bytes)
     cdtype = jnp.result_type(x.dtype, kernel.dtype)
     # Zero rows/columns beyond the true padding complete the last tiles and chunks; cropped.
     xp = jnp.pad(
