@@ -20,7 +20,8 @@ The machine is shared, so every timed call also records its CPU time (getrusage,
 this process) and the CPU time other processes used meanwhile (/proc/stat busy time minus ours,
 in cores). XLA flags: whatever XLA_FLAGS holds when this starts (none needed; printed).
 Like train.py and eval.py it first re-executes itself with glibc's huge-page tunable
-(o2a_jax.host_memory; ~10-25% faster here); `O2A_HUGE_PAGES=0` times the process without it.
+(o2a_jax.host_memory; ~10-25% faster here); `O2A_HUGE_PAGES=0` times the process without it,
+and `--huge-pages-ab ROUNDS` runs both settings interleaved in child processes and tabulates.
 Prints a table, the machine, then one JSON object as the last line.
 """
 
@@ -32,6 +33,8 @@ import os
 import platform
 import resource
 import statistics
+import subprocess
+import sys
 import time
 
 import jax
@@ -174,6 +177,33 @@ def print_table(rows: list[dict]) -> None:
         )
 
 
+def huge_pages_ab(args: argparse.Namespace) -> None:
+    """Alternate child runs of this script with the huge-page tunable on and off (O2A_HUGE_PAGES),
+    the tunable being a process start-up setting; print one row per child result."""
+    child = [sys.executable, __file__, "--repeats", str(args.repeats), "--size", str(args.size)]
+    child += ["--batches", *map(str, args.batches), "--dtypes", *args.dtypes]
+    base = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
+    rows = []
+    for round_index in range(args.huge_pages_ab):
+        for setting in ("1", "0"):
+            out = subprocess.run(
+                child, env={**base, "O2A_HUGE_PAGES": setting}, capture_output=True, text=True
+            )
+            if out.returncode != 0:
+                raise RuntimeError(f"child run failed ({out.returncode}):\n{out.stderr[-2000:]}")
+            result = json.loads(out.stdout.strip().splitlines()[-1])
+            for r in result["results"]:
+                rows.append({"round": round_index, "huge_pages": setting == "1", **r})
+                print(
+                    f"round {round_index} huge pages {'on ' if setting == '1' else 'off'} "
+                    f"{r['dtype']} b{r['batch']}: median {r['median_ms']:.0f} ms "
+                    f"(x torch {r.get('ratio_to_torch', float('nan')):.3f}), "
+                    f"CPU {r['cpu_median_ms']:.0f} ms, others {r['others_cores_median']:.2f}",
+                    flush=True,
+                )
+    print(json.dumps({"benchmark": "model_forward_huge_pages_ab", "results": rows}))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="batch 1, float32 only")
@@ -192,7 +222,18 @@ def main() -> None:
         default=0.0,
         help="before each timed call wait up to this many s for other processes to go quiet",
     )
+    p.add_argument(
+        "--huge-pages-ab",
+        type=int,
+        default=0,
+        metavar="ROUNDS",
+        help="instead: run this benchmark ROUNDS times each with and without the huge-page "
+        "tunable (o2a_jax.host_memory), interleaved, each in its own process, and tabulate",
+    )
     args = p.parse_args()
+    if args.huge_pages_ab:
+        huge_pages_ab(args)
+        return
     if args.repeats < 1:
         raise ValueError(f"--repeats: expected >= 1, got {args.repeats}")
     batches, dtypes = ([1], ["float32"]) if args.quick else (args.batches, args.dtypes)
