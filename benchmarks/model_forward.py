@@ -20,8 +20,9 @@ The machine is shared, so every timed call also records its CPU time (getrusage,
 this process) and the CPU time other processes used meanwhile (/proc/stat busy time minus ours,
 in cores). XLA flags: whatever XLA_FLAGS holds when this starts (none needed; printed).
 Like train.py and eval.py it first re-executes itself with glibc's huge-page tunable
-(o2a_jax.host_memory; ~10-25% faster here); `O2A_HUGE_PAGES=0` times the process without it,
-and `--huge-pages-ab ROUNDS` runs both settings interleaved in child processes and tabulates.
+(o2a_jax.host_memory; ~15 % faster here at batch 1, 0-25 % at batch 4); `O2A_HUGE_PAGES=0`
+times the process without it, and `--huge-pages-ab ROUNDS` runs both settings interleaved in
+child processes and tabulates.
 Prints a table, the machine, then one JSON object as the last line.
 """
 

@@ -11,9 +11,12 @@ dynamic loader at process start, hence `reexec_with_huge_pages` re-executes the 
 once with the tunable added (same argv, same PID, same file descriptors).
 
 Measured on the project's 2-core AMD EPYC (Zen 4), jax 0.10.2, kernel THP mode `madvise`,
-benchmarks/model_forward.py, sd15 192 x 192 float32, two interleaved rounds (default -> hugetlb):
-batch 1 median 2004 / 2107 -> 1791 / 1658 ms, batch 4 6698 / 7455 -> 6128 / 5512 ms; minor page
-faults per batch-4 call ~717,000 (2.8 GB in 4 KiB pages) -> ~10,000.
+benchmarks/model_forward.py (`--huge-pages-ab` runs both settings interleaved), sd15 192 x 192
+float32, median of 7 calls per process, on a machine whose speed drifts by ~20 % between runs
+(CPU time per batch-4 call for the same work: 10.1-12.3 s):
+  batch 1: with 1653-1791 ms (6 runs), without 1949-2107 ms (4 runs);
+  batch 4: with 5497-6804 ms (6 runs, three of them 5497-5516), without 6372-7455 ms (4 runs);
+  minor page faults per batch-4 call ~717,000 (2.8 GB in 4 KiB pages) -> ~10,000.
 Keeping freed memory in the heap instead (`mmap_max=0`, a 64 GB trim threshold, one arena)
 removed the faults but not the time (batch 4: 6.2-8.1 s): the gain is the huge pages.
 
