@@ -1,5 +1,6 @@
 """train.py flags: --help lists every option; config errors fail before compiling, naming keys."""
 
+import importlib.util
 import os
 import re
 import subprocess
@@ -47,9 +48,15 @@ def test_help_documents_every_option():
     assert out.returncode == 0
     for option in OPTIONS:
         assert re.search(rf"^\s+{re.escape(option)}\b", out.stdout, re.M), option
-    parser_options = set(
-        re.findall(r"add_argument\(\s*\"(--[a-z-]+)\"", (REPO / "train.py").read_text())
-    )
+    spec = importlib.util.spec_from_file_location("train_cli", REPO / "train.py")
+    train_cli = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(train_cli)  # defines the parser; main() is not run
+    parser_options = {
+        flag
+        for action in train_cli._parser()._actions
+        for flag in action.option_strings
+        if flag.startswith("--") and flag != "--help"
+    }
     assert parser_options == set(OPTIONS)  # the test's list is the parser's list
 
 
