@@ -178,13 +178,16 @@ def print_table(rows: list[dict]) -> None:
         )
 
 
+SETTING_FIELDS = ("host_memory", "load_avg_before", "load_avg_after")
+
+
 def huge_pages_ab(args: argparse.Namespace) -> None:
     """Alternate child runs of this script with the huge-page tunable on and off (O2A_HUGE_PAGES),
     the tunable being a process start-up setting; print one row per child result."""
     child = [sys.executable, __file__, "--repeats", str(args.repeats), "--size", str(args.size)]
     child += ["--batches", *map(str, args.batches), "--dtypes", *args.dtypes]
     base = {k: v for k, v in os.environ.items() if k != "GLIBC_TUNABLES"}
-    rows = []
+    rows, machine = [], None
     for round_index in range(args.huge_pages_ab):
         for setting in ("1", "0"):
             out = subprocess.run(
@@ -193,8 +196,12 @@ def huge_pages_ab(args: argparse.Namespace) -> None:
             if out.returncode != 0:
                 raise RuntimeError(f"child run failed ({out.returncode}):\n{out.stderr[-2000:]}")
             result = json.loads(out.stdout.strip().splitlines()[-1])
+            machine = machine or {  # per-child fields (load, huge-page state) stay in the rows
+                k: v for k, v in result["machine"].items() if k not in SETTING_FIELDS
+            }
             for r in result["results"]:
                 rows.append({"round": round_index, "huge_pages": setting == "1", **r})
+                rows[-1].update({k: result["machine"][k] for k in SETTING_FIELDS})
                 print(
                     f"round {round_index} huge pages {'on ' if setting == '1' else 'off'} "
                     f"{r['dtype']} b{r['batch']}: median {r['median_ms']:.0f} ms "
@@ -202,7 +209,10 @@ def huge_pages_ab(args: argparse.Namespace) -> None:
                     f"CPU {r['cpu_median_ms']:.0f} ms, others {r['others_cores_median']:.2f}",
                     flush=True,
                 )
-    print(json.dumps({"benchmark": "model_forward_huge_pages_ab", "results": rows}))
+    for k, v in (machine or {}).items():
+        print(f"{k}: {v}")
+    summary = {"benchmark": "model_forward_huge_pages_ab", "machine": machine, "results": rows}
+    print(json.dumps(summary))
 
 
 def main() -> None:

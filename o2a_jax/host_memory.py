@@ -96,18 +96,13 @@ def describe() -> str:
     return "huge pages: " + ("off (this process was started without the tunable)" if env else why)
 
 
-def reexec_with_huge_pages() -> str:
-    """Re-execute this interpreter with glibc's huge-page tunable if it helps; else say why not.
-
-    Returns (when it does not re-execute) a one-line description of the state for logs. Never
-    re-executes a program read from stdin or given with `-c` (it could not be run again).
-    """
-    env, why = huge_pages_environment(os.environ, thp_mode(), glibc_version())
-    if env is None:
-        return why
-    if sys.argv[:1] in (["-c"], ["-"], [""]):
-        return "not applied (the program came from -c or stdin)"
+def reexec_with_huge_pages() -> None:
+    """Re-execute this interpreter with glibc's huge-page tunable where that helps (`describe`
+    says afterwards what applied). Never re-executes a program read from stdin or given with
+    `-c` (it could not be run again); an exec failure raises OSError."""
+    env, _ = huge_pages_environment(os.environ, thp_mode(), glibc_version())
+    if env is None or sys.argv[:1] in (["-c"], ["-"], [""]):
+        return
     sys.stdout.flush()
     sys.stderr.flush()
     os.execve(sys.executable, list(sys.orig_argv), env)
-    raise AssertionError("unreachable: os.execve returned")
