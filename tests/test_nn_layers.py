@@ -98,13 +98,17 @@ def test_linear_is_torch_linear():
 
 
 @pytest.mark.parametrize("eps", [1e-6, 1e-5])
-def test_group_norm_matches_torch_formula(eps):
-    x = _x(2, 3, 4, 64) * 3 + 5
-    g, b = _x(64), _x(64)
+@pytest.mark.parametrize("shape", [(2, 3, 4, 64), (3, 5, 128)], ids=["nhwc", "tokens"])
+def test_group_norm_matches_torch_formula(eps, shape):
+    """Per (image, group) statistics over every position and the group's channels, float64."""
+    x = _x(*shape) * 3 + 5
+    c = shape[-1]
+    g, b = _x(c), _x(c)
     got = GroupNorm(32, eps).apply({"params": {"scale": g, "bias": b}}, x)
-    xg = x.astype(np.float64).reshape(2, 3, 4, 32, 2)
-    mean = xg.mean(axis=(1, 2, 4), keepdims=True)
-    var = xg.var(axis=(1, 2, 4), keepdims=True)
+    xg = x.astype(np.float64).reshape(*shape[:-1], 32, c // 32)
+    axes = (*range(1, len(shape) - 1), len(shape))
+    mean = xg.mean(axis=axes, keepdims=True)
+    var = xg.var(axis=axes, keepdims=True)
     want = ((xg - mean) / np.sqrt(var + eps)).reshape(x.shape) * g + b
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="not divisible"):
