@@ -3,6 +3,7 @@
     python benchmarks/model_forward.py            # batch 1 and 4, float32 and bfloat16
     python benchmarks/model_forward.py --quick    # batch 1, float32 only
     python benchmarks/model_forward.py --quiet-wait 60   # wait for a quiet machine before calls
+    python benchmarks/model_forward.py --torch    # float32 side by side with eager torch
 
 Random weights (host_init: no init compilation), 192 x 192 inputs, `train=False`, the whole
 forward (query_rgb, ref_cond -> pred_nocs) under one `jax.jit`. Inputs and weights are placed on
@@ -12,9 +13,13 @@ compiled forward alone (no host->device transfer, no tracing). FLOPs per image: 
 in bfloat16 (float32 accumulation, as `One2Any` documents) and, unless --f32-weights, also store
 the weights in bfloat16 (`param_dtype`), so no per-call weight cast.
 
-The torch numbers are QUOTED from /work/shared/reference/torch_baseline.md (official PyTorch
-One2Any, fp32 eager, 2 threads: 2787 ms at batch 1, 8386 ms at batch 4); no torch model runs
-here. That file records an Intel Xeon with AVX-512/AMX; compare the CPU model printed below.
+Torch: by default the torch numbers are QUOTED from /work/shared/reference/torch_baseline.md
+(official PyTorch One2Any, fp32 eager, 2 threads: 2787 ms at batch 1, 8386 ms at batch 4),
+measured on an Intel Xeon with AVX-512/AMX, not here. `--torch` instead times the baseline side
+by side on this machine: benchmarks/torch_one2any.py, an eager-torch port of the official
+forward that is first checked against the official parity fixture (every array within 1e-4),
+gets the same random sd15 weights and inputs as the JAX model (outputs compared), and runs
+alternately with it, float32, `--torch-threads` threads (default: all cores, as the baseline).
 
 The machine is shared, so every timed call also records its CPU time (getrusage, all threads of
 this process) and the CPU time other processes used meanwhile (/proc/stat busy time minus ours,
@@ -29,6 +34,7 @@ Prints a table, the machine, then one JSON object as the last line.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -161,6 +167,19 @@ def cpu_isa() -> list[str]:
     return []
 
 
+def machine_info() -> dict:
+    return {
+        "platform": platform.platform(),
+        "cpu_model": cpu_model(),
+        "cpu_isa": cpu_isa(),
+        "cpu_count": os.cpu_count(),
+        "jax": jax.__version__,
+        "device": str(jax.devices()[0]),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "host_memory": host_memory.describe(),
+    }
+
+
 def print_table(rows: list[dict]) -> None:
     head = (
         "| dtype | weights | batch | compile s | median ms | min-max ms | CPU ms (median) "
@@ -215,6 +234,149 @@ def huge_pages_ab(args: argparse.Namespace) -> None:
     print(json.dumps(summary))
 
 
+REFERENCE_DIR = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "reference")
+
+
+class _Ready:
+    """Wraps a finished eager-torch result for `timed_call` (which calls block_until_ready)."""
+
+    def __init__(self, out):
+        self.out = out
+
+    def block_until_ready(self):
+        return self.out
+
+
+def _torch_forward(torch, port, query_nchw, ref_nchw):
+    with torch.inference_mode():
+        return port.forward(query_nchw, ref_nchw)["pred_nocs_preclip"]
+
+
+def torch_side_by_side(args: argparse.Namespace) -> None:
+    """float32 forward of this project and of the eager-torch port (benchmarks/torch_one2any.py)
+    on the same weights and inputs in this process, calls alternated; one row per batch.
+
+    The port is first checked against the official parity fixture (`--fixture`); then both
+    models get the same random sd15 weights (host_init, written to the torch layout by
+    o2a_jax.convert) and the same inputs, and their pred_nocs_preclip outputs are compared.
+    Each round times one torch call and one JAX call, the order alternating between rounds.
+    """
+    try:
+        import torch
+    except ImportError:
+        raise SystemExit(
+            "--torch needs PyTorch: pip install -e '.[torch]' (the CPU build torch==2.13.0)"
+        ) from None
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from torch_one2any import TorchOne2Any, check_against_fixture
+
+    from o2a_jax.convert.torch_layout import flax_to_torch_state_dict
+
+    torch.set_num_threads(args.torch_threads)
+    fixture_err = check_against_fixture(args.fixture)
+    print(
+        "torch port vs official fixture, max abs: "
+        + ", ".join(f"{k} {v:.1e}" for k, v in fixture_err.items()),
+        flush=True,
+    )
+    cfg = sd15(dtype="float32", param_dtype="float32")
+    host = host_init(cfg, seed=0)
+    sd = flax_to_torch_state_dict(host, cfg)
+    port = TorchOne2Any(cfg, sd)
+    variables = jax.device_put(host)
+    del host
+    model = One2Any(cfg)
+    fn = jax.jit(lambda v, q, r: model.apply(v, q, r, train=False)["pred_nocs_preclip"])
+    rows = []
+    for b in args.batches:
+        rng = np.random.default_rng(0)
+        q_np = rng.uniform(size=(b, args.size, args.size, 3)).astype(np.float32)
+        r_np = rng.uniform(size=(b, args.size, args.size, 7)).astype(np.float32)
+        q, r = jax.device_put(q_np), jax.device_put(r_np)
+        q_t = torch.from_numpy(q_np.transpose(0, 3, 1, 2).copy())
+        r_t = torch.from_numpy(r_np.transpose(0, 3, 1, 2).copy())
+        t0 = time.perf_counter()
+        compiled = fn.lower(variables, q, r).compile()
+        compile_s = time.perf_counter() - t0
+
+        torch_call = functools.partial(_torch_forward, torch, port, q_t, r_t)
+
+        ours = np.asarray(compiled(variables, q, r))
+        theirs = torch_call().numpy().transpose(0, 2, 3, 1)
+        torch_call()  # second warm-up, as torch_baseline.md
+        diff = float(np.abs(ours - theirs).max())
+        rel = float(np.linalg.norm(ours - theirs) / max(np.linalg.norm(theirs), 1e-30))
+        calls = {"jax": [], "torch": []}
+        for i in range(args.repeats):
+            order = ("torch", "jax") if i % 2 == 0 else ("jax", "torch")
+            for side in order:
+                if side == "jax":
+                    calls["jax"].append(timed_call(compiled, variables, q, r))
+                else:
+                    calls["torch"].append(timed_call(lambda call=torch_call: _Ready(call())))
+        med = {k: statistics.median(c["wall_s"] for c in v) for k, v in calls.items()}
+        row = {
+            "batch": b,
+            "jax_compile_s": round(compile_s, 1),
+            "jax_median_ms": round(1e3 * med["jax"], 1),
+            "torch_median_ms": round(1e3 * med["torch"], 1),
+            "ratio_jax_to_torch": round(med["jax"] / med["torch"], 3),
+            "jax_cpu_median_ms": round(
+                1e3 * statistics.median(c["cpu_s"] for c in calls["jax"]), 1
+            ),
+            "torch_cpu_median_ms": round(
+                1e3 * statistics.median(c["cpu_s"] for c in calls["torch"]), 1
+            ),
+            "others_cores_median": round(
+                statistics.median(c["others_cores"] for v in calls.values() for c in v), 2
+            ),
+            "jax_wall_ms_all": [round(1e3 * c["wall_s"], 1) for c in calls["jax"]],
+            "torch_wall_ms_all": [round(1e3 * c["wall_s"], 1) for c in calls["torch"]],
+            "preclip_max_abs_diff": diff,
+            "preclip_rel_l2_diff": rel,
+        }
+        if b in TORCH_MS and args.size == TORCH_SIZE:
+            row["torch_baseline_md_ms"] = TORCH_MS[b]
+            row["ratio_jax_to_torch_baseline_md"] = round(1e3 * med["jax"] / TORCH_MS[b], 3)
+        rows.append(row)
+        print(
+            f"b{b}: jax {row['jax_median_ms']:.0f} ms, torch {row['torch_median_ms']:.0f} ms, "
+            f"jax / torch {row['ratio_jax_to_torch']:.3f}; outputs max abs diff {diff:.1e} "
+            f"(rel L2 {rel:.1e})",
+            flush=True,
+        )
+    machine = machine_info()
+    machine["torch"] = torch.__version__
+    machine["torch_threads"] = torch.get_num_threads()
+    print()
+    print("| batch | JAX median ms | torch median ms | JAX / torch | JAX CPU ms | torch CPU ms "
+          "| others' cores | JAX / torch_baseline.md |")  # fmt: skip
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        quoted = r.get("ratio_jax_to_torch_baseline_md")
+        print(
+            f"| {r['batch']} | {r['jax_median_ms']:.0f} | {r['torch_median_ms']:.0f} | "
+            f"{r['ratio_jax_to_torch']:.3f} | {r['jax_cpu_median_ms']:.0f} | "
+            f"{r['torch_cpu_median_ms']:.0f} | {r['others_cores_median']:.2f} | "
+            f"{'-' if quoted is None else f'{quoted:.3f}'} |"
+        )
+    print()
+    for k, v in machine.items():
+        print(f"{k}: {v}")
+    print(
+        "torch = benchmarks/torch_one2any.py (eager port of the official forward, checked "
+        f"against {os.path.normpath(args.fixture)}); target: JAX <= {TARGET_RATIO} x torch"
+    )
+    summary = {
+        "benchmark": "model_forward_torch_side_by_side",
+        "fixture_max_abs": fixture_err,
+        "target_ratio": TARGET_RATIO,
+        "machine": machine,
+        "results": rows,
+    }
+    print(json.dumps(summary))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="batch 1, float32 only")
@@ -241,7 +403,17 @@ def main() -> None:
         help="instead: run this benchmark ROUNDS times each with and without the huge-page "
         "tunable (o2a_jax.host_memory), interleaved, each in its own process, and tabulate",
     )
+    p.add_argument(
+        "--torch",
+        action="store_true",
+        help="instead: float32 side by side with the eager-torch port (needs the torch extra)",
+    )
+    p.add_argument("--torch-threads", type=int, default=os.cpu_count())
+    p.add_argument("--fixture", default=os.path.join(REFERENCE_DIR, "parity_tiny_a"))
     args = p.parse_args()
+    if args.torch:
+        torch_side_by_side(args)
+        return
     if args.huge_pages_ab:
         huge_pages_ab(args)
         return
@@ -267,18 +439,9 @@ def main() -> None:
                 flush=True,
             )
         del variables
-    machine = {
-        "platform": platform.platform(),
-        "cpu_model": cpu_model(),
-        "cpu_isa": cpu_isa(),
-        "cpu_count": os.cpu_count(),
-        "jax": jax.__version__,
-        "device": str(jax.devices()[0]),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "host_memory": host_memory.describe(),
-        "load_avg_before": [round(v, 2) for v in load_before],
-        "load_avg_after": [round(v, 2) for v in os.getloadavg()],
-    }
+    machine = machine_info()
+    machine["load_avg_before"] = [round(v, 2) for v in load_before]
+    machine["load_avg_after"] = [round(v, 2) for v in os.getloadavg()]
     print()
     print_table(rows)
     print()
@@ -286,7 +449,8 @@ def main() -> None:
         print(f"{k}: {v}")
     print(f"sd15 params: {n_params:,}; host init + transfer {init_s:.1f} s; size {args.size}")
     print(
-        "torch ms are quoted from torch_baseline.md (measured on an Intel Xeon, not here); "
+        "torch ms are quoted from torch_baseline.md (measured on an Intel Xeon, not here; "
+        "--torch times torch side by side); "
         f"target: float32 median <= {TARGET_RATIO} x torch"
     )
     print(

@@ -14,7 +14,7 @@ from o2a_jax.convert import formats
 FIXTURE = FIXTURE_DIR / "state_dict.npz"
 try:
     import torch
-except ImportError:  # CI installs only .[dev]; the torch extra is optional
+except ImportError:  # .[dev] (CI) includes torch; a bare install has no torch
     torch = None
 
 
@@ -109,7 +109,7 @@ def test_missing_torch_raises_the_install_hint(tmp_path, monkeypatch):
 
 def test_ckpt_round_trip_with_torch_or_install_hint_without(tmp_path, fixture_sd):
     """With torch: an official-style {"model": {"module." + key: tensor}} file reads back
-    bit-exact, bfloat16 included. Without torch (CI installs only .[dev]): the clear error."""
+    bit-exact, bfloat16 included. Without torch (a bare install): the clear error."""
     sd = dict(fixture_sd)
     sd["extra.bf16"] = np.array([0x3F80, 0xC049], np.uint16).view(ml_dtypes.bfloat16)
     path = tmp_path / "one2any.ckpt"
