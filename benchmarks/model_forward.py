@@ -259,7 +259,10 @@ def torch_side_by_side(args: argparse.Namespace) -> None:
     The port is first checked against the official parity fixture (`--fixture`); then both
     models get the same random sd15 weights (host_init, written to the torch layout by
     o2a_jax.convert) and the same inputs, and their pred_nocs_preclip outputs are compared.
-    Each round times one torch call and one JAX call, the order alternating between rounds.
+    Each round runs torch twice and JAX twice, the order alternating between rounds, and times
+    the second call of each: a call right after the other framework's was slower (JAX at
+    batch 4: 7236-10005 ms after a torch call, 6561-7776 ms after its own), which is not how
+    either runs alone.
     """
     try:
         import torch
@@ -307,13 +310,14 @@ def torch_side_by_side(args: argparse.Namespace) -> None:
         diff = float(np.abs(ours - theirs).max())
         rel = float(np.linalg.norm(ours - theirs) / max(np.linalg.norm(theirs), 1e-30))
         calls = {"jax": [], "torch": []}
+        run = {
+            "jax": functools.partial(timed_call, compiled, variables, q, r),
+            "torch": functools.partial(timed_call, lambda call=torch_call: _Ready(call())),
+        }
         for i in range(args.repeats):
-            order = ("torch", "jax") if i % 2 == 0 else ("jax", "torch")
-            for side in order:
-                if side == "jax":
-                    calls["jax"].append(timed_call(compiled, variables, q, r))
-                else:
-                    calls["torch"].append(timed_call(lambda call=torch_call: _Ready(call())))
+            for side in ("torch", "jax") if i % 2 == 0 else ("jax", "torch"):
+                run[side]()  # settle: the first call after the other framework's is slower
+                calls[side].append(run[side]())
         med = {k: statistics.median(c["wall_s"] for c in v) for k, v in calls.items()}
         row = {
             "batch": b,

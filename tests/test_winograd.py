@@ -259,14 +259,50 @@ def test_default_chunks_hold_4_mib_or_twice_a_larger_transformed_kernel():
     """Hand-derived plans: a chunk of R tile rows holds 36 R tw Cin floats (F(4): n = 6)."""
     # 192 x 192, 128 -> 128: kernel 36 x 128 x 128 x 4 B = 2.36 MB < 4 MiB, so 4 MiB chunks:
     # 4 MiB / (36 x 48 x 128 x 4 B) = 4.7 -> 4 tile rows, 12 chunks per image.
-    assert winograd.chunk_plan(192, 192, 128, 128, 4) == (4, 12)
+    assert winograd.chunk_plan(192, 192, 128, 128, 4) == (4, 12, 1)
     # 192 x 192, 64 -> 64: 4 MiB / (36 x 48 x 64 x 4 B) = 9.5 -> 9 rows, 6 chunks, balanced to 8.
-    assert winograd.chunk_plan(192, 192, 64, 64, 4) == (8, 6)
+    assert winograd.chunk_plan(192, 192, 64, 64, 4) == (8, 6, 1)
     # 96 x 96, 256 -> 256: kernel 9.4 MB > 4 MiB: 2 x 9.4 MB / (36 x 24 x 256 x 4 B) = 21.3 rows
     # of 24 -> 2 chunks of 12.
-    assert winograd.chunk_plan(96, 96, 256, 256, 4) == (12, 2)
+    assert winograd.chunk_plan(96, 96, 256, 256, 4) == (12, 2, 1)
     # 48 x 48, 512 -> 512: kernel 37.7 MB, twice that over 36 x 12 x 512 x 4 B = 85 rows, more
     # than the 12 tile rows: one chunk per image (the kernel is read once per image).
-    assert winograd.chunk_plan(48, 48, 512, 512, 4) == (12, 1)
+    assert winograd.chunk_plan(48, 48, 512, 512, 4) == (12, 1, 1)
     # An explicit budget is used as given (1 byte: one tile row per chunk).
-    assert winograd.chunk_plan(192, 192, 128, 128, 4, chunk_bytes=1) == (1, 48)
+    assert winograd.chunk_plan(192, 192, 128, 128, 4, chunk_bytes=1) == (1, 48, 1)
+
+
+def test_chunks_hold_several_whole_images_where_one_image_fits():
+    """Hand-derived multi-image plans (batch b): K whole images per chunk, K | b, K images'
+    transformed input within the budget and MULTI_IMAGE_BYTES (16 MiB)."""
+    # 24 x 24, 512 -> 512, F(4): one image is 36 x 6 x 6 x 512 x 4 B = 2.65 MB; the budget is
+    # 2 x 37.7 MB, the cap 16 MiB -> 6 images fit: K = 4 at b = 4, 3 at b = 3, 4 at b = 8.
+    plans = [winograd.chunk_plan(24, 24, 512, 512, 4, batch=b) for b in (1, 2, 3, 4, 8)]
+    assert plans == [(6, 1, 1), (6, 1, 2), (6, 1, 3), (6, 1, 4), (6, 1, 4)]
+    # 12 x 12, 640 -> 640, F(2): one image 16 x 6 x 6 x 640 x 4 B = 1.47 MB -> 11 fit: b = 8 all.
+    assert winograd.chunk_plan(12, 12, 640, 640, 2, batch=8) == (6, 1, 8)
+    # 48 x 48, 512 -> 512: one image is 10.6 MB, two exceed the 16 MiB cap -> one per chunk.
+    assert winograd.chunk_plan(48, 48, 512, 512, 4, batch=4) == (12, 1, 1)
+    # Several chunks per image: never several images per chunk.
+    assert winograd.chunk_plan(192, 192, 128, 128, 4, batch=4) == (4, 12, 1)
+    # 7 is prime and 7 images of 24 x 24 x 320 (1.66 MB each) fit: one chunk.
+    assert winograd.chunk_plan(24, 24, 320, 320, 4, batch=7) == (6, 1, 7)
+    # 24 x 24 x 512 at b = 7: 7 images exceed 16 MiB and 7 is prime -> one image per chunk.
+    assert winograd.chunk_plan(24, 24, 512, 512, 4, batch=7) == (6, 1, 1)
+
+
+@pytest.mark.parametrize("tile", [2, 4])
+def test_multi_image_chunks_match_xla_convolution(tile):
+    """Chunks of 3, 4 and 5 whole images: each output image matches the float64 direct
+    correlation of its own input within the float32 bound (a mixed-up image order fails)."""
+    rng = np.random.default_rng(5)
+    for batch in (3, 4, 5):
+        x = rng.standard_normal((batch, 10, 14, 64)).astype(np.float32)
+        k = (rng.standard_normal((3, 3, 64, 64)) * 0.1).astype(np.float32)
+        rows, count, images = winograd.chunk_plan(10, 14, 64, 64, tile, batch=batch)
+        assert (count, images) == (1, batch)
+        got = np.asarray(winograd.winograd_conv3x3(x, k, ((1, 1), (1, 1)), tile=tile))
+        want = _direct(x, k, ((1, 1), (1, 1)))
+        assert got.shape == want.shape
+        for i in range(batch):
+            assert _rel_l2(got[i], want[i]) <= F32_BOUND[tile], (batch, i)

@@ -26,6 +26,9 @@ and vary by up to +-30% between runs), XLA convolution -> this module's choice:
   24 x 24, 320 -> 320 (UNet)    b1  11 ->  6 ms F(2)    b4   42 ->  20 ms F(4)
   12 x 12, 640 -> 640 (UNet)    b1  12 -> 12 ms im2col  b4   43 ->  38 ms F(2)
   192 x 192, 192 -> 192 (ROC)   b1 209 -> 137 ms F(4)   b4 1230 -> 545 ms F(4)
+(Since chunks hold several whole images where one image fits, o2a_jax.nn.winograd, the batch-4
+rows at 24 x 24 and 12 x 12 are faster: 24 x 24 x 512 29-35, 24 x 24 x 320 14, 12 x 12 x 640
+18-20 ms, quiet machine.)
 F(4) beat F(2) from 144 F(4) tiles on (below that its transformed kernel, 36 Cin O floats,
 costs more than it saves: 12 x 12 x 640 at b4 81 vs 35 ms); Winograd lost on narrow convs
 (192 x 192, 32 -> 32: 7.5 vs 9.4 ms; 3 -> 128 and 192 -> 3: 1.5-15x slower) and at 6 x 6.

@@ -28,7 +28,12 @@ and 192 x 192 x 192 the same time within noise; at 192 x 192 x 128, whose 2.4 MB
 under the floor, 4.7 MB chunks measured slower than 4 MiB ones: 220 vs 178 ms); one pass over
 the whole map made F(2x2) slower than XLA's convolution at 192 x 192 x 128 (the 4x larger
 transformed input goes through DRAM, and buffers above 32 MB are page-faulted afresh on every
-call). The (m + 2)^2 matmuls are separate `dot_general`s rather than one batched dot over a
+call). Where one image's tiles fit the budget (small maps), a chunk holds several whole images
+(at most MULTI_IMAGE_BYTES of transformed input), so the kernel is read once per chunk and each
+matmul has K times the rows: at batch 4, 24 x 24, 512 -> 512: 50-61 -> 29-35 ms; 12 x 12,
+640 -> 640 (F(2)): 26-32 -> 18-20 ms; 24 x 24, 320 -> 320: 15-18 -> 14 ms; at 48 x 48, 512 -> 512
+four images in one chunk (42 MB) measured slower than one (109-115 vs 100-107 ms), hence the
+cap. The (m + 2)^2 matmuls are separate `dot_general`s rather than one batched dot over a
 stacked array: stacking costs one more copy, and one stacked transformed kernel (36 Cin O floats
 for F(4x4), 38 MB at 512 -> 512) is such a page-faulted buffer (F(4x4) at 192 x 192 x 128: 52 ms
 separate vs 62 ms stacked).
@@ -63,6 +68,7 @@ TILES = (2, 4)
 _POINTS = {2: (0, 1, -1), 4: (0, 1, -1, Fraction(1, 2), -2)}
 CHUNK_BYTES = 4 << 20  # transformed input per chunk, unless the transformed kernel is larger:
 KERNEL_REUSE = 2  # then this many times the transformed kernel's bytes
+MULTI_IMAGE_BYTES = 16 << 20  # a chunk of several whole images holds at most this (or one image)
 
 
 def _evaluation(points: tuple[int | Fraction, ...], k: int) -> list[list[Fraction]]:
@@ -174,18 +180,35 @@ def _chunk_rows(th: int, tw: int, n: int, cin: int, budget_bytes: int) -> tuple[
 
 
 def chunk_plan(
-    ho: int, wo: int, cin: int, cout: int, tile: int, chunk_bytes: int | None = None
-) -> tuple[int, int]:
-    """(tile rows per chunk, chunks per image) for an (ho, wo) output map, Cin -> O, F(tile).
+    ho: int,
+    wo: int,
+    cin: int,
+    cout: int,
+    tile: int,
+    chunk_bytes: int | None = None,
+    batch: int = 1,
+) -> tuple[int, int, int]:
+    """(tile rows per chunk, chunks per image, images per chunk) for `batch` (ho, wo) output
+    maps, Cin -> O, F(tile).
 
     chunk_bytes None: CHUNK_BYTES, or KERNEL_REUSE x the transformed kernel's bytes where the
-    kernel alone is larger than CHUNK_BYTES (module docstring: measurements).
+    kernel alone is larger than CHUNK_BYTES (module docstring: measurements). Where one image's
+    tiles fit the budget, a chunk holds the most whole images that divide `batch` and fit both
+    the budget and MULTI_IMAGE_BYTES, so the transformed kernel is read once per chunk rather
+    than once per image.
     """
     n = tile + 2
     if chunk_bytes is None:
         kernel_bytes = 4 * n * n * cin * cout
         chunk_bytes = KERNEL_REUSE * kernel_bytes if kernel_bytes > CHUNK_BYTES else CHUNK_BYTES
-    return _chunk_rows(-(-ho // tile), -(-wo // tile), n, cin, chunk_bytes)
+    th, tw = -(-ho // tile), -(-wo // tile)
+    rows, count = _chunk_rows(th, tw, n, cin, chunk_bytes)
+    images = 1
+    if count == 1:
+        per_image = 4 * n * n * th * tw * cin
+        cap = max(min(chunk_bytes, MULTI_IMAGE_BYTES), per_image)
+        images = max(k for k in range(1, batch + 1) if batch % k == 0 and k * per_image <= cap)
+    return rows, count, images
 
 
 def winograd_conv3x3(
@@ -217,7 +240,7 @@ def winograd_conv3x3(
     b, h, w, cin = x.shape
     cout = kernel.shape[3]
     tw = -(-wo // m)
-    rows, count = chunk_plan(ho, wo, cin, cout, tile, chunk_bytes)
+    rows, count, images = chunk_plan(ho, wo, cin, cout, tile, chunk_bytes, batch=b)
     cdtype = jnp.result_type(x.dtype, kernel.dtype)
     # Zero rows/columns beyond the true padding complete the last tiles and chunks; cropped.
     xp = jnp.pad(
@@ -232,34 +255,38 @@ def winograd_conv3x3(
         for r in _combine(g, [k32[i] for i in range(3)])
         for us in _combine(g, [r[j] for j in range(3)])
     ]
+    tiles = images * rows * tw  # per chunk
 
     def chunk(index: jax.Array) -> jax.Array:
-        """Output rows of chunk `index`: image index // count, tile-row block index % count.
+        """Output of chunk `index`: images (index // count) * K .. + K - 1 (K = `images`),
+        tile-row block index % count.
 
-        Returns (R, m, tw, m, O) float32: tile row, row in block, tile column, column in block.
+        Returns (K, R, m, tw, m, O) float32: image, tile row, row in block, tile column, column.
         """
-        start = (index // count, (index % count) * rows * m, 0, 0)
-        d = lax.dynamic_slice(xp, start, (1, rows * m + 2, xp.shape[2], cin))[0]
-        # Input transform V = B^T d B: v[t * n + s] is V[t, s] for every tile, (R * tw, Cin).
+        start = ((index // count) * images, (index % count) * rows * m, 0, 0)
+        d = lax.dynamic_slice(xp, start, (images, rows * m + 2, xp.shape[2], cin))
+        # Input transform V = B^T d B: v[t * n + s] is V[t, s] for every tile, (K R tw, Cin).
         v = [
-            vs.reshape(rows * tw, cin).astype(cdtype)
-            for r in _combine(bt, [_strided(d, 0, a, rows, m) for a in range(n)])
-            for vs in _combine(bt, [_strided(r, 1, c, tw, m) for c in range(n)])
+            vs.reshape(tiles, cin).astype(cdtype)
+            for r in _combine(bt, [_strided(d, 1, a, rows, m) for a in range(n)])
+            for vs in _combine(bt, [_strided(r, 2, c, tw, m) for c in range(n)])
         ]
-        # The n * n elementwise products of the tile transforms are (R * tw, Cin) x (Cin, O)
+        # The n * n elementwise products of the tile transforms are (K R tw, Cin) x (Cin, O)
         # matmuls, as separate dots (one stacked batched dot measured slower: module docstring).
         prod = [
             lax.dot_general(vi, ui, (((1,), (0,)), ((), ())), preferred_element_type=jnp.float32)
             for vi, ui in zip(v, u, strict=True)
         ]
-        # Output transform Y = A^T M A, M[t, s] = prod[t * n + s] (as (R, tw, O)).
+        # Output transform Y = A^T M A, M[t, s] = prod[t * n + s] (as (K, R, tw, O)).
         cols = [
-            _combine(at, [prod[t * n + s].reshape(rows, tw, cout) for t in range(n)])
+            _combine(at, [prod[t * n + s].reshape(images, rows, tw, cout) for t in range(n)])
             for s in range(n)
         ]  # cols[s][i] = (A^T M)[i, s]
         y = [yj for i in range(m) for yj in _combine(at, [cols[s][i] for s in range(n)])]
-        return jnp.stack(y).reshape(m, m, rows, tw, cout).transpose(2, 0, 3, 1, 4)
+        y = jnp.stack(y).reshape(m, m, images, rows, tw, cout)
+        return y.transpose(2, 3, 0, 4, 1, 5)
 
-    y = lax.map(chunk, jnp.arange(b * count))  # (B * count, R, m, tw, m, O)
+    # (B / K * count, K, R, m, tw, m, O); K > 1 only where count == 1, so this is image order.
+    y = lax.map(chunk, jnp.arange(b // images * count))
     y = y.reshape(b, count * rows * m, tw * m, cout)
     return y[:, :ho, :wo, :]
