@@ -325,6 +325,14 @@ def torch_side_by_side(args: argparse.Namespace) -> None:
             "jax_median_ms": round(1e3 * med["jax"], 1),
             "torch_median_ms": round(1e3 * med["torch"], 1),
             "ratio_jax_to_torch": round(med["jax"] / med["torch"], 3),
+            # per round (the two calls ~10 s apart): robust to the machine's drift between rounds
+            "ratio_per_round_median": round(
+                statistics.median(
+                    j["wall_s"] / t["wall_s"]
+                    for j, t in zip(calls["jax"], calls["torch"], strict=True)
+                ),
+                3,
+            ),
             "jax_cpu_median_ms": round(
                 1e3 * statistics.median(c["cpu_s"] for c in calls["jax"]), 1
             ),
@@ -345,7 +353,8 @@ def torch_side_by_side(args: argparse.Namespace) -> None:
         rows.append(row)
         print(
             f"b{b}: jax {row['jax_median_ms']:.0f} ms, torch {row['torch_median_ms']:.0f} ms, "
-            f"jax / torch {row['ratio_jax_to_torch']:.3f}; outputs max abs diff {diff:.1e} "
+            f"jax / torch {row['ratio_jax_to_torch']:.3f} (per round "
+            f"{row['ratio_per_round_median']:.3f}); outputs max abs diff {diff:.1e} "
             f"(rel L2 {rel:.1e})",
             flush=True,
         )
@@ -353,14 +362,15 @@ def torch_side_by_side(args: argparse.Namespace) -> None:
     machine["torch"] = torch.__version__
     machine["torch_threads"] = torch.get_num_threads()
     print()
-    print("| batch | JAX median ms | torch median ms | JAX / torch | JAX CPU ms | torch CPU ms "
-          "| others' cores | JAX / torch_baseline.md |")  # fmt: skip
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| batch | JAX median ms | torch median ms | JAX / torch | per-round JAX / torch "
+          "| JAX CPU ms | torch CPU ms | others' cores | JAX / torch_baseline.md |")  # fmt: skip
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         quoted = r.get("ratio_jax_to_torch_baseline_md")
         print(
             f"| {r['batch']} | {r['jax_median_ms']:.0f} | {r['torch_median_ms']:.0f} | "
-            f"{r['ratio_jax_to_torch']:.3f} | {r['jax_cpu_median_ms']:.0f} | "
+            f"{r['ratio_jax_to_torch']:.3f} | {r['ratio_per_round_median']:.3f} | "
+            f"{r['jax_cpu_median_ms']:.0f} | "
             f"{r['torch_cpu_median_ms']:.0f} | {r['others_cores_median']:.2f} | "
             f"{'-' if quoted is None else f'{quoted:.3f}'} |"
         )
