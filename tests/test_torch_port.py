@@ -43,13 +43,14 @@ def test_port_check_notices_one_wrong_weight(fixture_sd):
 
 
 def test_port_and_flax_model_agree_at_another_size_and_batch():
-    # tiny config (not the fixture's widths), batch 3, 128 x 128; same random weights.
+    # tiny config (not the fixture's widths), batch 3, 128 x 64 (not square); same weights.
     cfg = tiny()
     host = host_init(cfg, seed=3)
     rng = np.random.default_rng(1)
-    q = rng.uniform(size=(3, 128, 128, 3)).astype(np.float32)
-    r = rng.uniform(size=(3, 128, 128, 7)).astype(np.float32)
-    ours = One2Any(cfg).apply(jax.device_put(host), q, r, train=False)["pred_nocs_preclip"]
+    q = rng.uniform(size=(3, 128, 64, 3)).astype(np.float32)
+    r = rng.uniform(size=(3, 128, 64, 7)).astype(np.float32)
+    forward = jax.jit(lambda v, q, r: One2Any(cfg).apply(v, q, r, train=False))
+    ours = forward(jax.device_put(host), q, r)["pred_nocs_preclip"]
     port = TorchOne2Any(cfg, flax_to_torch_state_dict(host, cfg))
     with torch.inference_mode():
         to_nchw = lambda a: torch.from_numpy(a.transpose(0, 3, 1, 2).copy())  # noqa: E731

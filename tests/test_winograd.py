@@ -205,15 +205,15 @@ PARITY_BOUNDS = {
 
 @pytest.mark.slow
 def test_parity_fixture_holds_with_winograd_on_every_3x3_conv(monkeypatch):
-    """The torch fixture with F(4x4) forced on every 3 x 3 stride-1 conv (the least accurate
-    setting; the default rule uses it on fewer). Own jit: compare.forward_fn is cached and the
-    algorithm is chosen at trace time. Measured pred_nocs max-abs: 8.7e-6 Winograd off,
-    8.8e-6 default rule, 9.8e-6 forced F(4x4), 7.8e-6 forced F(2x2)."""
+    """The torch fixture with F(4x4) forced on every 3 x 3 stride-1 conv above im2col's
+    IM2COL_MAX_ROWS (the least accurate setting; the default rule uses it on fewer; forcing it
+    on the 3 x 3 and 6 x 6 maps too cost 24 s more compilation). Own jit: compare.forward_fn
+    is cached and the algorithm is chosen at trace time. Measured pred_nocs max-abs: 8.7e-6
+    Winograd off, 8.8e-6 default rule, 9.8e-6 forced F(4x4), 7.8e-6 forced F(2x2)."""
     monkeypatch.setattr(conv_module, "WINOGRAD", True)
     monkeypatch.setattr(conv_module, "WINOGRAD_MIN_CHANNELS", 1)
     monkeypatch.setattr(conv_module, "WINOGRAD_F4_MIN_ROWS", 1)
     monkeypatch.setattr(conv_module, "WINOGRAD_F4_MIN_SIDE", 1)
-    monkeypatch.setattr(conv_module, "IM2COL_MAX_ROWS", 0)
     config = ModelConfig.from_official(json.loads((FIXTURE_DIR / "config.json").read_text()))
     variables = torch_state_dict_to_flax(load_state_dict(FIXTURE_DIR / "state_dict.npz"), config)
     with np.load(FIXTURE_DIR / "inputs.npz") as f:
