@@ -225,9 +225,9 @@ def winograd_conv3x3(
       kernel: (3, 3, Cin, O) HWIO, same dtype as x (mixed dtypes use the wider one).
       padding: explicit zero padding ((top, bottom), (left, right)), non-negative.
       tile: output block side m, 2 or 4 (see the module docstring for accuracy).
-      chunk_bytes: the map is processed in chunks of whole tile rows of one image, each with
-        about this many bytes of transformed input; None: the rule of `chunk_plan` (module
-        docstring: why).
+      chunk_bytes: the map is processed in chunks of whole tile rows of one image (or of
+        several whole images, where one fits), each with about this many bytes of transformed
+        input; None: the rule of `chunk_plan` (module docstring: why).
 
     Returns:
       (B, H', W', O) float32, H' = H + top + bottom - 2, W' = W + left + right - 2; equal to
