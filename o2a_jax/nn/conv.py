@@ -40,8 +40,28 @@ Gradients of a Winograd conv are computed as those of XLA's convolution (a custo
 through the Winograd transforms made forward + input gradient 2.4x slower than XLA's at
 192 x 192 x 128 (547 vs 227 ms); with the custom VJP forward + both gradients take 520 vs
 667 ms. (A custom VJP has no forward-mode rule: `jax.jvp` through such a conv raises.)
+Strided k x k convs with at least STRIDED_IM2COL_MIN_CHANNELS inputs (the VAE's and UNet's
+stride-2 downsampling) in a batch of at least STRIDED_IM2COL_MIN_BATCH images run as im2col in
+blocks of whole output rows (`lax.map`), each block's patches (~STRIDED_CHUNK_BYTES = 2 MiB)
+staying in cache for their matmul; XLA's strided convolution gets slower per image with the
+batch. Measured (quiet 2-core EPYC, median of 9 alternated calls, XLA -> blocks), VAE shapes:
+  192 -> 96, 128 ch   b1 32 -> 34 ms (so not at b1)  b2 83 -> 69   b4 191 -> 159   b8 254 -> 187
+  96 -> 48, 256 ch    b1 22 -> 23                    b2 42 -> 41   b4 122 -> 102   b8 234 -> 218
+  48 -> 24, 512 ch    b1 25 -> 26                    b2 53 -> 50   b4  90 ->  92   b8 209 -> 184
+(the UNet's 24 -> 12 at b4: 15 ms both). Narrow convs measured no better as im2col (the VAE's
+3 -> 128 conv_in: b4 24 vs 26 ms) or as one (Cin, 9 O) matmul plus shifted sums (the ROC
+head's 192 -> 3: b4 51 vs 51 ms), so they stay with XLA.
 `WINOGRAD = False` turns it off everywhere. These constants are read when a function is
 traced: a function already jitted keeps the algorithms it was traced with.
+
+Inference with fixed weights: the Winograd kernel transforms (reading the 3 x 3 kernel, writing
+(m + 2)^2 Cin O floats) can be done once: Conv2d reads them from the "winograd" variable
+collection when present (o2a_jax.models.inference.with_winograd_kernels builds it; eval.py and
+PoseEstimator use it). sd15 at 192 px, in-process A/B of the jitted forward (5-7 alternated
+rounds): batch 4 7701 -> 7004 ms median (per-round ratio 0.937), batch 1 1952 -> 1919 and
+1851 -> 1766 (0.95-0.98); 1.2 GB of transformed kernels at batch 4, 0.43 GB at batch 1. They
+are stored as (m + 2)^2 separate (Cin, O) arrays: slices of one stacked array were copied on
+every call, which cost what the cache saves.
 
 Precision policy: inputs and kernels are cast to `dtype` (the compute dtype, e.g. bfloat16),
 products accumulate in float32 and the output is float32 (bias added in float32). So only the
@@ -59,11 +79,20 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from o2a_jax.nn.winograd import winograd_conv3x3
+from o2a_jax.nn.winograd import winograd_conv3x3, winograd_conv3x3_transformed, winograd_kernel
 
 Padding = int | tuple[tuple[int, int], tuple[int, int]]
 _DIMS = ("NHWC", "HWIO", "NHWC")
 IM2COL_MAX_ROWS = 256
+# Variable collection of precomputed Winograd kernels for inference with fixed weights: entry
+# "f2" / "f4" of a Conv2d is `winograd_kernel(kernel, tile)` (Conv2d docstring).
+WINOGRAD_COLLECTION = "winograd"
+# Strided k x k convs with at least this many input channels and images in the batch and more
+# than IM2COL_MAX_ROWS output pixels: im2col in blocks of whole output rows with about
+# STRIDED_CHUNK_BYTES of patches each (module docstring: measurements).
+STRIDED_IM2COL_MIN_CHANNELS = 64
+STRIDED_IM2COL_MIN_BATCH = 2
+STRIDED_CHUNK_BYTES = 2 << 20
 # Winograd for float32 3 x 3 stride-1 convs (module docstring). WINOGRAD = False restores the
 # im2col / XLA-convolution choice for every conv (read when a function is traced).
 WINOGRAD = True
@@ -120,6 +149,61 @@ def _im2col_conv(
     )
 
 
+def strided_row_blocks(
+    ho: int, wo: int, k: int, cin: int, chunk_bytes: int | None = None
+) -> tuple[int, int]:
+    """(output rows per block R, blocks per image) of `_strided_im2col_conv`: R whole output
+    rows of float32 patches (R * W' * k * k * Cin * 4 bytes) within `chunk_bytes` (default
+    STRIDED_CHUNK_BYTES, at least one row), balanced so the blocks cover H' with < R spare."""
+    budget = STRIDED_CHUNK_BYTES if chunk_bytes is None else chunk_bytes
+    rows = max(1, min(ho, budget // (4 * wo * k * k * cin)))
+    blocks = -(-ho // rows)
+    return -(-ho // blocks), blocks
+
+
+def _strided_im2col_conv(
+    x: jax.Array,
+    kernel: jax.Array,
+    stride: int,
+    padding: tuple[tuple[int, int], tuple[int, int]],
+    chunk_bytes: int | None = None,
+) -> jax.Array:
+    """`_im2col_conv` one block of output rows at a time (`lax.map` over (image, block)), so
+    each block's patches, (rows * W', k * k * Cin) floats of about `chunk_bytes` (default
+    STRIDED_CHUNK_BYTES), stay in cache for their matmul. Returns (B, H', W', O) float32."""
+    k, cin, cout = kernel.shape[0], kernel.shape[2], kernel.shape[3]
+    ho, wo = conv_output_size(x.shape, kernel.shape, stride, padding)
+    rows, blocks = strided_row_blocks(ho, wo, k, cin, chunk_bytes)
+    need_h = (blocks * rows - 1) * stride + k  # padded input rows the last block reads
+    (pt, pb), (pl, pr) = padding
+    pb_total = max(pb, need_h - x.shape[1] - pt)
+    xp = jnp.pad(x, ((0, 0), (pt, pb_total), (pl, pr), (0, 0)))
+    patch_kernel = kernel.reshape(k * k * cin, cout)
+    span = (rows - 1) * stride + k
+
+    def block(index: jax.Array) -> jax.Array:
+        image, start = index // blocks, (index % blocks) * rows * stride
+        d = lax.dynamic_slice(xp, (image, start, 0, 0), (1, span, xp.shape[2], cin))
+        taps = [
+            lax.slice(
+                d,
+                (0, i, j, 0),
+                (1, i + stride * (rows - 1) + 1, j + stride * (wo - 1) + 1, cin),
+                (1, stride, stride, 1),
+            )
+            for i in range(k)
+            for j in range(k)
+        ]
+        patches = jnp.concatenate(taps, axis=-1).reshape(rows * wo, k * k * cin)
+        y = lax.dot_general(
+            patches, patch_kernel, (((1,), (0,)), ((), ())), preferred_element_type=jnp.float32
+        )
+        return y.reshape(rows, wo, cout)
+
+    y = lax.map(block, jnp.arange(x.shape[0] * blocks))
+    return y.reshape(x.shape[0], blocks * rows, wo, cout)[:, :ho]
+
+
 def _xla_conv(
     x: jax.Array,
     kernel: jax.Array,
@@ -156,6 +240,52 @@ def _winograd_conv_bwd(padding, tile, residuals, cotangent):
 _winograd_conv.defvjp(_winograd_conv_fwd, _winograd_conv_bwd)
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _conv_with_xla_grads(x, kernel, stride, padding, algorithm):
+    """`algorithm` (a key of _ALGORITHMS) forward; gradients of XLA's convolution (as for
+    Winograd: autodiff through a chunked loop of slices is not what training wants)."""
+    return _ALGORITHMS[algorithm](x, kernel, stride, padding)
+
+
+def _conv_with_xla_grads_fwd(x, kernel, stride, padding, algorithm):
+    return _ALGORITHMS[algorithm](x, kernel, stride, padding), (x, kernel)
+
+
+def _conv_with_xla_grads_bwd(stride, padding, algorithm, residuals, cotangent):
+    x, kernel = residuals
+    _, vjp = jax.vjp(lambda x, k: _xla_conv(x, k, stride, padding), x, kernel)
+    return vjp(cotangent)
+
+
+_conv_with_xla_grads.defvjp(_conv_with_xla_grads_fwd, _conv_with_xla_grads_bwd)
+_ALGORITHMS = {
+    "strided_im2col": lambda x, k, stride, padding: _strided_im2col_conv(x, k, stride, padding),
+}
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def _winograd_conv_transformed(x, kernel, transformed, padding, tile):
+    """Winograd forward from a precomputed transformed kernel (which must equal
+    `winograd_kernel(kernel, tile)`); gradients flow to x and `kernel` as those of XLA's
+    convolution, none to `transformed`, so a differentiated apply still trains `kernel`."""
+    del kernel
+    return winograd_conv3x3_transformed(x, transformed, padding, tile)
+
+
+def _winograd_conv_transformed_fwd(x, kernel, transformed, padding, tile):
+    out = winograd_conv3x3_transformed(x, transformed, padding, tile)
+    return out, (x, kernel, transformed)
+
+
+def _winograd_conv_transformed_bwd(padding, tile, residuals, cotangent):
+    x, kernel, transformed = residuals
+    dx, dk = _winograd_conv_bwd(padding, tile, (x, kernel), cotangent)
+    return dx, dk, jax.tree.map(jnp.zeros_like, transformed)
+
+
+_winograd_conv_transformed.defvjp(_winograd_conv_transformed_fwd, _winograd_conv_transformed_bwd)
+
+
 def _winograd_tile(x: jax.Array, kernel: jax.Array, stride: int, ho: int, wo: int) -> int:
     """The Winograd tile (2 or 4) for this conv, or 0 for none (module docstring: the rule)."""
     k, cin, cout = kernel.shape[0], kernel.shape[2], kernel.shape[3]
@@ -169,6 +299,61 @@ def _winograd_tile(x: jax.Array, kernel: jax.Array, stride: int, ho: int, wo: in
     return 4 if f4 else 2
 
 
+def conv_output_size(
+    x_shape: tuple[int, ...],
+    kernel_shape: tuple[int, ...],
+    stride: int,
+    padding: tuple[tuple[int, int], tuple[int, int]],
+) -> tuple[int, int]:
+    """(H', W') of a k x k conv of stride `stride` with explicit zero padding on (B, H, W, C)."""
+    k = kernel_shape[0]
+    h = x_shape[1] + sum(padding[0])
+    w = x_shape[2] + sum(padding[1])
+    return (h - k) // stride + 1, (w - k) // stride + 1
+
+
+def winograd_tile_for(
+    x: jax.Array,
+    kernel: jax.Array,
+    stride: int,
+    padding: tuple[tuple[int, int], tuple[int, int]],
+) -> int:
+    """The Winograd tile `conv2d_nhwc` uses for these arguments (2 or 4), or 0 for none."""
+    ho, wo = conv_output_size(x.shape, kernel.shape, stride, padding)
+    return _winograd_tile(x, kernel, stride, ho, wo)
+
+
+def conv_algorithm(
+    x: jax.Array,
+    kernel: jax.Array,
+    stride: int,
+    padding: tuple[tuple[int, int], tuple[int, int]],
+) -> str:
+    """The algorithm `conv2d_nhwc` runs for these arguments (shapes and dtypes only), in order:
+
+    "winograd2" / "winograd4": float32 3 x 3 stride-1 with >= WINOGRAD_MIN_CHANNELS in and out
+      and > IM2COL_MAX_ROWS output pixels (F(4x4) from WINOGRAD_F4_MIN_ROWS pixels and
+      WINOGRAD_F4_MIN_SIDE per side);
+    "im2col": k > 1 and at most IM2COL_MAX_ROWS output pixels (B * H' * W');
+    "strided_im2col": k > 1, stride > 1, Cin >= STRIDED_IM2COL_MIN_CHANNELS and a batch of at
+      least STRIDED_IM2COL_MIN_BATCH;
+    "xla": everything else (1 x 1 convs included).
+    Read from the module constants when called (so when a function is traced).
+    """
+    k, cin = kernel.shape[0], kernel.shape[2]
+    ho, wo = conv_output_size(x.shape, kernel.shape, stride, padding)
+    tile = _winograd_tile(x, kernel, stride, ho, wo)
+    if tile:
+        return f"winograd{tile}"
+    if k == 1:
+        return "xla"
+    if x.shape[0] * ho * wo <= IM2COL_MAX_ROWS:
+        return "im2col"
+    if stride > 1 and cin >= STRIDED_IM2COL_MIN_CHANNELS:
+        return "strided_im2col" if x.shape[0] >= STRIDED_IM2COL_MIN_BATCH else "xla"
+    return "xla"
+
+
 def conv2d_nhwc(
     x: jax.Array,
     kernel: jax.Array,
@@ -177,24 +362,19 @@ def conv2d_nhwc(
 ) -> jax.Array:
     """Zero-padded cross-correlation, x (B, H, W, Cin) NHWC, kernel (k, k, Cin, O) HWIO.
 
-    Returns (B, H', W', O) float32 (products accumulated in float32). Picks im2col + matmul when
-    B * H' * W' <= IM2COL_MAX_ROWS, Winograd for larger float32 3 x 3 stride-1 convs with at
-    least WINOGRAD_MIN_CHANNELS input and output channels (F(4x4) from WINOGRAD_F4_MIN_ROWS
-    output pixels and WINOGRAD_F4_MIN_SIDE rows and columns, else F(2x2)), XLA's convolution
-    otherwise (module docstring). The choice is made when tracing, from the module constants at
-    that time.
+    Returns (B, H', W', O) float32 (products accumulated in float32), by the algorithm of
+    `conv_algorithm` (module docstring: the measurements behind each rule). Gradients of the
+    Winograd and strided-im2col paths are those of XLA's convolution.
     """
-    k = kernel.shape[0]
-    h = x.shape[1] + sum(padding[0])
-    w = x.shape[2] + sum(padding[1])
-    ho, wo = (h - k) // stride + 1, (w - k) // stride + 1
-    rows = x.shape[0] * ho * wo
-    tile = _winograd_tile(x, kernel, stride, ho, wo)
-    if tile:
-        return _winograd_conv(x, kernel, (tuple(padding[0]), tuple(padding[1])), tile)
-    if k > 1 and rows <= IM2COL_MAX_ROWS:
-        return _im2col_conv(x, kernel, stride, padding)
-    return _xla_conv(x, kernel, stride, padding)
+    pads = (tuple(padding[0]), tuple(padding[1]))
+    algorithm = conv_algorithm(x, kernel, stride, pads)
+    if algorithm.startswith("winograd"):
+        return _winograd_conv(x, kernel, pads, int(algorithm[-1]))
+    if algorithm == "im2col":
+        return _im2col_conv(x, kernel, stride, pads)
+    if algorithm in _ALGORITHMS:
+        return _conv_with_xla_grads(x, kernel, stride, pads, algorithm)
+    return _xla_conv(x, kernel, stride, pads)
 
 
 class Conv2d(nn.Module):
@@ -202,6 +382,14 @@ class Conv2d(nn.Module):
 
     `padding` is an int (zero pad on every side, as torch's `padding=`) or explicit
     ((top, bottom), (left, right)) zero padding. Compute runs in `dtype`.
+
+    Precomputed Winograd kernels (inference with fixed weights): where `conv2d_nhwc` picks
+    Winograd F(m) and the variables hold `winograd`/"f{m}" for this module (the
+    WINOGRAD_COLLECTION), that (m + 2, m + 2, Cin, O) array is used instead of transforming
+    `kernel` on every call. The entry is created when the collection is mutable in an apply
+    (not in `init`): `o2a_jax.models.inference.with_winograd_kernels` builds them for a whole
+    model. They are a cache of `kernel`: stale after `kernel` changes; gradients still reach
+    `kernel` (not the cache) as those of XLA's convolution.
     """
 
     features: int
@@ -220,9 +408,19 @@ class Conv2d(nn.Module):
         kernel = self.param(
             "kernel", torch_uniform_init(fan_in), (k, k, cin, self.features), self.param_dtype
         )
-        y = conv2d_nhwc(
-            x.astype(self.dtype), kernel.astype(self.dtype), self.stride, _pairs(self.padding)
-        )
+        x, kernel, padding = x.astype(self.dtype), kernel.astype(self.dtype), _pairs(self.padding)
+        tile = winograd_tile_for(x, kernel, self.stride, padding)
+        cached = f"f{tile}"
+        if tile and (
+            self.has_variable(WINOGRAD_COLLECTION, cached)
+            or (self.is_mutable_collection(WINOGRAD_COLLECTION) and not self.is_initializing())
+        ):
+            transformed = self.variable(
+                WINOGRAD_COLLECTION, cached, winograd_kernel, kernel, tile
+            ).value
+            y = _winograd_conv_transformed(x, kernel, transformed, padding, tile)
+        else:
+            y = conv2d_nhwc(x, kernel, self.stride, padding)
         if self.use_bias:
             bias = self.param(
                 "bias", torch_uniform_init(fan_in), (self.features,), self.param_dtype
