@@ -13,19 +13,13 @@ compiled forward alone (no host->device transfer, no tracing). FLOPs per image: 
 in bfloat16 (float32 accumulation, as `One2Any` documents) and, unless --f32-weights, also store
 the weights in bfloat16 (`param_dtype`), so no per-call weight cast.
 
-Winograd kernel cache: float32 rows are timed with the variables as given ("Winograd cache:
-no": every call transforms the kernels of its Winograd convs) and with the transformed kernels
-precomputed for that batch (`o2a_jax.models.inference.with_winograd_kernels`, "yes"), which is
-how eval.py and PoseEstimator run; `--winograd-cache off|on|both` (default both).
-
 Torch: by default the torch numbers are QUOTED from /work/shared/reference/torch_baseline.md
 (official PyTorch One2Any, fp32 eager, 2 threads: 2787 ms at batch 1, 8386 ms at batch 4),
 measured on an Intel Xeon with AVX-512/AMX, not here. `--torch` instead times the baseline side
 by side on this machine: benchmarks/torch_one2any.py, an eager-torch port of the official
 forward that is first checked against the official parity fixture (every array within 1e-4),
 gets the same random sd15 weights and inputs as the JAX model (outputs compared), and runs
-alternately with it (both JAX variants above), float32, `--torch-threads` threads (default: all
-cores, as the baseline).
+alternately with it, float32, `--torch-threads` threads (default: all cores, as the baseline).
 
 The machine is shared, so every timed call also records its CPU time (getrusage, all threads of
 this process) and the CPU time other processes used meanwhile (/proc/stat busy time minus ours,
@@ -55,7 +49,6 @@ import numpy as np
 
 from o2a_jax import host_memory
 from o2a_jax.models.config import sd15
-from o2a_jax.models.inference import with_winograd_kernels
 from o2a_jax.models.one2any import One2Any
 from o2a_jax.models.structure import host_init
 
@@ -108,23 +101,12 @@ def timed_call(compiled, *args) -> dict:
 
 
 def bench(
-    model: One2Any,
-    variables,
-    batch: int,
-    size: int,
-    repeats: int,
-    quiet_wait_s: float,
-    winograd_cache: bool = False,
+    model: One2Any, variables, batch: int, size: int, repeats: int, quiet_wait_s: float
 ) -> dict:
     rng = np.random.default_rng(0)
     q = jax.device_put(rng.uniform(size=(batch, size, size, 3)).astype(np.float32))
     r = jax.device_put(rng.uniform(size=(batch, size, size, 7)).astype(np.float32))
     fn = jax.jit(lambda v, q, r: model.apply(v, q, r, train=False)["pred_nocs"])
-    prepare_s = 0.0
-    if winograd_cache:
-        t0 = time.perf_counter()
-        variables = jax.block_until_ready(with_winograd_kernels(model, variables, [batch], size))
-        prepare_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     compiled = fn.lower(variables, q, r).compile()
     compile_s = time.perf_counter() - t0
@@ -140,8 +122,6 @@ def bench(
     med = statistics.median(walls)
     row = {
         "batch": batch,
-        "winograd_cache": winograd_cache,
-        "winograd_cache_prepare_s": round(prepare_s, 2),
         "compile_s": round(compile_s, 2),
         "median_ms": round(1e3 * med, 1),
         "min_ms": round(1e3 * min(walls), 1),
@@ -202,16 +182,15 @@ def machine_info() -> dict:
 
 def print_table(rows: list[dict]) -> None:
     head = (
-        "| dtype | weights | Winograd cache | batch | compile s | median ms | min-max ms "
-        "| CPU ms (median) | others' cores | images/s | GFLOP/s | x torch (median) |"
+        "| dtype | weights | batch | compile s | median ms | min-max ms | CPU ms (median) "
+        "| others' cores | images/s | GFLOP/s | x torch (median) |"
     )
     print(head)
-    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         ratio = f"{r['ratio_to_torch']:.3f}" if "ratio_to_torch" in r else "-"
         print(
-            f"| {r['dtype']} | {r['weights']} | {'yes' if r['winograd_cache'] else 'no'} | "
-            f"{r['batch']} | {r['compile_s']:.1f} | "
+            f"| {r['dtype']} | {r['weights']} | {r['batch']} | {r['compile_s']:.1f} | "
             f"{r['median_ms']:.0f} | {r['min_ms']:.0f}-{r['max_ms']:.0f} | "
             f"{r['cpu_median_ms']:.0f} | {r['others_cores_median']:.2f} | "
             f"{r['images_per_s']:.3f} | {r['gflops_per_s']:.1f} | {ratio} |"
@@ -312,7 +291,6 @@ def torch_side_by_side(args: argparse.Namespace) -> None:
     model = One2Any(cfg)
     fn = jax.jit(lambda v, q, r: model.apply(v, q, r, train=False)["pred_nocs_preclip"])
     rows = []
-    sides = ("torch", "jax", "jax_cached")
     for b in args.batches:
         rng = np.random.default_rng(0)
         q_np = rng.uniform(size=(b, args.size, args.size, 3)).astype(np.float32)
@@ -320,107 +298,82 @@ def torch_side_by_side(args: argparse.Namespace) -> None:
         q, r = jax.device_put(q_np), jax.device_put(r_np)
         q_t = torch.from_numpy(q_np.transpose(0, 3, 1, 2).copy())
         r_t = torch.from_numpy(r_np.transpose(0, 3, 1, 2).copy())
-        # "jax": the variables as given; "jax_cached": plus the precomputed Winograd kernels
-        # for this batch (o2a_jax.models.inference), as eval.py and PoseEstimator run.
-        t0 = time.perf_counter()
-        cached = jax.block_until_ready(with_winograd_kernels(model, variables, [b], args.size))
-        prepare_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         compiled = fn.lower(variables, q, r).compile()
         compile_s = time.perf_counter() - t0
-        compiled_cached = fn.lower(cached, q, r).compile()
 
         torch_call = functools.partial(_torch_forward, torch, port, q_t, r_t)
 
         ours = np.asarray(compiled(variables, q, r))
-        ours_cached = np.asarray(compiled_cached(cached, q, r))
         theirs = torch_call().numpy().transpose(0, 2, 3, 1)
         torch_call()  # second warm-up, as torch_baseline.md
         diff = float(np.abs(ours - theirs).max())
-        diff_cached = float(np.abs(ours_cached - theirs).max())
         rel = float(np.linalg.norm(ours - theirs) / max(np.linalg.norm(theirs), 1e-30))
-        calls = {side: [] for side in sides}
+        calls = {"jax": [], "torch": []}
         run = {
             "jax": functools.partial(timed_call, compiled, variables, q, r),
-            "jax_cached": functools.partial(timed_call, compiled_cached, cached, q, r),
             "torch": functools.partial(timed_call, lambda call=torch_call: _Ready(call())),
         }
         for i in range(args.repeats):
-            for side in sides if i % 2 == 0 else sides[::-1]:
+            for side in ("torch", "jax") if i % 2 == 0 else ("jax", "torch"):
                 run[side]()  # settle: the first call after the other framework's is slower
                 calls[side].append(run[side]())
         med = {k: statistics.median(c["wall_s"] for c in v) for k, v in calls.items()}
-
-        def per_round(side: str, calls: dict = calls) -> float:
-            """Median over rounds of side / torch (calls ~10 s apart: robust to drift)."""
-            pairs = zip(calls[side], calls["torch"], strict=True)
-            return round(statistics.median(j["wall_s"] / t["wall_s"] for j, t in pairs), 3)
-
-        def cpu_ms(side: str, calls: dict = calls) -> float:
-            return round(1e3 * statistics.median(c["cpu_s"] for c in calls[side]), 1)
-
         row = {
             "batch": b,
             "jax_compile_s": round(compile_s, 1),
-            "winograd_cache_prepare_s": round(prepare_s, 1),
-            "winograd_cache_mb": round(
-                sum(x.nbytes for x in jax.tree.leaves(cached.get("winograd", {}))) / 1e6, 1
-            ),
             "jax_median_ms": round(1e3 * med["jax"], 1),
-            "jax_cached_median_ms": round(1e3 * med["jax_cached"], 1),
             "torch_median_ms": round(1e3 * med["torch"], 1),
             "ratio_jax_to_torch": round(med["jax"] / med["torch"], 3),
-            "ratio_jax_cached_to_torch": round(med["jax_cached"] / med["torch"], 3),
-            "ratio_per_round_median": per_round("jax"),
-            "ratio_cached_per_round_median": per_round("jax_cached"),
-            "jax_cpu_median_ms": cpu_ms("jax"),
-            "jax_cached_cpu_median_ms": cpu_ms("jax_cached"),
-            "torch_cpu_median_ms": cpu_ms("torch"),
+            # per round (the two calls ~10 s apart): robust to the machine's drift between rounds
+            "ratio_per_round_median": round(
+                statistics.median(
+                    j["wall_s"] / t["wall_s"]
+                    for j, t in zip(calls["jax"], calls["torch"], strict=True)
+                ),
+                3,
+            ),
+            "jax_cpu_median_ms": round(
+                1e3 * statistics.median(c["cpu_s"] for c in calls["jax"]), 1
+            ),
+            "torch_cpu_median_ms": round(
+                1e3 * statistics.median(c["cpu_s"] for c in calls["torch"]), 1
+            ),
             "others_cores_median": round(
                 statistics.median(c["others_cores"] for v in calls.values() for c in v), 2
             ),
-            **{f"{k}_wall_ms_all": [round(1e3 * c["wall_s"], 1) for c in calls[k]] for k in sides},
+            "jax_wall_ms_all": [round(1e3 * c["wall_s"], 1) for c in calls["jax"]],
+            "torch_wall_ms_all": [round(1e3 * c["wall_s"], 1) for c in calls["torch"]],
             "preclip_max_abs_diff": diff,
-            "preclip_max_abs_diff_cached": diff_cached,
             "preclip_rel_l2_diff": rel,
         }
         if b in TORCH_MS and args.size == TORCH_SIZE:
             row["torch_baseline_md_ms"] = TORCH_MS[b]
             row["ratio_jax_to_torch_baseline_md"] = round(1e3 * med["jax"] / TORCH_MS[b], 3)
-            row["ratio_jax_cached_to_torch_baseline_md"] = round(
-                1e3 * med["jax_cached"] / TORCH_MS[b], 3
-            )
         rows.append(row)
         print(
-            f"b{b}: jax {row['jax_median_ms']:.0f} ms (cached kernels "
-            f"{row['jax_cached_median_ms']:.0f}), torch {row['torch_median_ms']:.0f} ms, "
-            f"jax / torch {row['ratio_jax_to_torch']:.3f} (cached "
-            f"{row['ratio_jax_cached_to_torch']:.3f}; per round {row['ratio_per_round_median']:.3f}"
-            f" / {row['ratio_cached_per_round_median']:.3f}); outputs max abs diff {diff:.1e} "
-            f"/ {diff_cached:.1e} (rel L2 {rel:.1e})",
+            f"b{b}: jax {row['jax_median_ms']:.0f} ms, torch {row['torch_median_ms']:.0f} ms, "
+            f"jax / torch {row['ratio_jax_to_torch']:.3f} (per round "
+            f"{row['ratio_per_round_median']:.3f}); outputs max abs diff {diff:.1e} "
+            f"(rel L2 {rel:.1e})",
             flush=True,
         )
     machine = machine_info()
     machine["torch"] = torch.__version__
     machine["torch_threads"] = torch.get_num_threads()
     print()
-    print("| batch | JAX variables | JAX median ms | torch median ms | JAX / torch "
-          "| per-round JAX / torch | JAX CPU ms | torch CPU ms | others' cores "
-          "| JAX / torch_baseline.md |")  # fmt: skip
-    print("|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| batch | JAX median ms | torch median ms | JAX / torch | per-round JAX / torch "
+          "| JAX CPU ms | torch CPU ms | others' cores | JAX / torch_baseline.md |")  # fmt: skip
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        for side, label, key in (
-            ("jax", "as given", ""),
-            ("jax_cached", "+ Winograd cache", "_cached"),
-        ):
-            quoted = r.get(f"ratio_jax{key}_to_torch_baseline_md")
-            print(
-                f"| {r['batch']} | {label} | {r[f'{side}_median_ms']:.0f} | "
-                f"{r['torch_median_ms']:.0f} | {r[f'ratio_jax{key}_to_torch']:.3f} | "
-                f"{r[f'ratio{key}_per_round_median']:.3f} | {r[f'{side}_cpu_median_ms']:.0f} | "
-                f"{r['torch_cpu_median_ms']:.0f} | {r['others_cores_median']:.2f} | "
-                f"{'-' if quoted is None else f'{quoted:.3f}'} |"
-            )
+        quoted = r.get("ratio_jax_to_torch_baseline_md")
+        print(
+            f"| {r['batch']} | {r['jax_median_ms']:.0f} | {r['torch_median_ms']:.0f} | "
+            f"{r['ratio_jax_to_torch']:.3f} | {r['ratio_per_round_median']:.3f} | "
+            f"{r['jax_cpu_median_ms']:.0f} | "
+            f"{r['torch_cpu_median_ms']:.0f} | {r['others_cores_median']:.2f} | "
+            f"{'-' if quoted is None else f'{quoted:.3f}'} |"
+        )
     print()
     for k, v in machine.items():
         print(f"{k}: {v}")
@@ -470,14 +423,6 @@ def main() -> None:
         help="instead: float32 side by side with the eager-torch port (needs the torch extra)",
     )
     p.add_argument("--torch-threads", type=int, default=os.cpu_count())
-    p.add_argument(
-        "--winograd-cache",
-        choices=["off", "on", "both"],
-        default="both",
-        help="float32 rows with the plain variables (off), with precomputed Winograd kernels "
-        "(o2a_jax.models.inference.with_winograd_kernels, as eval.py and PoseEstimator run), "
-        "or both; --torch always times both",
-    )
     p.add_argument("--fixture", default=os.path.join(REFERENCE_DIR, "parity_tiny_a"))
     args = p.parse_args()
     if args.torch:
@@ -499,18 +444,14 @@ def main() -> None:
         init_s = time.perf_counter() - t0
         n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(variables["params"]))
         model = One2Any(cfg)
-        # Winograd (and so its kernel cache) runs in float32 only (o2a_jax.nn.conv).
-        caches = {"off": [False], "on": [True], "both": [False, True]}[args.winograd_cache]
         for b in batches:
-            for cached in caches if dtype == "float32" else [False]:
-                row = bench(model, variables, b, args.size, args.repeats, args.quiet_wait, cached)
-                rows.append({"dtype": dtype, "weights": storage, **row})
-                print(
-                    f"{dtype:>9} b{b} cache {'on ' if cached else 'off'}: median "
-                    f"{row['median_ms']:.0f} ms, CPU {row['cpu_median_ms']:.0f} ms, "
-                    f"others {row['others_cores_median']:.2f} cores",
-                    flush=True,
-                )
+            row = bench(model, variables, b, args.size, args.repeats, args.quiet_wait)
+            rows.append({"dtype": dtype, "weights": storage, **row})
+            print(
+                f"{dtype:>9} b{b}: median {row['median_ms']:.0f} ms, CPU {row['cpu_median_ms']:.0f}"
+                f" ms, others {row['others_cores_median']:.2f} cores",
+                flush=True,
+            )
         del variables
     machine = machine_info()
     machine["load_avg_before"] = [round(v, 2) for v in load_before]

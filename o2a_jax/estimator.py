@@ -39,8 +39,6 @@ from .eval.runner import make_pose_step
 from .eval.solver import SolverSettings, make_solver
 from .geometry.camera import backproject_depth, validate_intrinsics
 from .geometry.pose import invert_rigid, transform_points
-from .models.inference import with_winograd_kernels
-from .models.one2any import One2Any
 
 MIN_OBJECT_PIXELS = 50
 """Default minimum object pixels (mask & valid depth) of a view (the training loader's rule)."""
@@ -131,11 +129,6 @@ class PoseEstimator:
       seed: solver RNG seed.
       predictor: replaces the model's ROC prediction in `estimate` (e.g.
         `eval.predictors.oracle_predictor`, which returns the GT ROC of `query_poses`).
-      winograd_cache: precompute the Winograd-domain kernels of the convs that run as Winograd
-        at every batch bucket (`o2a_jax.models.inference.with_winograd_kernels`): each call
-        then skips those kernel transforms (same numbers; at 192 px, sd15, batch 4: ~6 %
-        faster on the 2-core CPU, benchmarks/model_forward.py) for the memory of the
-        transformed kernels (1.2 GB for sd15 at batch 4) and one abstract trace per bucket.
     """
 
     def __init__(
@@ -152,7 +145,6 @@ class PoseEstimator:
         batch_size: int = 8,
         seed: int = 0,
         predictor: Predictor | None = None,
-        winograd_cache: bool = True,
     ) -> None:
         solver = SolverSettings() if solver is None else solver
         if batch_size < 1:
@@ -161,9 +153,6 @@ class PoseEstimator:
             raise ValueError(f"min_pixels: expected >= solver.min_points={solver.min_points}")
         self.model = model
         self.variables = jax.device_put(variables)
-        if winograd_cache and isinstance(model, One2Any) and variables is not None:
-            buckets = sorted({_bucket(n, batch_size) for n in range(1, batch_size + 1)})
-            self.variables = with_winograd_kernels(model, self.variables, buckets, crop_size)
         self.record_kwargs = {
             "crop_size": crop_size, "crop_ratio": crop_ratio, "crop_mode": crop_mode,
             "roc_rule": "clip", "max_symmetries": 1, "depth_outlier_filter": depth_outlier_filter,

@@ -14,7 +14,6 @@ from typing import Any
 import jax
 
 from ..metrics.mode import check_mode
-from ..models.inference import with_winograd_kernels
 from ..render.rasterizer import NumpyRasterizer
 from ..train_config import ExperimentConfig
 from . import reports, scoring
@@ -112,12 +111,6 @@ def evaluate(
     else:
         source, models = source
         crop_size = int(source[0].record["query_rgb"].shape[0]) if len(source) else 0
-    if loaded is not None and crop_size:
-        # Every call has request.batch_size pairs (the last batch is padded): precompute the
-        # Winograd-domain kernels for it (o2a_jax.models.inference; same numbers, faster).
-        variables = with_winograd_kernels(loaded.model, variables, [request.batch_size], crop_size)
-        if sequence_inputs is not None:
-            sequence_inputs = sequence_reference_tokens(loaded.model, variables)
     step = make_pose_step(predictor, make_solver(_solver_settings(request)))
     log.info(
         "%s: %d pairs (max %s), batch %d, crop %d",

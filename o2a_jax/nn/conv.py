@@ -54,14 +54,11 @@ head's 192 -> 3: b4 51 vs 51 ms), so they stay with XLA.
 `WINOGRAD = False` turns it off everywhere. These constants are read when a function is
 traced: a function already jitted keeps the algorithms it was traced with.
 
-Inference with fixed weights: the Winograd kernel transforms (reading the 3 x 3 kernel, writing
-(m + 2)^2 Cin O floats) can be done once: Conv2d reads them from the "winograd" variable
-collection when present (o2a_jax.models.inference.with_winograd_kernels builds it; eval.py and
-PoseEstimator use it). sd15 at 192 px, in-process A/B of the jitted forward (5-7 alternated
-rounds): batch 4 7701 -> 7004 ms median (per-round ratio 0.937), batch 1 1952 -> 1919 and
-1851 -> 1766 (0.95-0.98); 1.2 GB of transformed kernels at batch 4, 0.43 GB at batch 1. They
-are stored as (m + 2)^2 separate (Cin, O) arrays: slices of one stacked array were copied on
-every call, which cost what the cache saves.
+Tried, not kept: precomputing the Winograd-domain kernels once per weight set (a variable
+collection read by Conv2d, (m + 2)^2 separate (Cin, O) arrays). An in-process A/B of the sd15
+forward gave batch 4 7701 -> 7004 ms, but side by side with torch (3-way alternation, 7 rounds)
+b4 6833 -> 7004 and b1 2139 -> 2148 ms: no gain, for 1.2 GB more memory at b4. The kernel
+transforms depend on the weights only, so XLA runs them beside other work on the second core.
 
 Precision policy: inputs and kernels are cast to `dtype` (the compute dtype, e.g. bfloat16),
 products accumulate in float32 and the output is float32 (bias added in float32). So only the
@@ -79,14 +76,11 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from o2a_jax.nn.winograd import winograd_conv3x3, winograd_conv3x3_transformed, winograd_kernel
+from o2a_jax.nn.winograd import winograd_conv3x3
 
 Padding = int | tuple[tuple[int, int], tuple[int, int]]
 _DIMS = ("NHWC", "HWIO", "NHWC")
 IM2COL_MAX_ROWS = 256
-# Variable collection of precomputed Winograd kernels for inference with fixed weights: entry
-# "f2" / "f4" of a Conv2d is `winograd_kernel(kernel, tile)` (Conv2d docstring).
-WINOGRAD_COLLECTION = "winograd"
 # Strided k x k convs with at least this many input channels and images in the batch and more
 # than IM2COL_MAX_ROWS output pixels: im2col in blocks of whole output rows with about
 # STRIDED_CHUNK_BYTES of patches each (module docstring: measurements).
@@ -263,29 +257,6 @@ _ALGORITHMS = {
 }
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
-def _winograd_conv_transformed(x, kernel, transformed, padding, tile):
-    """Winograd forward from a precomputed transformed kernel (which must equal
-    `winograd_kernel(kernel, tile)`); gradients flow to x and `kernel` as those of XLA's
-    convolution, none to `transformed`, so a differentiated apply still trains `kernel`."""
-    del kernel
-    return winograd_conv3x3_transformed(x, transformed, padding, tile)
-
-
-def _winograd_conv_transformed_fwd(x, kernel, transformed, padding, tile):
-    out = winograd_conv3x3_transformed(x, transformed, padding, tile)
-    return out, (x, kernel, transformed)
-
-
-def _winograd_conv_transformed_bwd(padding, tile, residuals, cotangent):
-    x, kernel, transformed = residuals
-    dx, dk = _winograd_conv_bwd(padding, tile, (x, kernel), cotangent)
-    return dx, dk, jax.tree.map(jnp.zeros_like, transformed)
-
-
-_winograd_conv_transformed.defvjp(_winograd_conv_transformed_fwd, _winograd_conv_transformed_bwd)
-
-
 def _winograd_tile(x: jax.Array, kernel: jax.Array, stride: int, ho: int, wo: int) -> int:
     """The Winograd tile (2 or 4) for this conv, or 0 for none (module docstring: the rule)."""
     k, cin, cout = kernel.shape[0], kernel.shape[2], kernel.shape[3]
@@ -310,17 +281,6 @@ def conv_output_size(
     h = x_shape[1] + sum(padding[0])
     w = x_shape[2] + sum(padding[1])
     return (h - k) // stride + 1, (w - k) // stride + 1
-
-
-def winograd_tile_for(
-    x: jax.Array,
-    kernel: jax.Array,
-    stride: int,
-    padding: tuple[tuple[int, int], tuple[int, int]],
-) -> int:
-    """The Winograd tile `conv2d_nhwc` uses for these arguments (2 or 4), or 0 for none."""
-    ho, wo = conv_output_size(x.shape, kernel.shape, stride, padding)
-    return _winograd_tile(x, kernel, stride, ho, wo)
 
 
 def conv_algorithm(
@@ -382,14 +342,6 @@ class Conv2d(nn.Module):
 
     `padding` is an int (zero pad on every side, as torch's `padding=`) or explicit
     ((top, bottom), (left, right)) zero padding. Compute runs in `dtype`.
-
-    Precomputed Winograd kernels (inference with fixed weights): where `conv2d_nhwc` picks
-    Winograd F(m) and the variables hold `winograd`/"f{m}" for this module (the
-    WINOGRAD_COLLECTION), that (m + 2, m + 2, Cin, O) array is used instead of transforming
-    `kernel` on every call. The entry is created when the collection is mutable in an apply
-    (not in `init`): `o2a_jax.models.inference.with_winograd_kernels` builds them for a whole
-    model. They are a cache of `kernel`: stale after `kernel` changes; gradients still reach
-    `kernel` (not the cache) as those of XLA's convolution.
     """
 
     features: int
@@ -408,19 +360,9 @@ class Conv2d(nn.Module):
         kernel = self.param(
             "kernel", torch_uniform_init(fan_in), (k, k, cin, self.features), self.param_dtype
         )
-        x, kernel, padding = x.astype(self.dtype), kernel.astype(self.dtype), _pairs(self.padding)
-        tile = winograd_tile_for(x, kernel, self.stride, padding)
-        cached = f"f{tile}"
-        if tile and (
-            self.has_variable(WINOGRAD_COLLECTION, cached)
-            or (self.is_mutable_collection(WINOGRAD_COLLECTION) and not self.is_initializing())
-        ):
-            transformed = self.variable(
-                WINOGRAD_COLLECTION, cached, winograd_kernel, kernel, tile
-            ).value
-            y = _winograd_conv_transformed(x, kernel, transformed, padding, tile)
-        else:
-            y = conv2d_nhwc(x, kernel, self.stride, padding)
+        y = conv2d_nhwc(
+            x.astype(self.dtype), kernel.astype(self.dtype), self.stride, _pairs(self.padding)
+        )
         if self.use_bias:
             bias = self.param(
                 "bias", torch_uniform_init(fan_in), (self.features,), self.param_dtype

@@ -54,7 +54,6 @@ and in kernel; autodiff gives the transposed transforms, run as the same chunked
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
 from fractions import Fraction
 
 import jax
@@ -212,39 +211,6 @@ def chunk_plan(
     return rows, count, images
 
 
-def winograd_kernel(kernel: jax.Array, tile: int, dtype=None) -> tuple[jax.Array, ...]:
-    """The transformed kernel U = G g G^T of F(tile x tile, 3 x 3) for every (Cin, O) pair.
-
-    Args:
-      kernel: (3, 3, Cin, O) HWIO.
-      tile: output block side m, 2 or 4.
-      dtype: the result dtype (the compute dtype of the conv); None: the kernel's.
-
-    Returns:
-      n * n arrays (Cin, O), n = m + 2, entry t * n + s being U[t, s]; computed in float32,
-      then cast to `dtype`. Separate arrays rather than one (n, n, Cin, O): the n * n matmuls
-      read them in place, where slices of one array are copied on every call. This is what
-      `winograd_conv3x3` computes on every call; `winograd_conv3x3_transformed` takes it
-      precomputed (inference with fixed weights: o2a_jax.nn.conv, the "winograd" collection).
-    """
-    if getattr(kernel, "ndim", None) != 4 or tuple(kernel.shape[:2]) != (3, 3):
-        raise ValueError(f"kernel: expected (3, 3, Cin, O), got {getattr(kernel, 'shape', None)}")
-    if tile not in TILES:
-        raise ValueError(f"tile: expected one of {TILES}, got {tile!r}")
-    return tuple(_kernel_parts(kernel, tile, kernel.dtype if dtype is None else dtype))
-
-
-def _kernel_parts(kernel: jax.Array, tile: int, dtype) -> list[jax.Array]:
-    """U = G g G^T as n * n arrays (Cin, O): entry t * n + s is U[t, s]."""
-    _, g, _ = transform_matrices(tile)
-    k32 = kernel.astype(jnp.float32)
-    return [
-        us.astype(dtype)
-        for r in _combine(g, [k32[i] for i in range(3)])
-        for us in _combine(g, [r[j] for j in range(3)])
-    ]
-
-
 def winograd_conv3x3(
     x: jax.Array,
     kernel: jax.Array,
@@ -268,66 +234,27 @@ def winograd_conv3x3(
       `lax.conv_general_dilated(x, kernel, (1, 1), padding, ("NHWC", "HWIO", "NHWC"),
       preferred_element_type=float32)` up to rounding.
     """
-    pads, ho, wo = _check(x, kernel, padding, tile)
-    cdtype = jnp.result_type(x.dtype, kernel.dtype)
-    return _winograd_loop(x, _kernel_parts(kernel, tile, cdtype), pads, ho, wo, tile, chunk_bytes)
-
-
-def winograd_conv3x3_transformed(
-    x: jax.Array,
-    transformed: Sequence[jax.Array],
-    padding: tuple[tuple[int, int], tuple[int, int]],
-    tile: int,
-    chunk_bytes: int | None = None,
-) -> jax.Array:
-    """`winograd_conv3x3` with the kernel transform done beforehand.
-
-    Args:
-      x: (B, H, W, Cin) NHWC, in the compute dtype.
-      transformed: `winograd_kernel(kernel, tile)`: (tile + 2)^2 arrays (Cin, O), one dtype.
-      padding, tile, chunk_bytes: as for `winograd_conv3x3`.
-
-    Returns:
-      (B, H', W', O) float32, the same values as `winograd_conv3x3(x, kernel, ...)`.
-    """
-    if tile not in TILES:
-        raise ValueError(f"tile: expected one of {TILES}, got {tile!r}")
-    parts = list(transformed)
-    shapes = {(tuple(getattr(p, "shape", ())), getattr(p, "dtype", None)) for p in parts}
-    if len(parts) != (tile + 2) ** 2 or len(shapes) != 1 or len(next(iter(shapes))[0]) != 2:
-        raise ValueError(
-            f"transformed: expected {(tile + 2) ** 2} arrays (Cin, O) of one dtype for tile "
-            f"{tile}, got {len(parts)} with shapes/dtypes {sorted(map(str, shapes))[:4]}"
-        )
-    (cin, cout), dtype = next(iter(shapes))
-    pads, ho, wo = _check(x, jax.ShapeDtypeStruct((3, 3, cin, cout), dtype), padding, tile)
-    return _winograd_loop(x, parts, pads, ho, wo, tile, chunk_bytes)
-
-
-def _winograd_loop(
-    x: jax.Array,
-    u: list[jax.Array],
-    pads: tuple[int, int, int, int],
-    ho: int,
-    wo: int,
-    tile: int,
-    chunk_bytes: int | None,
-) -> jax.Array:
-    """The chunked Winograd loop on checked arguments (`_check`): u[t * n + s] is U[t, s],
-    (Cin, O) in the compute dtype; pads (top, bottom, left, right); output (ho, wo)."""
-    pt, _, pl, _ = pads
-    at, _, bt = transform_matrices(tile)
+    (pt, _, pl, _), ho, wo = _check(x, kernel, padding, tile)
+    at, g, bt = transform_matrices(tile)
     m, n = tile, tile + 2
     b, h, w, cin = x.shape
-    cout = u[0].shape[1]
+    cout = kernel.shape[3]
     tw = -(-wo // m)
     rows, count, images = chunk_plan(ho, wo, cin, cout, tile, chunk_bytes, batch=b)
-    cdtype = u[0].dtype
+    cdtype = jnp.result_type(x.dtype, kernel.dtype)
     # Zero rows/columns beyond the true padding complete the last tiles and chunks; cropped.
     xp = jnp.pad(
         x.astype(jnp.float32),
         ((0, 0), (pt, rows * count * m + 2 - h - pt), (pl, tw * m + 2 - w - pl), (0, 0)),
     )
+
+    # Kernel transform U = G g G^T: u[t * n + s] is U[t, s], (Cin, O).
+    k32 = kernel.astype(jnp.float32)
+    u = [
+        us.astype(cdtype)
+        for r in _combine(g, [k32[i] for i in range(3)])
+        for us in _combine(g, [r[j] for j in range(3)])
+    ]
     tiles = images * rows * tw  # per chunk
 
     def chunk(index: jax.Array) -> jax.Array:
