@@ -234,27 +234,24 @@ def _winograd_conv_bwd(padding, tile, residuals, cotangent):
 _winograd_conv.defvjp(_winograd_conv_fwd, _winograd_conv_bwd)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
-def _conv_with_xla_grads(x, kernel, stride, padding, algorithm):
-    """`algorithm` (a key of _ALGORITHMS) forward; gradients of XLA's convolution (as for
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _strided_conv(x, kernel, stride, padding):
+    """Strided im2col in row blocks forward; gradients are those of XLA's convolution (as for
     Winograd: autodiff through a chunked loop of slices is not what training wants)."""
-    return _ALGORITHMS[algorithm](x, kernel, stride, padding)
+    return _strided_im2col_conv(x, kernel, stride, padding)
 
 
-def _conv_with_xla_grads_fwd(x, kernel, stride, padding, algorithm):
-    return _ALGORITHMS[algorithm](x, kernel, stride, padding), (x, kernel)
+def _strided_conv_fwd(x, kernel, stride, padding):
+    return _strided_im2col_conv(x, kernel, stride, padding), (x, kernel)
 
 
-def _conv_with_xla_grads_bwd(stride, padding, algorithm, residuals, cotangent):
+def _strided_conv_bwd(stride, padding, residuals, cotangent):
     x, kernel = residuals
     _, vjp = jax.vjp(lambda x, k: _xla_conv(x, k, stride, padding), x, kernel)
     return vjp(cotangent)
 
 
-_conv_with_xla_grads.defvjp(_conv_with_xla_grads_fwd, _conv_with_xla_grads_bwd)
-_ALGORITHMS = {
-    "strided_im2col": lambda x, k, stride, padding: _strided_im2col_conv(x, k, stride, padding),
-}
+_strided_conv.defvjp(_strided_conv_fwd, _strided_conv_bwd)
 
 
 def _winograd_tile(x: jax.Array, kernel: jax.Array, stride: int, ho: int, wo: int) -> int:
@@ -332,8 +329,8 @@ def conv2d_nhwc(
         return _winograd_conv(x, kernel, pads, int(algorithm[-1]))
     if algorithm == "im2col":
         return _im2col_conv(x, kernel, stride, pads)
-    if algorithm in _ALGORITHMS:
-        return _conv_with_xla_grads(x, kernel, stride, pads, algorithm)
+    if algorithm == "strided_im2col":
+        return _strided_conv(x, kernel, stride, pads)
     return _xla_conv(x, kernel, stride, pads)
 
 
