@@ -11,7 +11,11 @@ the device before timing; each timed call ends with `block_until_ready`, so a la
 compiled forward alone (no host->device transfer, no tracing). FLOPs per image: 279.68 GFLOPs
 (torch FlopCounterMode, convolutions and matmuls only; torch_baseline.md). bfloat16 rows compute
 in bfloat16 (float32 accumulation, as `One2Any` documents) and, unless --f32-weights, also store
-the weights in bfloat16 (`param_dtype`), so no per-call weight cast.
+the weights in bfloat16 (`param_dtype`), so no per-call weight cast. Weights are in the
+out-major inference layout that eval.py and PoseEstimator use (o2a_jax.models.inference_layout,
+transposed once at load, inside "host init + transfer"); `--kernel-layout params` times the
+training ("params", Flax) layout instead, and with --torch `--kernel-layout both` times both
+layouts side by side with torch.
 
 Torch: by default the torch numbers are QUOTED from /work/shared/reference/torch_baseline.md
 (official PyTorch One2Any, fp32 eager, 2 threads: 2787 ms at batch 1, 8386 ms at batch 4),
@@ -49,6 +53,7 @@ import numpy as np
 
 from o2a_jax import host_memory
 from o2a_jax.models.config import sd15
+from o2a_jax.models.inference_layout import to_inference_layout
 from o2a_jax.models.one2any import One2Any
 from o2a_jax.models.structure import host_init
 
@@ -89,6 +94,14 @@ def wait_for_quiet(max_wait_s: float) -> tuple[float, bool]:
     while calm < 2 and time.perf_counter() - t0 < max_wait_s:
         calm = calm + 1 if _others_cores(1.0) < QUIET_CORES else 0
     return time.perf_counter() - t0, calm >= 2
+
+
+def device_variables(host: dict, cfg, layout: str) -> dict:
+    """host_init numpy variables on the device, in the "inference" (out-major kernels) or
+    "params" (Flax) layout; each kernel is copied to the device once."""
+    if layout == "inference":
+        host = to_inference_layout(host, cfg)
+    return jax.device_put(host)
 
 
 def timed_call(compiled, *args) -> dict:
@@ -259,7 +272,8 @@ def torch_side_by_side(args: argparse.Namespace) -> None:
     The port is first checked against the official parity fixture (`--fixture`); then both
     models get the same random sd15 weights (host_init, written to the torch layout by
     o2a_jax.convert) and the same inputs, and their pred_nocs_preclip outputs are compared.
-    Each round runs torch twice and JAX twice, the order alternating between rounds, and times
+    Each round runs each side (torch, JAX, with `--kernel-layout both` JAX in both layouts)
+    twice, the order reversing between rounds, and times
     the second call of each: a call right after the other framework's was slower (JAX at
     batch 4: 7236-10005 ms after a torch call, 6561-7776 ms after its own), which is not how
     either runs alone.
@@ -286,7 +300,12 @@ def torch_side_by_side(args: argparse.Namespace) -> None:
     host = host_init(cfg, seed=0)
     sd = flax_to_torch_state_dict(host, cfg)
     port = TorchOne2Any(cfg, sd)
-    variables = jax.device_put(host)
+    layouts = ["inference", "params"] if args.kernel_layout == "both" else [args.kernel_layout]
+    # side name -> device variables; "jax" is the first layout, "jax_params" the second
+    jax_sides = {
+        ("jax" if i == 0 else "jax_params"): device_variables(host, cfg, layout)
+        for i, layout in enumerate(layouts)
+    }
     del host
     model = One2Any(cfg)
     fn = jax.jit(lambda v, q, r: model.apply(v, q, r, train=False)["pred_nocs_preclip"])
@@ -299,28 +318,33 @@ def torch_side_by_side(args: argparse.Namespace) -> None:
         q_t = torch.from_numpy(q_np.transpose(0, 3, 1, 2).copy())
         r_t = torch.from_numpy(r_np.transpose(0, 3, 1, 2).copy())
         t0 = time.perf_counter()
-        compiled = fn.lower(variables, q, r).compile()
-        compile_s = time.perf_counter() - t0
+        compiled = {k: fn.lower(v, q, r).compile() for k, v in jax_sides.items()}
+        compile_s = (time.perf_counter() - t0) / len(compiled)
 
         torch_call = functools.partial(_torch_forward, torch, port, q_t, r_t)
 
-        ours = np.asarray(compiled(variables, q, r))
+        ours = np.asarray(compiled["jax"](jax_sides["jax"], q, r))
+        layout_diff = {
+            k: float(np.abs(np.asarray(compiled[k](v, q, r)) - ours).max())
+            for k, v in jax_sides.items()
+            if k != "jax"
+        }
         theirs = torch_call().numpy().transpose(0, 2, 3, 1)
         torch_call()  # second warm-up, as torch_baseline.md
         diff = float(np.abs(ours - theirs).max())
         rel = float(np.linalg.norm(ours - theirs) / max(np.linalg.norm(theirs), 1e-30))
-        calls = {"jax": [], "torch": []}
-        run = {
-            "jax": functools.partial(timed_call, compiled, variables, q, r),
-            "torch": functools.partial(timed_call, lambda call=torch_call: _Ready(call())),
-        }
+        run = {k: functools.partial(timed_call, compiled[k], v, q, r) for k, v in jax_sides.items()}
+        run["torch"] = functools.partial(timed_call, lambda call=torch_call: _Ready(call()))
+        calls = {k: [] for k in run}
+        sides = ["torch", *jax_sides]
         for i in range(args.repeats):
-            for side in ("torch", "jax") if i % 2 == 0 else ("jax", "torch"):
+            for side in sides if i % 2 == 0 else sides[::-1]:
                 run[side]()  # settle: the first call after the other framework's is slower
                 calls[side].append(run[side]())
         med = {k: statistics.median(c["wall_s"] for c in v) for k, v in calls.items()}
         row = {
             "batch": b,
+            "kernel_layout": layouts[0],
             "jax_compile_s": round(compile_s, 1),
             "jax_median_ms": round(1e3 * med["jax"], 1),
             "torch_median_ms": round(1e3 * med["torch"], 1),
@@ -347,6 +371,19 @@ def torch_side_by_side(args: argparse.Namespace) -> None:
             "preclip_max_abs_diff": diff,
             "preclip_rel_l2_diff": rel,
         }
+        if "jax_params" in calls:
+            params_calls = calls["jax_params"]
+            row["jax_params_median_ms"] = round(1e3 * med["jax_params"], 1)
+            row["ratio_jax_params_to_torch"] = round(med["jax_params"] / med["torch"], 3)
+            row["ratio_jax_params_per_round_median"] = round(
+                statistics.median(
+                    j["wall_s"] / t["wall_s"]
+                    for j, t in zip(params_calls, calls["torch"], strict=True)
+                ),
+                3,
+            )
+            row["jax_params_wall_ms_all"] = [round(1e3 * c["wall_s"], 1) for c in params_calls]
+            row["params_vs_inference_layout_max_abs_diff"] = layout_diff["jax_params"]
         if b in TORCH_MS and args.size == TORCH_SIZE:
             row["torch_baseline_md_ms"] = TORCH_MS[b]
             row["ratio_jax_to_torch_baseline_md"] = round(1e3 * med["jax"] / TORCH_MS[b], 3)
@@ -358,9 +395,18 @@ def torch_side_by_side(args: argparse.Namespace) -> None:
             f"(rel L2 {rel:.1e})",
             flush=True,
         )
+        if "jax_params" in calls:
+            print(
+                f"b{b}: jax with params-layout kernels {row['jax_params_median_ms']:.0f} ms, "
+                f"jax / torch {row['ratio_jax_params_to_torch']:.3f} (per round "
+                f"{row['ratio_jax_params_per_round_median']:.3f}); vs inference layout max abs "
+                f"diff {layout_diff['jax_params']:.1e}",
+                flush=True,
+            )
     machine = machine_info()
     machine["torch"] = torch.__version__
     machine["torch_threads"] = torch.get_num_threads()
+    machine["kernel_layout"] = layouts[0]
     print()
     print("| batch | JAX median ms | torch median ms | JAX / torch | per-round JAX / torch "
           "| JAX CPU ms | torch CPU ms | others' cores | JAX / torch_baseline.md |")  # fmt: skip
@@ -422,6 +468,13 @@ def main() -> None:
         action="store_true",
         help="instead: float32 side by side with the eager-torch port (needs the torch extra)",
     )
+    p.add_argument(
+        "--kernel-layout",
+        choices=("inference", "params", "both"),
+        default="inference",
+        help="JAX weights in the out-major inference layout (default, as eval.py), the Flax "
+        "params layout, or (with --torch) both, side by side",
+    )
     p.add_argument("--torch-threads", type=int, default=os.cpu_count())
     p.add_argument("--fixture", default=os.path.join(REFERENCE_DIR, "parity_tiny_a"))
     args = p.parse_args()
@@ -433,6 +486,8 @@ def main() -> None:
         return
     if args.repeats < 1:
         raise ValueError(f"--repeats: expected >= 1, got {args.repeats}")
+    if args.kernel_layout == "both":
+        raise SystemExit("--kernel-layout both: only with --torch")
     batches, dtypes = ([1], ["float32"]) if args.quick else (args.batches, args.dtypes)
     load_before = os.getloadavg()
     rows, n_params, init_s = [], 0, 0.0
@@ -440,9 +495,10 @@ def main() -> None:
         storage = "float32" if dtype == "float32" or args.f32_weights else dtype
         cfg = sd15(dtype=dtype, param_dtype=storage)
         t0 = time.perf_counter()
-        variables = host_init(cfg, seed=0, convert=jax.device_put)
+        variables = device_variables(host_init(cfg, seed=0), cfg, args.kernel_layout)
         init_s = time.perf_counter() - t0
-        n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(variables["params"]))
+        n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(variables))
+        n_params -= sum(int(np.prod(x.shape)) for x in jax.tree.leaves(variables["batch_stats"]))
         model = One2Any(cfg)
         for b in batches:
             row = bench(model, variables, b, args.size, args.repeats, args.quiet_wait)
@@ -461,7 +517,10 @@ def main() -> None:
     print()
     for k, v in machine.items():
         print(f"{k}: {v}")
-    print(f"sd15 params: {n_params:,}; host init + transfer {init_s:.1f} s; size {args.size}")
+    print(
+        f"sd15 params: {n_params:,}; host init + transfer {init_s:.1f} s; size {args.size}; "
+        f"kernel layout: {args.kernel_layout}"
+    )
     print(
         "torch ms are quoted from torch_baseline.md (measured on an Intel Xeon, not here; "
         "--torch times torch side by side); "

@@ -1,9 +1,10 @@
 """The convolution algorithms of o2a_jax.nn.conv other than Winograd, against float64 numpy.
 
 Protects: `conv_algorithm` picks each path by its documented rule at the One2Any shapes (the
-VAE's stride-2 downsampling convs, the UNet's, the ROE's 7-channel stem, 1 x 1 convs); the
-strided im2col in row blocks (several blocks, a last block with spare rows, asymmetric padding,
-stride 3) computes the zero-padded correlation; the gradients of conv2d_nhwc are XLA's.
+VAE's stride-2 downsampling convs, the UNet's, the ROE's 7-channel stem, 1 x 1 convs: a matmul
+unless strided or padded); the strided im2col in row blocks (several blocks, a last block with
+spare rows, asymmetric padding, stride 3) computes the zero-padded correlation; the values and
+gradients of conv2d_nhwc's paths are XLA's.
 """
 
 from __future__ import annotations
@@ -61,7 +62,9 @@ SAME = ((1, 1), (1, 1))
         ((4, 192, 192, 7), (7, 7, 7, 128), 2, ((3, 3), (3, 3)), "xla"),  # ROE stage 0: 7 in
         ((4, 192, 192, 192), (3, 3, 192, 3), 1, SAME, "xla"),  # ROC head 192 -> 3
         ((4, 192, 192, 192), (3, 3, 192, 192), 1, SAME, "winograd4"),
-        ((4, 96, 96, 256), (1, 1, 256, 512), 1, ((0, 0), (0, 0)), "xla"),  # 1 x 1
+        ((4, 96, 96, 256), (1, 1, 256, 512), 1, ((0, 0), (0, 0)), "matmul"),  # 1 x 1
+        ((4, 96, 96, 256), (1, 1, 256, 512), 2, ((0, 0), (0, 0)), "xla"),  # strided 1 x 1
+        ((4, 96, 96, 256), (1, 1, 256, 512), 1, SAME, "xla"),  # padded 1 x 1
     ],
 )
 def test_conv_algorithm_follows_the_documented_rule(x_shape, k_shape, stride, pads, want):
@@ -99,6 +102,7 @@ def test_strided_im2col_matches_float64(size, stride, pads, chunk_bytes, plan):
         ((2, 33, 30, 64), (3, 3, 64, 16), 2, VAE_DOWN, "strided_im2col"),
         ((1, 41, 30, 64), (3, 3, 64, 16), 2, VAE_DOWN, "xla"),
         ((1, 9, 10, 64), (3, 3, 64, 16), 1, SAME, "im2col"),
+        ((2, 12, 11, 48), (1, 1, 48, 40), 1, ((0, 0), (0, 0)), "matmul"),
     ],
 )
 def test_conv2d_nhwc_paths_match_xla_values_and_gradients(

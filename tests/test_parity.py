@@ -23,6 +23,7 @@ from o2a_jax.convert.torch_layout import (
     torch_state_dict_to_flax,
 )
 from o2a_jax.models.config import ModelConfig, parity_tiny_a
+from o2a_jax.models.inference_layout import to_inference_layout
 
 FIXTURE = f"{FIXTURE_DIR}/"
 
@@ -88,6 +89,13 @@ def test_float32_intermediate_matches_torch(name, f32_outputs, reference):
     assert got.shape == ref.shape
     err = float(np.max(np.abs(got.astype(np.float64) - ref)))
     assert err <= F32_BOUNDS[name], f"{name}: max abs {err:.3e} > {F32_BOUNDS[name]:.1e}"
+
+
+def test_inference_layout_matches_torch_at_every_intermediate(config, variables, inputs, reference):
+    """The out-major kernels eval.py uses (models.inference_layout) within the float32 bounds."""
+    out = compare.run_model(config, to_inference_layout(variables, config), *inputs, "float32")
+    errors = {k: float(np.abs(out[k] - reference[k]).max()) for k in F32_BOUNDS}
+    assert all(errors[k] < F32_BOUNDS[k] for k in F32_BOUNDS), errors
 
 
 def test_prediction_is_clipped_preclip(f32_outputs):

@@ -7,6 +7,12 @@ Conv2d `kernel` (kh, kw, in, out); ConvTranspose2d `kernel` (kh, kw, out, in) us
 `transpose_kernel=True`, which is the layout of the Flax "Convert PyTorch models" guide
 (torch (in, out, kh, kw) transposed by (2, 3, 1, 0)); `Linear` `kernel` (in, out).
 
+Inference layout: where a Conv2d / Linear finds a "kernel" in the INFERENCE_KERNELS collection
+it uses that one, out-major: Conv2d (O, kh, kw, Cin) ("OHWI"), Linear (out, in); then every
+matmul below contracts the kernel's minor axis, which XLA:CPU (YNNPACK) runs up to 2x faster
+at few rows (o2a_jax.models.inference_layout: measurements, and the function that builds such
+a tree). `conv2d_nhwc(..., layout="OHWI")` takes such kernels on every path below.
+
 Speed on XLA:CPU: a k x k convolution with at most `IM2COL_MAX_ROWS` output pixels in the
 whole batch (B * H' * W'; at 192 x 192 input the UNet's 6 x 6 and 3 x 3 levels, and its 12 x 12
 level at batch 1) runs as an explicit im2col (k * k shifted slices concatenated on the channel
@@ -15,7 +21,10 @@ at these shapes (few pixels, many channels: the cost is streaming the kernel). L
 3 x 3 stride-1 convs with at least `WINOGRAD_MIN_CHANNELS` input and output channels run as
 Winograd minimal filtering (o2a_jax.nn.winograd): F(4x4, 3x3) (4x fewer multiplies) from
 `WINOGRAD_F4_MIN_ROWS` output pixels in the batch and `WINOGRAD_F4_MIN_SIDE` output rows and
-columns, else F(2x2, 3x3) (2.25x fewer). Everything else uses `lax.conv_general_dilated`.
+columns, else F(2x2, 3x3) (2.25x fewer). A 1 x 1 stride-1 unpadded conv is one matmul over
+the channel axis (as fast as XLA's convolution with Flax kernels: sd15 forward at batch 1 1495
+vs 1503 ms; the form in which out-major kernels pay). Everything else uses
+`lax.conv_general_dilated`.
 Measured on the 2-core AMD EPYC (Zen 4) of this project (benchmarks/conv_algorithms.py, min
 of 5 calls, with another job keeping ~1 core busy throughout, so times are roughly one core's
 and vary by up to +-30% between runs), XLA convolution -> this module's choice:
@@ -93,6 +102,10 @@ WINOGRAD = True
 WINOGRAD_MIN_CHANNELS = 64
 WINOGRAD_F4_MIN_ROWS = 2304  # B * H' * W' (144 F(4x4) tiles) ...
 WINOGRAD_F4_MIN_SIDE = 12  # ... and min(H', W'), else F(2x2)
+# Variable collection of out-major kernels for inference (o2a_jax.models.inference_layout):
+# where a Conv2d / Linear finds its "kernel" there, it reads it as (O, kh, kw, Cin) / (out, in)
+# instead of its "params" kernel, so every matmul contracts the kernel's minor axis.
+INFERENCE_KERNELS = "inference_kernels"
 
 
 def torch_uniform_init(fan_in: int):
@@ -111,17 +124,33 @@ def _pairs(padding: Padding) -> tuple[tuple[int, int], tuple[int, int]]:
     return (tuple(padding[0]), tuple(padding[1]))
 
 
+def _patch_matmul(patches: jax.Array, kernel: jax.Array, layout: str) -> jax.Array:
+    """patches (..., k * k * Cin), channels ordered (kh, kw, Cin), times the kernel flattened
+    the same way: HWIO (k, k, Cin, O) as (k k Cin, O), OHWI (O, k, k, Cin) as (O, k k Cin)."""
+    if layout == "OHWI":
+        flat, contract = kernel.reshape(kernel.shape[0], -1), 1
+    else:
+        flat, contract = kernel.reshape(-1, kernel.shape[-1]), 0
+    return lax.dot_general(
+        patches,
+        flat,
+        (((patches.ndim - 1,), (contract,)), ((), ())),
+        preferred_element_type=jnp.float32,
+    )
+
+
 def _im2col_conv(
     x: jax.Array,
     kernel: jax.Array,
     stride: int,
     padding: tuple[tuple[int, int], tuple[int, int]],
+    layout: str = "HWIO",
 ) -> jax.Array:
-    """Cross-correlation as im2col + matmul: x (B, H, W, Cin), kernel (k, k, Cin, O) -> float32.
+    """Cross-correlation as im2col + matmul: x (B, H, W, Cin), kernel in `layout` -> float32.
 
-    Patch channels are ordered (kh, kw, Cin), matching `kernel.reshape(k * k * Cin, O)`.
+    Patch channels are ordered (kh, kw, Cin), matching the kernel flattened by `_patch_matmul`.
     """
-    k = kernel.shape[0]
+    k = kernel.shape[1] if layout == "OHWI" else kernel.shape[0]
     xp = jnp.pad(x, ((0, 0), padding[0], padding[1], (0, 0)))
     b, hp, wp, cin = xp.shape
     ho, wo = (hp - k) // stride + 1, (wp - k) // stride + 1
@@ -135,12 +164,7 @@ def _im2col_conv(
         for i in range(k)
         for j in range(k)
     ]
-    return lax.dot_general(
-        jnp.concatenate(taps, axis=-1),
-        kernel.reshape(k * k * cin, kernel.shape[-1]),
-        (((3,), (0,)), ((), ())),
-        preferred_element_type=jnp.float32,
-    )
+    return _patch_matmul(jnp.concatenate(taps, axis=-1), kernel, layout)
 
 
 def strided_row_blocks(
@@ -161,18 +185,18 @@ def _strided_im2col_conv(
     stride: int,
     padding: tuple[tuple[int, int], tuple[int, int]],
     chunk_bytes: int | None = None,
+    layout: str = "HWIO",
 ) -> jax.Array:
     """`_im2col_conv` one block of output rows at a time (`lax.map` over (image, block)), so
     each block's patches, (rows * W', k * k * Cin) floats of about `chunk_bytes` (default
     STRIDED_CHUNK_BYTES), stay in cache for their matmul. Returns (B, H', W', O) float32."""
-    k, cin, cout = kernel.shape[0], kernel.shape[2], kernel.shape[3]
-    ho, wo = conv_output_size(x.shape, kernel.shape, stride, padding)
+    k, _, cin, cout = hwio_shape(kernel.shape, layout)
+    ho, wo = conv_output_size(x.shape, (k, k, cin, cout), stride, padding)
     rows, blocks = strided_row_blocks(ho, wo, k, cin, chunk_bytes)
     need_h = (blocks * rows - 1) * stride + k  # padded input rows the last block reads
     (pt, pb), (pl, pr) = padding
     pb_total = max(pb, need_h - x.shape[1] - pt)
     xp = jnp.pad(x, ((0, 0), (pt, pb_total), (pl, pr), (0, 0)))
-    patch_kernel = kernel.reshape(k * k * cin, cout)
     span = (rows - 1) * stride + k
 
     def block(index: jax.Array) -> jax.Array:
@@ -189,10 +213,7 @@ def _strided_im2col_conv(
             for j in range(k)
         ]
         patches = jnp.concatenate(taps, axis=-1).reshape(rows * wo, k * k * cin)
-        y = lax.dot_general(
-            patches, patch_kernel, (((1,), (0,)), ((), ())), preferred_element_type=jnp.float32
-        )
-        return y.reshape(rows, wo, cout)
+        return _patch_matmul(patches, kernel, layout).reshape(rows, wo, cout)
 
     y = lax.map(block, jnp.arange(x.shape[0] * blocks))
     return y.reshape(x.shape[0], blocks * rows, wo, cout)[:, :ho]
@@ -203,59 +224,72 @@ def _xla_conv(
     kernel: jax.Array,
     stride: int,
     padding: tuple[tuple[int, int], tuple[int, int]],
+    layout: str = "HWIO",
 ) -> jax.Array:
-    """XLA's convolution, float32 accumulation and output."""
+    """XLA's convolution (kernel in `layout`), float32 accumulation and output."""
     return lax.conv_general_dilated(
         x,
         kernel,
         window_strides=(stride, stride),
         padding=padding,
-        dimension_numbers=_DIMS,
+        dimension_numbers=("NHWC", layout, "NHWC"),
         preferred_element_type=jnp.float32,
     )
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def _winograd_conv(x, kernel, padding, tile):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _winograd_conv(x, kernel, padding, tile, layout):
     """Winograd forward; gradients are those of XLA's convolution (module docstring: why)."""
-    return winograd_conv3x3(x, kernel, padding, tile=tile)
+    return winograd_conv3x3(x, kernel, padding, tile=tile, kernel_layout=layout)
 
 
-def _winograd_conv_fwd(x, kernel, padding, tile):
-    return winograd_conv3x3(x, kernel, padding, tile=tile), (x, kernel)
+def _winograd_conv_fwd(x, kernel, padding, tile, layout):
+    return _winograd_conv(x, kernel, padding, tile, layout), (x, kernel)
 
 
-def _winograd_conv_bwd(padding, tile, residuals, cotangent):
+def _winograd_conv_bwd(padding, tile, layout, residuals, cotangent):
     x, kernel = residuals
-    _, vjp = jax.vjp(lambda x, k: _xla_conv(x, k, 1, padding), x, kernel)
+    _, vjp = jax.vjp(lambda x, k: _xla_conv(x, k, 1, padding, layout), x, kernel)
     return vjp(cotangent)
 
 
 _winograd_conv.defvjp(_winograd_conv_fwd, _winograd_conv_bwd)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def _strided_conv(x, kernel, stride, padding):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _strided_conv(x, kernel, stride, padding, layout):
     """Strided im2col in row blocks forward; gradients are those of XLA's convolution (as for
     Winograd: autodiff through a chunked loop of slices is not what training wants)."""
-    return _strided_im2col_conv(x, kernel, stride, padding)
+    return _strided_im2col_conv(x, kernel, stride, padding, layout=layout)
 
 
-def _strided_conv_fwd(x, kernel, stride, padding):
-    return _strided_im2col_conv(x, kernel, stride, padding), (x, kernel)
+def _strided_conv_fwd(x, kernel, stride, padding, layout):
+    return _strided_conv(x, kernel, stride, padding, layout), (x, kernel)
 
 
-def _strided_conv_bwd(stride, padding, residuals, cotangent):
+def _strided_conv_bwd(stride, padding, layout, residuals, cotangent):
     x, kernel = residuals
-    _, vjp = jax.vjp(lambda x, k: _xla_conv(x, k, stride, padding), x, kernel)
+    _, vjp = jax.vjp(lambda x, k: _xla_conv(x, k, stride, padding, layout), x, kernel)
     return vjp(cotangent)
 
 
 _strided_conv.defvjp(_strided_conv_fwd, _strided_conv_bwd)
 
 
+def hwio_shape(shape: tuple[int, ...], layout: str) -> tuple[int, int, int, int]:
+    """A conv kernel's (kh, kw, Cin, O) from its shape in `layout` ("HWIO" or "OHWI")."""
+    if layout == "OHWI":
+        o, kh, kw, cin = shape
+        return kh, kw, cin, o
+    if layout != "HWIO":
+        raise ValueError(f"kernel layout: expected 'HWIO' or 'OHWI', got {layout!r}")
+    kh, kw, cin, o = shape
+    return kh, kw, cin, o
+
+
 def _winograd_tile(x: jax.Array, kernel: jax.Array, stride: int, ho: int, wo: int) -> int:
-    """The Winograd tile (2 or 4) for this conv, or 0 for none (module docstring: the rule)."""
+    """The Winograd tile (2 or 4) for this conv, or 0 for none (module docstring: the rule);
+    `kernel` is HWIO-shaped (shape and dtype are read)."""
     k, cin, cout = kernel.shape[0], kernel.shape[2], kernel.shape[3]
     if not WINOGRAD or k != 3 or kernel.shape[1] != 3 or stride != 1:
         return 0
@@ -285,6 +319,7 @@ def conv_algorithm(
     kernel: jax.Array,
     stride: int,
     padding: tuple[tuple[int, int], tuple[int, int]],
+    layout: str = "HWIO",
 ) -> str:
     """The algorithm `conv2d_nhwc` runs for these arguments (shapes and dtypes only), in order:
 
@@ -294,16 +329,20 @@ def conv_algorithm(
     "im2col": k > 1 and at most IM2COL_MAX_ROWS output pixels (B * H' * W');
     "strided_im2col": k > 1, stride > 1, Cin >= STRIDED_IM2COL_MIN_CHANNELS and a batch of at
       least STRIDED_IM2COL_MIN_BATCH;
-    "xla": everything else (1 x 1 convs included).
-    Read from the module constants when called (so when a function is traced).
+    "matmul": 1 x 1, stride 1, no padding (one dot over the channel axis);
+    "xla": everything else.
+    `kernel` is in `layout` ("HWIO" or "OHWI"); only its shape and dtype are read. Read from
+    the module constants when called (so when a function is traced).
     """
+    kernel = jax.ShapeDtypeStruct(hwio_shape(kernel.shape, layout), kernel.dtype)
     k, cin = kernel.shape[0], kernel.shape[2]
     ho, wo = conv_output_size(x.shape, kernel.shape, stride, padding)
     tile = _winograd_tile(x, kernel, stride, ho, wo)
     if tile:
         return f"winograd{tile}"
     if k == 1:
-        return "xla"
+        unpadded = stride == 1 and not any(p for side in padding for p in side)
+        return "matmul" if unpadded else "xla"
     if x.shape[0] * ho * wo <= IM2COL_MAX_ROWS:
         return "im2col"
     if stride > 1 and cin >= STRIDED_IM2COL_MIN_CHANNELS:
@@ -316,22 +355,44 @@ def conv2d_nhwc(
     kernel: jax.Array,
     stride: int,
     padding: tuple[tuple[int, int], tuple[int, int]],
+    layout: str = "HWIO",
 ) -> jax.Array:
-    """Zero-padded cross-correlation, x (B, H, W, Cin) NHWC, kernel (k, k, Cin, O) HWIO.
+    """Zero-padded cross-correlation, x (B, H, W, Cin) NHWC, kernel (k, k, Cin, O) HWIO or
+    (O, k, k, Cin) OHWI (`layout`).
 
     Returns (B, H', W', O) float32 (products accumulated in float32), by the algorithm of
     `conv_algorithm` (module docstring: the measurements behind each rule). Gradients of the
     Winograd and strided-im2col paths are those of XLA's convolution.
     """
     pads = (tuple(padding[0]), tuple(padding[1]))
-    algorithm = conv_algorithm(x, kernel, stride, pads)
+    algorithm = conv_algorithm(x, kernel, stride, pads, layout)
     if algorithm.startswith("winograd"):
-        return _winograd_conv(x, kernel, pads, int(algorithm[-1]))
+        return _winograd_conv(x, kernel, pads, int(algorithm[-1]), layout)
     if algorithm == "im2col":
-        return _im2col_conv(x, kernel, stride, pads)
+        return _im2col_conv(x, kernel, stride, pads, layout)
     if algorithm == "strided_im2col":
-        return _strided_conv(x, kernel, stride, pads)
-    return _xla_conv(x, kernel, stride, pads)
+        return _strided_conv(x, kernel, stride, pads, layout)
+    if algorithm == "matmul":
+        return _patch_matmul(x, kernel, layout)
+    return _xla_conv(x, kernel, stride, pads, layout)
+
+
+def _kernel(
+    module: nn.Module, shape: tuple[int, ...], out_major_axes: tuple[int, ...], fan_in: int
+) -> tuple[jax.Array, bool]:
+    """(kernel, out_major): `module`'s INFERENCE_KERNELS "kernel" (Flax `shape` transposed by
+    `out_major_axes`) where it has one, else its "params" kernel of `shape`."""
+    if not module.has_variable(INFERENCE_KERNELS, "kernel"):
+        init = torch_uniform_init(fan_in)
+        return module.param("kernel", init, shape, module.param_dtype), False
+    kernel = module.get_variable(INFERENCE_KERNELS, "kernel")
+    expected = tuple(shape[a] for a in out_major_axes)
+    if tuple(kernel.shape) != expected:
+        where = "/".join((INFERENCE_KERNELS, *module.path, "kernel"))
+        raise ValueError(
+            f"{where}: expected the out-major shape {expected}, got {tuple(kernel.shape)}"
+        )
+    return kernel, True
 
 
 class Conv2d(nn.Module):
@@ -354,11 +415,14 @@ class Conv2d(nn.Module):
         cin = x.shape[-1]
         k = self.kernel_size
         fan_in = cin * k * k
-        kernel = self.param(
-            "kernel", torch_uniform_init(fan_in), (k, k, cin, self.features), self.param_dtype
-        )
+        kernel, out_major = _kernel(self, (k, k, cin, self.features), (3, 0, 1, 2), fan_in)
+        layout = "OHWI" if out_major else "HWIO"
         y = conv2d_nhwc(
-            x.astype(self.dtype), kernel.astype(self.dtype), self.stride, _pairs(self.padding)
+            x.astype(self.dtype),
+            kernel.astype(self.dtype),
+            self.stride,
+            _pairs(self.padding),
+            layout,
         )
         if self.use_bias:
             bias = self.param(
@@ -421,13 +485,11 @@ class Linear(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         fan_in = x.shape[-1]
-        kernel = self.param(
-            "kernel", torch_uniform_init(fan_in), (fan_in, self.features), self.param_dtype
-        )
+        kernel, out_major = _kernel(self, (fan_in, self.features), (1, 0), fan_in)
         y = lax.dot_general(
             x.astype(self.dtype),
             kernel.astype(self.dtype),
-            (((x.ndim - 1,), (0,)), ((), ())),
+            (((x.ndim - 1,), (1 if out_major else 0,)), ((), ())),
             preferred_element_type=jnp.float32,
         )
         if self.use_bias:

@@ -62,6 +62,7 @@ import numpy as np
 from jax import lax
 
 TILES = (2, 4)
+KERNEL_LAYOUTS = ("HWIO", "OHWI")
 # Finite interpolation points (plus infinity). For F(4) the point 1/2 in place of Lavin & Gray's
 # 2 gives a 1.5x smaller float32 error (measured: 2.1e-6 vs 3.2e-6 relative L2 at 48 x 48,
 # 256 -> 64) at the same speed; Barabasz et al. (2020) study such choices.
@@ -146,14 +147,19 @@ def _strided(x: jax.Array, axis: int, start: int, count: int, step: int) -> jax.
     return lax.slice(x, lo, hi, strides)
 
 
-def _check(x: jax.Array, kernel: jax.Array, padding, tile: int):
+def _check(x: jax.Array, kernel: jax.Array, padding, tile: int, layout: str = "HWIO"):
     """Validate the arguments before tracing; ((top, bottom, left, right), H', W')."""
     if getattr(x, "ndim", None) != 4:
         raise ValueError(f"x: expected (B, H, W, Cin), got shape {getattr(x, 'shape', None)}")
-    if getattr(kernel, "ndim", None) != 4 or tuple(kernel.shape[:2]) != (3, 3):
-        raise ValueError(f"kernel: expected (3, 3, Cin, O), got {getattr(kernel, 'shape', None)}")
-    if kernel.shape[2] != x.shape[3]:
-        raise ValueError(f"kernel: Cin {kernel.shape[2]} does not match x channels {x.shape[3]}")
+    if layout not in KERNEL_LAYOUTS:
+        raise ValueError(f"kernel_layout: expected one of {KERNEL_LAYOUTS}, got {layout!r}")
+    taps, cin_axis = ((1, 2), 3) if layout == "OHWI" else ((0, 1), 2)
+    expected = "(O, 3, 3, Cin)" if layout == "OHWI" else "(3, 3, Cin, O)"
+    shape = tuple(getattr(kernel, "shape", ()))
+    if len(shape) != 4 or (shape[taps[0]], shape[taps[1]]) != (3, 3):
+        raise ValueError(f"kernel: expected {expected} ({layout}), got {shape or None}")
+    if shape[cin_axis] != x.shape[3]:
+        raise ValueError(f"kernel: Cin {shape[cin_axis]} does not match x channels {x.shape[3]}")
     try:
         (pt, pb), (pl, pr) = padding
         pads = tuple(int(v) for v in (pt, pb, pl, pr))
@@ -217,12 +223,15 @@ def winograd_conv3x3(
     padding: tuple[tuple[int, int], tuple[int, int]],
     tile: int = 2,
     chunk_bytes: int | None = None,
+    kernel_layout: str = "HWIO",
 ) -> jax.Array:
     """3 x 3 stride-1 cross-correlation by Winograd F(tile x tile, 3 x 3).
 
     Args:
       x: (B, H, W, Cin) NHWC, in the compute dtype (float32 or bfloat16).
-      kernel: (3, 3, Cin, O) HWIO, same dtype as x (mixed dtypes use the wider one).
+      kernel: (3, 3, Cin, O) HWIO, or (O, 3, 3, Cin) with kernel_layout "OHWI" (then the
+        transformed kernels and the matmuls are (O, Cin), contracted on their minor axis),
+        same dtype as x (mixed dtypes use the wider one).
       padding: explicit zero padding ((top, bottom), (left, right)), non-negative.
       tile: output block side m, 2 or 4 (see the module docstring for accuracy).
       chunk_bytes: the map is processed in chunks of whole tile rows of one image (or of
@@ -234,11 +243,12 @@ def winograd_conv3x3(
       `lax.conv_general_dilated(x, kernel, (1, 1), padding, ("NHWC", "HWIO", "NHWC"),
       preferred_element_type=float32)` up to rounding.
     """
-    (pt, _, pl, _), ho, wo = _check(x, kernel, padding, tile)
+    (pt, _, pl, _), ho, wo = _check(x, kernel, padding, tile, kernel_layout)
+    out_major = kernel_layout == "OHWI"
     at, g, bt = transform_matrices(tile)
     m, n = tile, tile + 2
     b, h, w, cin = x.shape
-    cout = kernel.shape[3]
+    cout = kernel.shape[0] if out_major else kernel.shape[3]
     tw = -(-wo // m)
     rows, count, images = chunk_plan(ho, wo, cin, cout, tile, chunk_bytes, batch=b)
     cdtype = jnp.result_type(x.dtype, kernel.dtype)
@@ -248,13 +258,16 @@ def winograd_conv3x3(
         ((0, 0), (pt, rows * count * m + 2 - h - pt), (pl, tw * m + 2 - w - pl), (0, 0)),
     )
 
-    # Kernel transform U = G g G^T: u[t * n + s] is U[t, s], (Cin, O).
+    # Kernel transform U = G g G^T: u[t * n + s] is U[t, s], (Cin, O) (OHWI: (O, Cin)).
     k32 = kernel.astype(jnp.float32)
+    if out_major:
+        k32 = k32.transpose(1, 2, 0, 3)  # (3, 3, O, Cin): a view XLA folds into the transform
     u = [
         us.astype(cdtype)
         for r in _combine(g, [k32[i] for i in range(3)])
         for us in _combine(g, [r[j] for j in range(3)])
     ]
+    contract = 1 if out_major else 0
     tiles = images * rows * tw  # per chunk
 
     def chunk(index: jax.Array) -> jax.Array:
@@ -274,7 +287,9 @@ def winograd_conv3x3(
         # The n * n elementwise products of the tile transforms are (K R tw, Cin) x (Cin, O)
         # matmuls, as separate dots (one stacked batched dot measured slower: module docstring).
         prod = [
-            lax.dot_general(vi, ui, (((1,), (0,)), ((), ())), preferred_element_type=jnp.float32)
+            lax.dot_general(
+                vi, ui, (((1,), (contract,)), ((), ())), preferred_element_type=jnp.float32
+            )
             for vi, ui in zip(v, u, strict=True)
         ]
         # Output transform Y = A^T M A, M[t, s] = prod[t * n + s] (as (K, R, tw, O)).

@@ -1,0 +1,128 @@
+"""Out-major kernels for inference: One2Any variables rearranged once so that every matmul
+contracts its kernel's minor (contiguous) axis.
+
+Flax keeps a Conv2d kernel as (kh, kw, Cin, O) and a Linear kernel as (in, out), so each conv
+and dense layer multiplies activations (M, K) by a (K, O) matrix. XLA:CPU hands these dots to
+YNNPACK, which at few rows is 1.5-2x faster when the kernel is stored (O, K) instead (what torch
+stores, `weight` (out, in)). Measured on the project's 2-core AMD EPYC (jax 0.10.2, median of
+15 calls, ms, (K, O) -> (O, K) layout):
+
+    (36, 11520) x (11520, 1280)   12.8 -> 8.4     UNet 6 x 6 ResBlock conv, im2col, batch 1
+    (36, 1280) x (1280, 10240)    14.0 -> 7.2     UNet 6 x 6 GEGLU projection, batch 1
+    (9, 11520) x (11520, 1280)     8.5 -> 4.2     UNet 3 x 3 ResBlock conv, batch 1
+    (576, 2880) x (2880, 320)      6.2 -> 6.1     UNet 24 x 24, batch 1
+    (2304, 1152) x (1152, 128)     4.2 -> 4.1
+
+At batch 1 most of the UNet's layers are such few-row, weight-streaming dots. sd15 float32
+forward, params layout -> this one: in-process A/B (median of 7-9 alternated calls) batch 1
+1495 -> 1341 and 1559 -> 1402 ms (UNet alone 909 -> 766 ms), batch 4 4967 -> 4908 and
+4817 -> 4812 ms; side by side with torch (`benchmarks/model_forward.py --torch --kernel-layout
+both`, 7 rounds) batch 1 1696 -> 1622 ms (torch 2545), batch 4 5706 -> 5943 ms (torch 10452):
+a gain at batch 1, none measurable at batch 4. A transpose per call would stream the weights
+once more than it saves, so it is done once, here.
+
+`to_inference_layout(variables, config)` returns {"params": the params without any Conv2d /
+Linear kernel, "batch_stats": unchanged, INFERENCE_KERNELS: {module path: {"kernel": ...}}}
+with Conv2d kernels as (O, kh, kw, Cin) ("OHWI") and Linear kernels as (out, in); every other
+variable (biases, norms, ConvTranspose2d kernels) is the same array. `Conv2d` and `Linear`
+read a kernel from that collection where they find one (o2a_jax.nn.conv), so `model.apply`
+takes the returned tree as it is, in any method. It is for inference only: gradients and
+optimiser states refer to the "params" layout, which `from_inference_layout` restores exactly.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from o2a_jax.models.config import ModelConfig
+from o2a_jax.models.structure import SEP, model_structure
+from o2a_jax.nn.conv import INFERENCE_KERNELS, Conv2d, Linear
+
+# Flax layout -> out-major layout, by kernel rank (Linear (in, out), Conv2d (kh, kw, Cin, O)).
+_TO_OUT_MAJOR = {2: (1, 0), 4: (3, 0, 1, 2)}
+_FROM_OUT_MAJOR = {2: (1, 0), 4: (1, 2, 3, 0)}
+
+
+def _transposed(kernel: Any, axes: tuple[int, ...]) -> Any:
+    """A numpy kernel as a numpy view (no copy: `jax.device_put` makes the one contiguous
+    copy), a jax one transposed on its device."""
+    if isinstance(kernel, np.ndarray):
+        return kernel.transpose(axes)
+    return jnp.transpose(kernel, axes)
+
+
+def out_major_modules(config: ModelConfig) -> list[str]:
+    """Module paths ("unet/input_blocks_1_0/in_layers_2", ...) of every Conv2d and Linear."""
+    _, types = model_structure(config)
+    return sorted(path for path, mtype in types.items() if mtype in (Conv2d, Linear))
+
+
+def _node(tree: dict, parts: list[str], where: str) -> dict:
+    for p in parts:
+        if not isinstance(tree, dict) or p not in tree:
+            raise ValueError(f"{where}: no module {SEP.join(parts)!r} (at {p!r})")
+        tree = tree[p]
+    return tree
+
+
+def _copy_dicts(tree: Any) -> Any:
+    """The nested dicts of `tree` copied, its leaves shared."""
+    return {k: _copy_dicts(v) for k, v in tree.items()} if isinstance(tree, dict) else tree
+
+
+def to_inference_layout(variables: dict[str, Any], config: ModelConfig) -> dict[str, Any]:
+    """One2Any(config) variables ({"params", "batch_stats"}) -> the out-major inference tree
+    (module docstring). numpy kernels become transposed views (so `jax.device_put` of the
+    result holds each kernel once), jax kernels are transposed on their device; the input tree
+    is not modified. Raises ValueError naming the module if a Conv2d / Linear kernel is
+    missing or not of the shape One2Any(config) gives it (e.g. already out-major).
+    """
+    if INFERENCE_KERNELS in variables:
+        raise ValueError(f"variables: already in the inference layout ({INFERENCE_KERNELS!r})")
+    if "params" not in variables:
+        raise ValueError(f"variables: expected a 'params' collection, got {sorted(variables)}")
+    leaves, _ = model_structure(config)
+    params = _copy_dicts(variables["params"])
+    kernels: dict[str, Any] = {}
+    for path in out_major_modules(config):
+        parts = path.split(SEP)
+        module = _node(params, parts, "variables['params']")
+        if "kernel" not in module:
+            raise ValueError(f"variables['params']: module {path!r} has no 'kernel'")
+        kernel = module.pop("kernel")
+        expected = tuple(leaves[SEP.join(["params", path, "kernel"])].shape)
+        if tuple(jnp.shape(kernel)) != expected:
+            raise ValueError(
+                f"variables['params']: {path!r} kernel has shape {tuple(jnp.shape(kernel))}, "
+                f"expected {expected} (the Flax layout of this config)"
+            )
+        target = kernels
+        for p in parts:
+            target = target.setdefault(p, {})
+        target["kernel"] = _transposed(kernel, _TO_OUT_MAJOR[jnp.ndim(kernel)])
+    return {**variables, "params": params, INFERENCE_KERNELS: kernels}
+
+
+def from_inference_layout(variables: dict[str, Any]) -> dict[str, Any]:
+    """The inverse of `to_inference_layout`: kernels back into "params" in the Flax layout
+    (exact: transposes only)."""
+    if INFERENCE_KERNELS not in variables:
+        raise ValueError(f"variables: no {INFERENCE_KERNELS!r} collection to convert back")
+    params = _copy_dicts(variables["params"])
+
+    def restore(tree: dict, parts: list[str]) -> None:
+        for name, sub in tree.items():
+            if name == "kernel" and not isinstance(sub, dict):
+                node = params
+                for p in parts:
+                    node = node.setdefault(p, {})
+                node["kernel"] = _transposed(sub, _FROM_OUT_MAJOR[jnp.ndim(sub)])
+            else:
+                restore(sub, [*parts, name])
+
+    restore(variables[INFERENCE_KERNELS], [])
+    rest = {k: v for k, v in variables.items() if k != INFERENCE_KERNELS}
+    return {**rest, "params": params}
