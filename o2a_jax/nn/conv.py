@@ -139,6 +139,23 @@ def _patch_matmul(patches: jax.Array, kernel: jax.Array, layout: str) -> jax.Arr
     )
 
 
+def _patches(xp: jax.Array, k: int, stride: int, ho: int, wo: int) -> jax.Array:
+    """im2col of an already padded xp (B, Hp, Wp, C): (B, ho, wo, k * k * C), channels ordered
+    (kh, kw, C), the taps of the k x k windows of stride `stride` at the first ho x wo outputs."""
+    b, _, _, c = xp.shape
+    taps = [
+        lax.slice(
+            xp,
+            (0, i, j, 0),
+            (b, i + stride * (ho - 1) + 1, j + stride * (wo - 1) + 1, c),
+            (1, stride, stride, 1),
+        )
+        for i in range(k)
+        for j in range(k)
+    ]
+    return jnp.concatenate(taps, axis=-1)
+
+
 def _im2col_conv(
     x: jax.Array,
     kernel: jax.Array,
@@ -152,19 +169,8 @@ def _im2col_conv(
     """
     k = kernel.shape[1] if layout == "OHWI" else kernel.shape[0]
     xp = jnp.pad(x, ((0, 0), padding[0], padding[1], (0, 0)))
-    b, hp, wp, cin = xp.shape
-    ho, wo = (hp - k) // stride + 1, (wp - k) // stride + 1
-    taps = [
-        lax.slice(
-            xp,
-            (0, i, j, 0),
-            (b, i + stride * (ho - 1) + 1, j + stride * (wo - 1) + 1, cin),
-            (1, stride, stride, 1),
-        )
-        for i in range(k)
-        for j in range(k)
-    ]
-    return _patch_matmul(jnp.concatenate(taps, axis=-1), kernel, layout)
+    ho, wo = (xp.shape[1] - k) // stride + 1, (xp.shape[2] - k) // stride + 1
+    return _patch_matmul(_patches(xp, k, stride, ho, wo), kernel, layout)
 
 
 def strided_row_blocks(
@@ -202,17 +208,7 @@ def _strided_im2col_conv(
     def block(index: jax.Array) -> jax.Array:
         image, start = index // blocks, (index % blocks) * rows * stride
         d = lax.dynamic_slice(xp, (image, start, 0, 0), (1, span, xp.shape[2], cin))
-        taps = [
-            lax.slice(
-                d,
-                (0, i, j, 0),
-                (1, i + stride * (rows - 1) + 1, j + stride * (wo - 1) + 1, cin),
-                (1, stride, stride, 1),
-            )
-            for i in range(k)
-            for j in range(k)
-        ]
-        patches = jnp.concatenate(taps, axis=-1).reshape(rows * wo, k * k * cin)
+        patches = _patches(d, k, stride, rows, wo).reshape(rows * wo, k * k * cin)
         return _patch_matmul(patches, kernel, layout).reshape(rows, wo, cout)
 
     y = lax.map(block, jnp.arange(x.shape[0] * blocks))
