@@ -16,25 +16,9 @@ import pytest
 from jax import lax
 
 from o2a_jax.nn import conv as conv_module
+from tests.conv_reference import direct_correlation
 
 RNG = np.random.default_rng(5)
-
-
-def _direct(x, k, stride, pads):
-    """float64 zero-padded cross-correlation: x (B, H, W, C), k (kh, kw, C, O) HWIO."""
-    x = np.pad(np.asarray(x, np.float64), ((0, 0), pads[0], pads[1], (0, 0)))
-    k = np.asarray(k, np.float64)
-    kh, kw = k.shape[:2]
-    ho, wo = (x.shape[1] - kh) // stride + 1, (x.shape[2] - kw) // stride + 1
-    return sum(
-        np.einsum(
-            "bhwc,co->bhwo",
-            x[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride],
-            k[i, j],
-        )
-        for i in range(kh)
-        for j in range(kw)
-    )
 
 
 def _rel_l2(got, want):
@@ -91,7 +75,7 @@ def test_strided_im2col_matches_float64(size, stride, pads, chunk_bytes, plan):
     got = jax.jit(lambda x, k: conv_module._strided_im2col_conv(x, k, stride, pads, chunk_bytes))(
         x, k
     )
-    want = _direct(x, k, stride, pads)
+    want = direct_correlation(x, k, stride, pads)
     assert got.shape == want.shape
     assert _rel_l2(got, want) < 1e-6
 
@@ -112,7 +96,9 @@ def test_conv2d_nhwc_paths_match_xla_values_and_gradients(
     k = jnp.asarray(RNG.standard_normal(k_shape) / np.sqrt(np.prod(k_shape[:3])), jnp.float32)
     assert conv_module.conv_algorithm(x, k, stride, pads) == algorithm
     np.testing.assert_allclose(
-        conv_module.conv2d_nhwc(x, k, stride, pads), _direct(x, k, stride, pads), atol=2e-5
+        conv_module.conv2d_nhwc(x, k, stride, pads),
+        direct_correlation(x, k, stride, pads),
+        atol=2e-5,
     )
     cot = jnp.asarray(RNG.standard_normal(conv_module._xla_conv(x, k, stride, pads).shape))
 

@@ -28,27 +28,11 @@ from o2a_jax.models.one2any import One2Any
 from o2a_jax.models.structure import host_init, model_structure
 from o2a_jax.nn import conv as conv_module
 from o2a_jax.nn.conv import INFERENCE_KERNELS, ConvTranspose2d, Linear
+from tests.conv_reference import direct_correlation
 
 RNG = np.random.default_rng(11)
 SAME = ((1, 1), (1, 1))
 NONE = ((0, 0), (0, 0))
-
-
-def _direct(x, k, stride, pads):
-    """float64 zero-padded cross-correlation: x (B, H, W, C), k (kh, kw, C, O) HWIO."""
-    x = np.pad(np.asarray(x, np.float64), ((0, 0), pads[0], pads[1], (0, 0)))
-    k = np.asarray(k, np.float64)
-    kh, kw = k.shape[:2]
-    ho, wo = (x.shape[1] - kh) // stride + 1, (x.shape[2] - kw) // stride + 1
-    return sum(
-        np.einsum(
-            "bhwc,co->bhwo",
-            x[:, i : i + stride * (ho - 1) + 1 : stride, j : j + stride * (wo - 1) + 1 : stride],
-            k[i, j],
-        )
-        for i in range(kh)
-        for j in range(kw)
-    )
 
 
 @pytest.mark.parametrize(
@@ -71,7 +55,7 @@ def test_out_major_kernels_give_the_same_convolution_on_every_path(
     k_ohwi = jnp.transpose(k, (3, 0, 1, 2))
     assert conv_module.conv_algorithm(x, k, stride, pads) == algorithm
     assert conv_module.conv_algorithm(x, k_ohwi, stride, pads, "OHWI") == algorithm
-    want = _direct(x, k, stride, pads)
+    want = direct_correlation(x, k, stride, pads)
     got = jax.jit(lambda x, k: conv_module.conv2d_nhwc(x, k, stride, pads, "OHWI"))(x, k_ohwi)
     assert got.shape == want.shape
     np.testing.assert_allclose(got, want, atol=atol)
