@@ -73,7 +73,7 @@ def _median_s(fn, repeats: int) -> float:
 
 
 def components(
-    estimator: PoseEstimator, model, variables, reference, queries, repeats: int
+    estimator: PoseEstimator, model, reference, queries, repeats: int
 ) -> dict[str, float]:
     """Steady-state ms per call of the three stages alone: host crop, model, solver."""
     crop_s = _median_s(lambda: estimator.prepare(reference, queries), repeats)
@@ -83,7 +83,7 @@ def components(
         for k in ("ref_rgb", "ref_roc", "ref_mask", "query_rgb")
     }
     forward = jax.jit(model_predictor(model))
-    dev_vars = jax.device_put(variables)
+    dev_vars = estimator.variables  # on the device, in the inference layout `estimate` uses
     jax.block_until_ready(forward(dev_vars, batch))  # compile
     model_s = _median_s(lambda: forward(dev_vars, batch), repeats)
     roc = np.stack([r["query_roc"] for r in records])
@@ -119,7 +119,15 @@ def main() -> None:
         action="store_true",
         help="also time the host crop, the model and the solver alone",
     )
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="smoke run: the tiny preset, 64 x 64 crops, batch 1, one repeat, with --breakdown",
+    )
     args = parser.parse_args()
+    if args.quick:
+        args.preset, args.crop_size, args.batches, args.repeats = "tiny", 64, [1], 1
+        args.breakdown = True
 
     config = preset(args.preset).replace(dtype=args.dtype)
     t0 = time.perf_counter()
@@ -143,18 +151,20 @@ def main() -> None:
         steady = statistics.median(times)
         per_query_ms = 1000.0 * steady / batch
         parts = (
-            components(estimator, One2Any(config), variables, reference, queries, args.repeats)
+            components(estimator, One2Any(config), reference, queries, args.repeats)
             if args.breakdown
             else {}
         )
+        # torch_baseline.md times the sd15 model: no comparison for other presets
+        torch_ms = torch_per_sample(batch) if args.preset == "sd15" else None
         rows.append({
             "batch": batch,
             "first_call_s": first,
             "steady_call_ms": 1000.0 * steady,
             "steady_min_max_ms": [1000.0 * min(times), 1000.0 * max(times)],
             "steady_per_query_ms": per_query_ms,
-            "torch_forward_per_sample_ms": torch_per_sample(batch),
-            "speedup_vs_torch_forward": torch_per_sample(batch) / per_query_ms,
+            "torch_forward_per_sample_ms": torch_ms,
+            "speedup_vs_torch_forward": None if torch_ms is None else torch_ms / per_query_ms,
             "valid": sum(r.valid for r in results),
             **parts,
         })  # fmt: skip
@@ -170,10 +180,11 @@ def main() -> None:
     )
     print("|---:|---:|---:|---:|---:|---:|")
     for r in rows:
+        torch_ms, speedup = r["torch_forward_per_sample_ms"], r["speedup_vs_torch_forward"]
         print(
             f"| {r['batch']} | {r['first_call_s']:.1f} | {r['steady_call_ms']:.0f} | "
-            f"{r['steady_per_query_ms']:.0f} | {r['torch_forward_per_sample_ms']:.0f} | "
-            f"{r['speedup_vs_torch_forward']:.2f}x |"
+            f"{r['steady_per_query_ms']:.0f} | "
+            + ("- | - |" if torch_ms is None else f"{torch_ms:.0f} | {speedup:.2f}x |")
         )
     for r in rows:
         if "model_ms" in r:
