@@ -39,11 +39,10 @@ import numpy as np
 
 from o2a_jax.models.config import ModelConfig
 from o2a_jax.models.structure import SEP, model_structure
-from o2a_jax.nn.conv import INFERENCE_KERNELS, Conv2d, Linear
+from o2a_jax.nn.conv import INFERENCE_KERNELS, OUT_MAJOR_AXES, Conv2d, Linear
 
-# Flax layout -> out-major layout, by kernel rank (Linear (in, out), Conv2d (kh, kw, Cin, O)).
-_TO_OUT_MAJOR = {2: (1, 0), 4: (3, 0, 1, 2)}
-_FROM_OUT_MAJOR = {2: (1, 0), 4: (1, 2, 3, 0)}
+# out-major -> Flax axes: the inverse permutations of OUT_MAJOR_AXES
+_FROM_OUT_MAJOR = {n: tuple(int(a) for a in np.argsort(axes)) for n, axes in OUT_MAJOR_AXES.items()}
 
 
 def _transposed(kernel: Any, axes: tuple[int, ...]) -> Any:
@@ -102,7 +101,7 @@ def to_inference_layout(variables: dict[str, Any], config: ModelConfig) -> dict[
         target = kernels
         for p in parts:
             target = target.setdefault(p, {})
-        target["kernel"] = _transposed(kernel, _TO_OUT_MAJOR[jnp.ndim(kernel)])
+        target["kernel"] = _transposed(kernel, OUT_MAJOR_AXES[jnp.ndim(kernel)])
     return {**variables, "params": params, INFERENCE_KERNELS: kernels}
 
 

@@ -106,6 +106,9 @@ WINOGRAD_F4_MIN_SIDE = 12  # ... and min(H', W'), else F(2x2)
 # where a Conv2d / Linear finds its "kernel" there, it reads it as (O, kh, kw, Cin) / (out, in)
 # instead of its "params" kernel, so every matmul contracts the kernel's minor axis.
 INFERENCE_KERNELS = "inference_kernels"
+# Flax kernel -> out-major kernel axes, by rank: Linear (in, out) -> (out, in); Conv2d
+# (kh, kw, Cin, O) -> (O, kh, kw, Cin).
+OUT_MAJOR_AXES = {2: (1, 0), 4: (3, 0, 1, 2)}
 
 
 def torch_uniform_init(fan_in: int):
@@ -167,7 +170,7 @@ def _im2col_conv(
 
     Patch channels are ordered (kh, kw, Cin), matching the kernel flattened by `_patch_matmul`.
     """
-    k = kernel.shape[1] if layout == "OHWI" else kernel.shape[0]
+    k = hwio_shape(kernel.shape, layout)[0]
     xp = jnp.pad(x, ((0, 0), padding[0], padding[1], (0, 0)))
     ho, wo = (xp.shape[1] - k) // stride + 1, (xp.shape[2] - k) // stride + 1
     return _patch_matmul(_patches(xp, k, stride, ho, wo), kernel, layout)
@@ -233,43 +236,38 @@ def _xla_conv(
     )
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
-def _winograd_conv(x, kernel, padding, tile, layout):
-    """Winograd forward; gradients are those of XLA's convolution (module docstring: why)."""
-    return winograd_conv3x3(x, kernel, padding, tile=tile, kernel_layout=layout)
+def _with_xla_conv_gradients(forward):
+    """`forward(x, kernel, stride, padding, layout, option)` as a custom-VJP conv whose
+    gradients are those of XLA's convolution (`option`: the Winograd tile, or None). Autodiff
+    through the Winograd transforms or a chunked loop of slices is not what training wants
+    (module docstring: measurements)."""
+
+    @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5))
+    def conv(x, kernel, stride, padding, layout, option):
+        return forward(x, kernel, stride, padding, layout, option)
+
+    def conv_fwd(x, kernel, stride, padding, layout, option):
+        return conv(x, kernel, stride, padding, layout, option), (x, kernel)
+
+    def conv_bwd(stride, padding, layout, option, residuals, cotangent):
+        x, kernel = residuals
+        _, vjp = jax.vjp(lambda x, k: _xla_conv(x, k, stride, padding, layout), x, kernel)
+        return vjp(cotangent)
+
+    conv.defvjp(conv_fwd, conv_bwd)
+    return conv
 
 
-def _winograd_conv_fwd(x, kernel, padding, tile, layout):
-    return _winograd_conv(x, kernel, padding, tile, layout), (x, kernel)
-
-
-def _winograd_conv_bwd(padding, tile, layout, residuals, cotangent):
-    x, kernel = residuals
-    _, vjp = jax.vjp(lambda x, k: _xla_conv(x, k, 1, padding, layout), x, kernel)
-    return vjp(cotangent)
-
-
-_winograd_conv.defvjp(_winograd_conv_fwd, _winograd_conv_bwd)
-
-
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
-def _strided_conv(x, kernel, stride, padding, layout):
-    """Strided im2col in row blocks forward; gradients are those of XLA's convolution (as for
-    Winograd: autodiff through a chunked loop of slices is not what training wants)."""
-    return _strided_im2col_conv(x, kernel, stride, padding, layout=layout)
-
-
-def _strided_conv_fwd(x, kernel, stride, padding, layout):
-    return _strided_conv(x, kernel, stride, padding, layout), (x, kernel)
-
-
-def _strided_conv_bwd(stride, padding, layout, residuals, cotangent):
-    x, kernel = residuals
-    _, vjp = jax.vjp(lambda x, k: _xla_conv(x, k, stride, padding, layout), x, kernel)
-    return vjp(cotangent)
-
-
-_strided_conv.defvjp(_strided_conv_fwd, _strided_conv_bwd)
+_winograd_conv = _with_xla_conv_gradients(
+    lambda x, k, stride, padding, layout, tile: winograd_conv3x3(
+        x, k, padding, tile=tile, kernel_layout=layout
+    )
+)
+_strided_conv = _with_xla_conv_gradients(
+    lambda x, k, stride, padding, layout, _: _strided_im2col_conv(
+        x, k, stride, padding, layout=layout
+    )
+)
 
 
 def hwio_shape(shape: tuple[int, ...], layout: str) -> tuple[int, int, int, int]:
@@ -363,26 +361,24 @@ def conv2d_nhwc(
     pads = (tuple(padding[0]), tuple(padding[1]))
     algorithm = conv_algorithm(x, kernel, stride, pads, layout)
     if algorithm.startswith("winograd"):
-        return _winograd_conv(x, kernel, pads, int(algorithm[-1]), layout)
+        return _winograd_conv(x, kernel, 1, pads, layout, int(algorithm[-1]))
     if algorithm == "im2col":
         return _im2col_conv(x, kernel, stride, pads, layout)
     if algorithm == "strided_im2col":
-        return _strided_conv(x, kernel, stride, pads, layout)
+        return _strided_conv(x, kernel, stride, pads, layout, None)
     if algorithm == "matmul":
         return _patch_matmul(x, kernel, layout)
     return _xla_conv(x, kernel, stride, pads, layout)
 
 
-def _kernel(
-    module: nn.Module, shape: tuple[int, ...], out_major_axes: tuple[int, ...], fan_in: int
-) -> tuple[jax.Array, bool]:
+def _kernel(module: nn.Module, shape: tuple[int, ...], fan_in: int) -> tuple[jax.Array, bool]:
     """(kernel, out_major): `module`'s INFERENCE_KERNELS "kernel" (Flax `shape` transposed by
-    `out_major_axes`) where it has one, else its "params" kernel of `shape`."""
+    OUT_MAJOR_AXES) where it has one, else its "params" kernel of `shape`."""
     if not module.has_variable(INFERENCE_KERNELS, "kernel"):
         init = torch_uniform_init(fan_in)
         return module.param("kernel", init, shape, module.param_dtype), False
     kernel = module.get_variable(INFERENCE_KERNELS, "kernel")
-    expected = tuple(shape[a] for a in out_major_axes)
+    expected = tuple(shape[a] for a in OUT_MAJOR_AXES[len(shape)])
     if tuple(kernel.shape) != expected:
         where = "/".join((INFERENCE_KERNELS, *module.path, "kernel"))
         raise ValueError(
@@ -411,7 +407,7 @@ class Conv2d(nn.Module):
         cin = x.shape[-1]
         k = self.kernel_size
         fan_in = cin * k * k
-        kernel, out_major = _kernel(self, (k, k, cin, self.features), (3, 0, 1, 2), fan_in)
+        kernel, out_major = _kernel(self, (k, k, cin, self.features), fan_in)
         layout = "OHWI" if out_major else "HWIO"
         y = conv2d_nhwc(
             x.astype(self.dtype),
@@ -481,7 +477,7 @@ class Linear(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         fan_in = x.shape[-1]
-        kernel, out_major = _kernel(self, (fan_in, self.features), (1, 0), fan_in)
+        kernel, out_major = _kernel(self, (fan_in, self.features), fan_in)
         y = lax.dot_general(
             x.astype(self.dtype),
             kernel.astype(self.dtype),
