@@ -39,9 +39,8 @@ from .eval.runner import make_pose_step
 from .eval.solver import SolverSettings, make_solver
 from .geometry.camera import backproject_depth, validate_intrinsics
 from .geometry.pose import invert_rigid, transform_points
-from .models.inference_layout import to_inference_layout
+from .models.inference_layout import inference_variables
 from .models.one2any import One2Any
-from .nn.conv import INFERENCE_KERNELS
 
 MIN_OBJECT_PIXELS = 50
 """Default minimum object pixels (mask & valid depth) of a view (the training loader's rule)."""
@@ -123,8 +122,8 @@ class PoseEstimator:
 
     Args:
       model, variables: a One2Any module and its {"params", "batch_stats"}; `self.variables`
-        holds them on the device in the out-major inference layout
-        (`models.inference_layout.to_inference_layout`; `from_inference_layout` undoes it).
+        holds them on the device, in the out-major inference layout where the model runs its
+        CPU-tuned kernels (`models.inference_layout.inference_variables`).
       crop_size: model input side (a multiple of 64). crop_ratio, crop_mode: crop settings
         (training: 1.2, "train"; official test loaders: 1.5, "test").
       depth_outlier_filter: metres or None (official LM / YCB-V: 0.1).
@@ -157,14 +156,11 @@ class PoseEstimator:
         if min_pixels < solver.min_points:
             raise ValueError(f"min_pixels: expected >= solver.min_points={solver.min_points}")
         self.model = model
-        if (
-            isinstance(model, One2Any)
-            and variables is not None
-            and INFERENCE_KERNELS not in variables
-        ):
-            # Out-major kernels (models.inference_layout): faster few-row matmuls on XLA:CPU.
-            variables = to_inference_layout(variables, model.config)
-        self.variables = jax.device_put(variables)
+        if isinstance(model, One2Any) and variables is not None:
+            # Out-major kernels where the CPU-tuned convs run (models.inference_layout).
+            self.variables = inference_variables(variables, model.config)
+        else:
+            self.variables = jax.device_put(variables)
         self.record_kwargs = {
             "crop_size": crop_size, "crop_ratio": crop_ratio, "crop_mode": crop_mode,
             "roc_rule": "clip", "max_symmetries": 1, "depth_outlier_filter": depth_outlier_filter,

@@ -8,24 +8,19 @@ advised `MADV_HUGEPAGE`, which glibc does only when the tunable `glibc.malloc.hu
 (glibc >= 2.35). So every call faults its buffers in afresh, 4 KiB at a time, and the strided
 reads of the Winograd transforms and the large matmuls miss the TLB. Tunables are read by the
 dynamic loader at process start, hence `reexec_with_huge_pages` re-executes the interpreter
-once with the tunable added (same argv, same PID, same file descriptors).
+once with the tunable added (same argv, same PID, same file descriptors). The sd15 CPU forward
+gains ~15 % at batch 1 (benchmarks/README.md: measurements).
 
-Measured on the project's 2-core AMD EPYC (Zen 4), jax 0.10.2, kernel THP mode `madvise`,
-benchmarks/model_forward.py (`--huge-pages-ab` runs both settings interleaved), sd15 192 x 192
-float32, median of 7 calls per process, on a machine whose speed drifts by ~20 % between runs
-(CPU time per batch-4 call for the same work: 10.1-12.3 s):
-  batch 1: with 1653-1791 ms (6 runs), without 1949-2107 ms (4 runs);
-  batch 4: with 5497-6804 ms (6 runs, three of them 5497-5516), without 6372-7455 ms (4 runs);
-  minor page faults per batch-4 call ~717,000 (2.8 GB in 4 KiB pages) -> ~10,000.
-Keeping freed memory in the heap instead (`mmap_max=0`, a 64 GB trim threshold, one arena)
-removed the faults but not the time (batch 4: 6.2-8.1 s): the gain is the huge pages.
-
-Call it only from a program's `if __name__ == "__main__":` path (never from library code or a
-test process: it replaces the running process). `O2A_HUGE_PAGES=0` turns it off.
+It is a CPU measure: the process re-executes only when its JAX backend will be the CPU
+(`expected_backend`: `JAX_PLATFORMS` names cpu first, or no accelerator plugin is installed),
+never on a TPU or GPU host. Call it only from a program's `if __name__ == "__main__":` path
+(never from library code or a test process: it replaces the running process).
+`O2A_HUGE_PAGES=0` turns it off.
 """
 
 from __future__ import annotations
 
+import importlib.metadata
 import os
 import platform
 import sys
@@ -35,6 +30,25 @@ TUNABLE = "glibc.malloc.hugetlb"
 THP_MODE_FILE = "/sys/kernel/mm/transparent_hugepage/enabled"
 OPT_OUT = "O2A_HUGE_PAGES"
 MIN_GLIBC = (2, 35)
+# Distributions that give JAX an accelerator backend (name prefixes, normalised to "-").
+ACCELERATOR_PLUGINS = ("libtpu", "jax-cuda", "jax-rocm")
+
+
+def expected_backend(environ: Mapping[str, str], installed: set[str] | None = None) -> str | None:
+    """The JAX backend this process will use, told without starting JAX: the first platform
+    of `JAX_PLATFORMS` when set, else "cpu" when none of ACCELERATOR_PLUGINS is among the
+    `installed` distribution names (default: this interpreter's), else None (unknown)."""
+    platforms = environ.get("JAX_PLATFORMS", "").strip()
+    if platforms:
+        return platforms.split(",")[0].strip().lower()
+    if installed is None:
+        installed = {
+            (d.metadata["Name"] or "").lower().replace("_", "-")
+            for d in importlib.metadata.distributions()
+        }
+    if any(name.startswith(ACCELERATOR_PLUGINS) for name in installed):
+        return None
+    return "cpu"
 
 
 def thp_mode(path: str = THP_MODE_FILE) -> str | None:
@@ -65,7 +79,10 @@ def glibc_version() -> tuple[int, int] | None:
 
 
 def huge_pages_environment(
-    environ: Mapping[str, str], mode: str | None, libc: tuple[int, int] | None
+    environ: Mapping[str, str],
+    mode: str | None,
+    libc: tuple[int, int] | None,
+    backend: str | None,
 ) -> tuple[dict[str, str] | None, str]:
     """(environment to re-execute with, or None; why), without side effects.
 
@@ -73,9 +90,13 @@ def huge_pages_environment(
       environ: the current environment.
       mode: the kernel THP mode (`thp_mode()`).
       libc: the glibc version (`glibc_version()`), None for another C library.
+      backend: the JAX backend the process will use (`expected_backend`), None if unknown;
+        only "cpu" re-executes.
     """
     if environ.get(OPT_OUT, "1") == "0":
         return None, f"off ({OPT_OUT}=0)"
+    if backend != "cpu":
+        return None, f"not for the JAX backend {backend or 'of an installed accelerator plugin'}"
     tunables = environ.get("GLIBC_TUNABLES", "")
     if any(item.split("=", 1)[0] == TUNABLE for item in tunables.split(":") if item):
         return None, f"as set (GLIBC_TUNABLES={tunables})"
@@ -92,7 +113,9 @@ def huge_pages_environment(
 
 def describe() -> str:
     """One line for logs: whether this process runs with the huge-page tunable, and why."""
-    env, why = huge_pages_environment(os.environ, thp_mode(), glibc_version())
+    env, why = huge_pages_environment(
+        os.environ, thp_mode(), glibc_version(), expected_backend(os.environ)
+    )
     return "huge pages: " + ("off (this process was started without the tunable)" if env else why)
 
 
@@ -100,7 +123,9 @@ def reexec_with_huge_pages() -> None:
     """Re-execute this interpreter with glibc's huge-page tunable where that helps (`describe`
     says afterwards what applied). Never re-executes a program read from stdin or given with
     `-c` (it could not be run again); an exec failure raises OSError."""
-    env, _ = huge_pages_environment(os.environ, thp_mode(), glibc_version())
+    env, _ = huge_pages_environment(
+        os.environ, thp_mode(), glibc_version(), expected_backend(os.environ)
+    )
     if env is None or sys.argv[:1] in (["-c"], ["-"], [""]):
         return
     sys.stdout.flush()

@@ -93,11 +93,14 @@ def make_loader(cfg: ExperimentConfig, source=None) -> PairLoader:
 
 
 # ----------------------------------------------------------------------------------- shapes
-def build_model(cfg: ExperimentConfig) -> nn.Module:
-    """One2Any from the model config (BatchNorm statistics per device or over `data`)."""
+def build_model(cfg: ExperimentConfig, devices=None) -> nn.Module:
+    """One2Any from the model config (BatchNorm statistics per device or over `data`), its
+    conv algorithms resolved for the platform of `devices` (default: `jax.devices()`; pass the
+    mesh's devices, e.g. a TPU topology's when compiling for one from a CPU host)."""
+    model_cfg = cfg.model.for_devices(jax.devices() if devices is None else devices)
     if cfg.train.bn_stats == "global":
-        return One2Any(dataclasses.replace(cfg.model, bn_axis_name=parallel.DATA_AXIS))
-    return One2Any(cfg.model)
+        model_cfg = dataclasses.replace(model_cfg, bn_axis_name=parallel.DATA_AXIS)
+    return One2Any(model_cfg)
 
 
 def dummy_inputs(batch: int, size: int) -> tuple[jax.Array, jax.Array]:
@@ -591,7 +594,7 @@ def train(
     loader = make_loader(cfg, source)
 
     # shapes
-    model = build_model(cfg) if model is None else model
+    model = build_model(cfg, mesh.devices.flat) if model is None else model
     optimizer = make_optimizer(tc, abstract_params(model, cfg.data.crop_size))
     schedule = official_schedule(tc)
 

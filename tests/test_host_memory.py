@@ -14,8 +14,8 @@ from o2a_jax import host_memory
 MADVISE = "always [madvise] never\n"
 
 
-def _env(environ, mode="madvise", libc=(2, 36)):
-    return host_memory.huge_pages_environment(environ, mode, libc)
+def _env(environ, mode="madvise", libc=(2, 36), backend="cpu"):
+    return host_memory.huge_pages_environment(environ, mode, libc, backend)
 
 
 def test_adds_the_tunable_under_thp_madvise_and_keeps_other_tunables():
@@ -105,7 +105,7 @@ def _run_child(tmp_path, extra_env):
 )
 def test_reexecutes_once_with_argv_and_the_mapping_gets_huge_pages(tmp_path):
     env, _ = host_memory.huge_pages_environment(
-        {}, host_memory.thp_mode(), host_memory.glibc_version()
+        {}, host_memory.thp_mode(), host_memory.glibc_version(), "cpu"
     )
     fields, starts = _run_child(tmp_path, {})
     assert fields["argv"] == repr([str(tmp_path / "starts.txt"), "--flag", "a b"])  # kept
@@ -121,3 +121,25 @@ def test_reexecutes_once_with_argv_and_the_mapping_gets_huge_pages(tmp_path):
     off, starts_off = _run_child(tmp_path / "off", {"O2A_HUGE_PAGES": "0"})
     assert starts_off == 1 and off["tunables"] == ""
     assert int(off["huge_kib"]) < 16 << 10
+
+
+@pytest.mark.parametrize(
+    ("environ", "installed", "want"),
+    [
+        ({"JAX_PLATFORMS": "cpu"}, {"libtpu"}, "cpu"),  # the variable decides
+        ({"JAX_PLATFORMS": "tpu,cpu"}, set(), "tpu"),
+        ({}, {"numpy", "jax"}, "cpu"),  # no accelerator plugin: JAX can only use the CPU
+        ({}, {"jax", "libtpu"}, None),
+        ({}, {"jax-cuda12-plugin"}, None),
+        ({}, {"jax-rocm60-pjrt"}, None),
+    ],
+)
+def test_expected_backend_from_jax_platforms_or_the_installed_plugins(environ, installed, want):
+    assert host_memory.expected_backend(environ, installed) == want
+
+
+@pytest.mark.parametrize("backend", ["tpu", "gpu", None])
+def test_never_reexecutes_for_an_accelerator_backend(backend):
+    """The tunable is a CPU measure: a TPU / GPU process (or one that may be) keeps its start."""
+    env, why = _env({}, backend=backend)
+    assert env is None and "not for the JAX backend" in why

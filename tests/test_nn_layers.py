@@ -54,13 +54,13 @@ def test_conv2d_matches_torch_correlation(k, stride, padding):
 @pytest.mark.parametrize("size", [6, 24])
 def test_conv2d_im2col_and_xla_paths_both_match_torch(size, k, stride, padding):
     """Small maps run as im2col + matmul, large ones through XLA's convolution
-    (IM2COL_MAX_ROWS): both paths equal the float64 correlation."""
-    from o2a_jax.nn import conv as conv_module
+    (CpuConvRules.im2col_max_rows): both paths equal the float64 correlation."""
+    from o2a_jax.nn.kernel_policy import CpuConvRules
 
     x, w, b = _x(2, size, size, 5), _x(3, 5, k, k), _x(3)
     pads = ((padding, padding), (padding, padding)) if isinstance(padding, int) else padding
     rows = 2 * ((size + sum(pads[0]) - k) // stride + 1) ** 2
-    assert (rows <= conv_module.IM2COL_MAX_ROWS) == (size == 6)
+    assert (rows <= CpuConvRules().im2col_max_rows) == (size == 6)
     conv = Conv2d(3, k, stride=stride, padding=padding)
     params = {"params": {"kernel": w.transpose(2, 3, 1, 0), "bias": b}}
     want = _conv_ref(x, w, stride, pads) + b

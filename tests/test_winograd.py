@@ -26,6 +26,7 @@ from o2a_jax.models.config import ModelConfig
 from o2a_jax.models.one2any import One2Any
 from o2a_jax.nn import conv as conv_module
 from o2a_jax.nn import winograd
+from o2a_jax.nn.kernel_policy import ConvPolicy, CpuConvRules
 from o2a_jax.nn.winograd import transform_matrices, winograd_conv3x3
 
 RNG = np.random.default_rng(7)
@@ -160,13 +161,13 @@ def test_bad_arguments_raise_before_tracing(x_shape, k_shape, padding, tile, mat
         ((4, 96, 96, 256), 256, 1, 4, jnp.float32),
         ((1, 48, 48, 512), 512, 1, 4, jnp.float32),
         ((4, 24, 24, 320), 320, 1, 4, jnp.float32),
-        ((1, 24, 24, 512), 512, 1, 2, jnp.float32),  # below WINOGRAD_F4_MIN_ROWS: F(2x2)
+        ((1, 24, 24, 512), 512, 1, 2, jnp.float32),  # below winograd_f4_min_rows: F(2x2)
         ((4, 12, 12, 640), 640, 1, 2, jnp.float32),
-        ((64, 6, 6, 640), 640, 1, 2, jnp.float32),  # below WINOGRAD_F4_MIN_SIDE
+        ((64, 6, 6, 640), 640, 1, 2, jnp.float32),  # below winograd_f4_min_side
         ((1, 12, 12, 640), 640, 1, 0, jnp.float32),  # 144 output pixels: im2col
         ((1, 192, 192, 192), 3, 1, 0, jnp.float32),  # 3 output channels: XLA's convolution
         ((1, 192, 192, 3), 128, 1, 0, jnp.float32),  # 3 input channels
-        ((1, 192, 192, 32), 32, 1, 0, jnp.float32),  # below WINOGRAD_MIN_CHANNELS
+        ((1, 192, 192, 32), 32, 1, 0, jnp.float32),  # below winograd_min_channels
         ((1, 192, 192, 128), 128, 2, 0, jnp.float32),  # stride 2
         ((1, 192, 192, 128), 128, 1, 0, jnp.bfloat16),  # bf16 compute: direct convolution
     ],
@@ -175,20 +176,19 @@ def test_conv2d_picks_winograd_by_the_documented_rule(x_shape, cout, stride, wan
     ho, wo = (x_shape[1] - 1) // stride + 1, (x_shape[2] - 1) // stride + 1
     x = jax.ShapeDtypeStruct(x_shape, dtype)
     kernel = jax.ShapeDtypeStruct((3, 3, x_shape[3], cout), dtype)
-    assert conv_module._winograd_tile(x, kernel, stride, ho, wo) == want
+    assert conv_module._winograd_tile(x, kernel, stride, ho, wo, CpuConvRules()) == want
 
 
 @pytest.mark.parametrize("enabled", [True, False])
-def test_conv2d_switch_both_paths_match_float64(monkeypatch, enabled):
+def test_conv2d_switch_both_paths_match_float64(enabled):
     """conv2d_nhwc with Winograd on (forced for this small map) and off: same correlation."""
-    monkeypatch.setattr(conv_module, "WINOGRAD", enabled)
-    monkeypatch.setattr(conv_module, "WINOGRAD_MIN_CHANNELS", 1)
-    monkeypatch.setattr(conv_module, "WINOGRAD_F4_MIN_ROWS", 10**6)
+    rules = CpuConvRules(winograd=enabled, winograd_min_channels=1, winograd_f4_min_rows=10**6)
+    policy = ConvPolicy("cpu_tuned", rules)
     pads = ((1, 1), (1, 1))
     x = RNG.standard_normal((2, 16, 17, 8)).astype(np.float32)
     k = (RNG.standard_normal((3, 3, 8, 6)) / 8).astype(np.float32)
-    assert conv_module._winograd_tile(x, k, 1, 16, 17) == (2 if enabled else 0)
-    got = jax.jit(lambda x, k: conv_module.conv2d_nhwc(x, k, 1, pads))(x, k)
+    assert conv_module._winograd_tile(x, k, 1, 16, 17, rules) == (2 if enabled else 0)
+    got = jax.jit(lambda x, k: conv_module.conv2d_nhwc(x, k, 1, pads, policy=policy))(x, k)
     assert _rel_l2(got, _direct(x, k, pads)) <= F32_BOUND[2]
 
 
@@ -204,23 +204,20 @@ PARITY_BOUNDS = {
 
 
 @pytest.mark.slow
-def test_parity_fixture_holds_with_winograd_on_every_3x3_conv(monkeypatch):
+def test_parity_fixture_holds_with_winograd_on_every_3x3_conv():
     """The torch fixture with F(4x4) forced on every 3 x 3 stride-1 conv above im2col's
-    IM2COL_MAX_ROWS (the least accurate setting; the default rule uses it on fewer; forcing it
+    im2col_max_rows (the least accurate setting; the default rule uses it on fewer; forcing it
     on the 3 x 3 and 6 x 6 maps too cost 24 s more compilation). Own jit: compare.forward_fn
     is cached and the algorithm is chosen at trace time. Measured pred_nocs max-abs: 8.7e-6
     Winograd off, 8.8e-6 default rule, 9.8e-6 forced F(4x4), 7.8e-6 forced F(2x2)."""
-    monkeypatch.setattr(conv_module, "WINOGRAD", True)
-    monkeypatch.setattr(conv_module, "WINOGRAD_MIN_CHANNELS", 1)
-    monkeypatch.setattr(conv_module, "WINOGRAD_F4_MIN_ROWS", 1)
-    monkeypatch.setattr(conv_module, "WINOGRAD_F4_MIN_SIDE", 1)
+    rules = CpuConvRules(winograd_min_channels=1, winograd_f4_min_rows=1, winograd_f4_min_side=1)
     config = ModelConfig.from_official(json.loads((FIXTURE_DIR / "config.json").read_text()))
     variables = torch_state_dict_to_flax(load_state_dict(FIXTURE_DIR / "state_dict.npz"), config)
     with np.load(FIXTURE_DIR / "inputs.npz") as f:
         query, ref_cond = compare.to_nhwc(f["query_rgb"]), compare.to_nhwc(f["ref_cond"])
     with np.load(FIXTURE_DIR / "outputs.npz") as f:
         reference = {k: compare.to_nhwc(f[k]) for k in PARITY_BOUNDS}
-    model = One2Any(config, dtype=jnp.float32)
+    model = One2Any(config, dtype=jnp.float32, conv_policy=ConvPolicy("cpu_tuned", rules))
     out = jax.jit(lambda v, q, r: model.apply(v, q, r, train=False, return_intermediates=True))(
         variables, query, ref_cond
     )
@@ -229,21 +226,21 @@ def test_parity_fixture_holds_with_winograd_on_every_3x3_conv(monkeypatch):
         assert err <= bound, f"{name}: max abs {err:.3e} > {bound:.1e}"
 
 
-def test_conv2d_winograd_path_uses_xla_convolution_gradients(monkeypatch):
+def test_conv2d_winograd_path_uses_xla_convolution_gradients():
     """conv2d_nhwc's Winograd path: forward by Winograd, gradients from XLA's convolution
     (custom VJP), so they equal jax.grad of lax.conv_general_dilated."""
-    monkeypatch.setattr(conv_module, "WINOGRAD_MIN_CHANNELS", 1)
-    monkeypatch.setattr(conv_module, "IM2COL_MAX_ROWS", 0)
+    rules = CpuConvRules(winograd_min_channels=1, im2col_max_rows=0)
+    policy = ConvPolicy("cpu_tuned", rules)
     pads = ((1, 1), (0, 2))
     x = RNG.standard_normal((2, 10, 9, 6)).astype(np.float32)
     k = (RNG.standard_normal((3, 3, 6, 4)) / 4).astype(np.float32)
     cot = RNG.standard_normal((2, 10, 9, 4)).astype(np.float32)
-    assert conv_module._winograd_tile(x, k, 1, 10, 9) == 2
+    assert conv_module._winograd_tile(x, k, 1, 10, 9, rules) == 2
 
     def grads(fn):
         return jax.jit(jax.grad(lambda x, k: jnp.sum(fn(x, k) * cot), argnums=(0, 1)))(x, k)
 
-    got = grads(lambda x, k: conv_module.conv2d_nhwc(x, k, 1, pads))
+    got = grads(lambda x, k: conv_module.conv2d_nhwc(x, k, 1, pads, policy=policy))
     want = grads(
         lambda x, k: lax.conv_general_dilated(
             x, k, (1, 1), pads, dimension_numbers=("NHWC", "HWIO", "NHWC")
@@ -251,7 +248,7 @@ def test_conv2d_winograd_path_uses_xla_convolution_gradients(monkeypatch):
     )
     for g, w in zip(got, want, strict=True):
         np.testing.assert_array_equal(g, w)  # the same XLA computation
-    y = jax.jit(lambda x, k: conv_module.conv2d_nhwc(x, k, 1, pads))(x, k)
+    y = jax.jit(lambda x, k: conv_module.conv2d_nhwc(x, k, 1, pads, policy=policy))(x, k)
     assert _rel_l2(y, _direct(x, k, pads)) <= F32_BOUND[2]
 
 

@@ -11,10 +11,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import jax
-
 from ..metrics.mode import check_mode
-from ..models.inference_layout import to_inference_layout
+from ..models.inference_layout import inference_variables
 from ..render.rasterizer import NumpyRasterizer
 from ..train_config import ExperimentConfig
 from . import reports, scoring
@@ -100,8 +98,8 @@ def evaluate(
         if request.checkpoint is None:
             raise ValueError("checkpoint: required unless a predictor is injected")
         loaded = load_model(request.checkpoint, None if config is None else config.model)
-        # Out-major kernels (models.inference_layout): faster few-row matmuls on XLA:CPU.
-        variables = jax.device_put(to_inference_layout(loaded.variables, loaded.model_config))
+        # Out-major kernels where the CPU-tuned convs run (models.inference_layout).
+        variables = inference_variables(loaded.variables, loaded.model_config)
         if protocol.tracking:  # the reference is encoded once per sequence
             predictor = model_tokens_predictor(loaded.model)
             sequence_inputs = sequence_reference_tokens(loaded.model, variables)

@@ -14,12 +14,20 @@ blocks per level), the timestep is 1, the image side must be a multiple of 64.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import jax.numpy as jnp
 
 from o2a_jax.config import ConfigError, from_dict
+from o2a_jax.nn.kernel_policy import (
+    CONV_IMPLS,
+    ConvImpl,
+    ConvPolicy,
+    platform_of,
+    resolve_conv_impl,
+)
 
 DTypeName = Literal["float32", "bfloat16", "float16"]
 
@@ -69,6 +77,9 @@ class ModelConfig:
     param_dtype: DTypeName = "float32"
     remat: bool = False
     attention_impl: Literal["auto", "xla", "cudnn"] = "auto"
+    # Convolution algorithms (o2a_jax.nn.kernel_policy): "auto" = "cpu_tuned" on the cpu
+    # backend, "xla" (the vendor convolution) on every accelerator.
+    conv_impl: ConvImpl = "auto"
     # Mapped axis over which training-mode BatchNorm pools its batch statistics (None: each
     # device uses its own batch, as the official DDP training without SyncBatchNorm did).
     bn_axis_name: str | None = None
@@ -111,6 +122,16 @@ class ModelConfig:
     @property
     def attention_implementation(self) -> str | None:
         return None if self.attention_impl == "auto" else self.attention_impl
+
+    @property
+    def conv_policy(self) -> ConvPolicy:
+        """The `ConvPolicy` of `conv_impl` (default CPU thresholds)."""
+        return ConvPolicy(self.conv_impl)
+
+    def for_devices(self, devices: Iterable[Any]) -> ModelConfig:
+        """This config with `conv_impl` "auto" resolved for the platform of `devices` (a mesh's
+        or a TPU topology's devices): what a model compiled for them must run."""
+        return self.replace(conv_impl=resolve_conv_impl(self.conv_impl, platform_of(devices)))
 
     # ----------------------------------------------------------------- validation
     def validate(self) -> None:
@@ -163,6 +184,8 @@ class ModelConfig:
             errors.append("roe_text_dim must be even (sinusoidal positional table)")
         if self.timestep < 0:
             errors.append("timestep must be >= 0")
+        if self.conv_impl not in CONV_IMPLS:
+            errors.append(f"conv_impl {self.conv_impl!r} not in {CONV_IMPLS}")
         if errors:
             raise ConfigError("invalid ModelConfig: " + "; ".join(errors))
 

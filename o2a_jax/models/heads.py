@@ -18,6 +18,7 @@ import jax.numpy as jnp
 
 from o2a_jax.models.config import ModelConfig
 from o2a_jax.nn.conv import Conv2d, ConvTranspose2d
+from o2a_jax.nn.kernel_policy import ConvPolicy
 from o2a_jax.nn.norm import BatchNorm, GroupNorm
 from o2a_jax.nn.resize import upsample_bilinear, upsample_nearest
 
@@ -31,20 +32,22 @@ class Fusion(nn.Module):
     config: ModelConfig
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, feats: list[jax.Array]) -> tuple[jax.Array, jax.Array]:
         cfg = self.config
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        conv = dict(kw, conv_policy=self.conv_policy)
         p0, p1, _ = cfg.fusion_ldm_prior
         g, eps = cfg.fusion_groups, 1e-5
-        a = Conv2d(p0, 3, stride=2, padding=1, name="layer1_0", **kw)(feats[0])
+        a = Conv2d(p0, 3, stride=2, padding=1, name="layer1_0", **conv)(feats[0])
         a = nn.relu(GroupNorm(g, eps, name="layer1_1", param_dtype=self.param_dtype)(a))
-        a = Conv2d(p0, 3, stride=2, padding=1, name="layer1_3", **kw)(a)
-        b = Conv2d(p1, 3, stride=2, padding=1, name="layer2_0", **kw)(feats[1])
+        a = Conv2d(p0, 3, stride=2, padding=1, name="layer1_3", **conv)(a)
+        b = Conv2d(p1, 3, stride=2, padding=1, name="layer2_0", **conv)(feats[1])
         up = upsample_nearest(feats[3], 2)
         concat = jnp.concatenate([a, b, feats[2], up], axis=-1)
-        y = Conv2d(cfg.fusion_out_dim, 1, name="out_layer_0", **kw)(concat)
+        y = Conv2d(cfg.fusion_out_dim, 1, name="out_layer_0", **conv)(concat)
         y = nn.relu(GroupNorm(g, eps, name="out_layer_1", param_dtype=self.param_dtype)(y))
         return y, concat
 
@@ -55,11 +58,13 @@ class Decoder(nn.Module):
     config: ModelConfig
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
         cfg = self.config
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        conv = dict(kw, conv_policy=self.conv_policy)
         bn = dict(param_dtype=self.param_dtype, axis_name=cfg.bn_axis_name)
         for i, (filters, k) in enumerate(
             zip(cfg.decoder_num_filters, cfg.decoder_deconv_kernels, strict=True)
@@ -69,7 +74,7 @@ class Decoder(nn.Module):
                 filters, k, 2, pad, out_pad, use_bias=False, name=f"deconv_layers_{3 * i}", **kw
             )(x)
             x = nn.relu(BatchNorm(name=f"deconv_layers_{3 * i + 1}", **bn)(x, train=train))
-        x = Conv2d(cfg.embed_dim, 3, padding=1, name="conv_layers_0", **kw)(x)
+        x = Conv2d(cfg.embed_dim, 3, padding=1, name="conv_layers_0", **conv)(x)
         x = nn.relu(BatchNorm(name="conv_layers_1", **bn)(x, train=train))
         return upsample_bilinear(upsample_bilinear(x, 2), 2)
 
@@ -80,6 +85,7 @@ class ROCHead(nn.Module):
     config: ModelConfig
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -89,10 +95,17 @@ class ROCHead(nn.Module):
             3,
             padding=1,
             dtype=self.dtype,
+            conv_policy=self.conv_policy,
             param_dtype=self.param_dtype,
             name="layers_0",
         )(x)
         h = nn.relu(h)
         return Conv2d(
-            3, 3, padding=1, dtype=jnp.float32, param_dtype=self.param_dtype, name="layers_2"
+            3,
+            3,
+            padding=1,
+            dtype=jnp.float32,
+            param_dtype=self.param_dtype,
+            conv_policy=self.conv_policy,
+            name="layers_2",
         )(h.astype(jnp.float32))

@@ -1,25 +1,13 @@
-"""Out-major kernels for inference: One2Any variables rearranged once so that every matmul
-contracts its kernel's minor (contiguous) axis.
+"""Out-major kernels for inference on XLA:CPU: One2Any variables rearranged once so that every
+matmul contracts its kernel's minor (contiguous) axis.
 
 Flax keeps a Conv2d kernel as (kh, kw, Cin, O) and a Linear kernel as (in, out), so each conv
 and dense layer multiplies activations (M, K) by a (K, O) matrix. XLA:CPU hands these dots to
-YNNPACK, which at few rows is 1.5-2x faster when the kernel is stored (O, K) instead (what torch
-stores, `weight` (out, in)). Measured on the project's 2-core AMD EPYC (jax 0.10.2, median of
-15 calls, ms, (K, O) -> (O, K) layout):
-
-    (36, 11520) x (11520, 1280)   12.8 -> 8.4     UNet 6 x 6 ResBlock conv, im2col, batch 1
-    (36, 1280) x (1280, 10240)    14.0 -> 7.2     UNet 6 x 6 GEGLU projection, batch 1
-    (9, 11520) x (11520, 1280)     8.5 -> 4.2     UNet 3 x 3 ResBlock conv, batch 1
-    (576, 2880) x (2880, 320)      6.2 -> 6.1     UNet 24 x 24, batch 1
-    (2304, 1152) x (1152, 128)     4.2 -> 4.1
-
-At batch 1 most of the UNet's layers are such few-row, weight-streaming dots. sd15 float32
-forward, params layout -> this one: in-process A/B (median of 7-9 alternated calls) batch 1
-1495 -> 1341 and 1559 -> 1402 ms (UNet alone 909 -> 766 ms), batch 4 4967 -> 4908 and
-4817 -> 4812 ms; side by side with torch (`benchmarks/model_forward.py --torch --kernel-layout
-both`, 7 rounds) batch 1 1696 -> 1622 ms (torch 2545), batch 4 5706 -> 5943 ms (torch 10452):
-a gain at batch 1, none measurable at batch 4. A transpose per call would stream the weights
-once more than it saves, so it is done once, here.
+YNNPACK, which at few rows (the UNet's small levels at batch 1) is up to 2x faster when the
+kernel is stored (O, K) instead, as torch stores `weight` (benchmarks/README.md: measurements).
+A transpose per call would stream the weights once more than it saves, so it is done once, here.
+It is a CPU measure: `inference_variables` applies it only where the model runs its CPU-tuned
+kernels (o2a_jax.nn.kernel_policy), and places the variables on the device either way.
 
 `to_inference_layout(variables, config)` returns {"params": the params without any Conv2d /
 Linear kernel, "batch_stats": unchanged, INFERENCE_KERNELS: {module path: {"kernel": ...}}}
@@ -34,12 +22,14 @@ from __future__ import annotations
 
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from o2a_jax.models.config import ModelConfig
 from o2a_jax.models.structure import SEP, model_structure
 from o2a_jax.nn.conv import INFERENCE_KERNELS, OUT_MAJOR_AXES, Conv2d, Linear
+from o2a_jax.nn.kernel_policy import uses_cpu_kernels
 
 # out-major -> Flax axes: the inverse permutations of OUT_MAJOR_AXES
 _FROM_OUT_MAJOR = {n: tuple(int(a) for a in np.argsort(axes)) for n, axes in OUT_MAJOR_AXES.items()}
@@ -125,3 +115,16 @@ def from_inference_layout(variables: dict[str, Any]) -> dict[str, Any]:
     restore(variables[INFERENCE_KERNELS], [])
     rest = {k: v for k, v in variables.items() if k != INFERENCE_KERNELS}
     return {**rest, "params": params}
+
+
+def inference_variables(
+    variables: dict[str, Any], config: ModelConfig, device: jax.Device | None = None
+) -> dict[str, Any]:
+    """`variables` placed on `device` (default `jax.devices()[0]`) for inference: in the
+    out-major layout where `config.conv_impl` runs the CPU-tuned kernels on that device's
+    platform, unchanged elsewhere (and when already out-major)."""
+    device = jax.devices()[0] if device is None else device
+    cpu_kernels = uses_cpu_kernels(config.conv_impl, device.platform)
+    if cpu_kernels and INFERENCE_KERNELS not in variables:
+        variables = to_inference_layout(variables, config)
+    return jax.device_put(variables, device)

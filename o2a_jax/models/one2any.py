@@ -19,6 +19,7 @@ from o2a_jax.models.heads import Decoder, Fusion, ROCHead
 from o2a_jax.models.ref_encoder import ReferenceEncoder
 from o2a_jax.models.unet import UNet
 from o2a_jax.models.vae_encoder import VAEEncoder
+from o2a_jax.nn.kernel_policy import ConvPolicy
 
 IMAGE_MULTIPLE = 64
 
@@ -67,9 +68,11 @@ def check_tokens(ref_tokens: Any, batch: int, config: ModelConfig) -> None:
 class One2Any(nn.Module):
     """One2Any (CVPR 2025). NHWC in, NHWC out.
 
-    `dtype` / `param_dtype` default to the config's. `dtype` is the operand dtype of every
-    convolution, matmul and attention (accumulation in float32); normalisation, residual sums,
-    activations, the ROC head's last conv and the clip are float32.
+    `dtype` / `param_dtype` / `conv_policy` default to the config's (`conv_policy`: the conv
+    algorithms, o2a_jax.nn.kernel_policy; "auto" resolves for the platform compiled for).
+    `dtype` is the operand dtype of every convolution, matmul and attention (accumulation in
+    float32); normalisation, residual sums, activations, the ROC head's last conv and the clip
+    are float32.
 
     Outputs (dict): "pred_nocs" (B,H,W,3) float32 clipped to [0, 1], "pred_nocs_preclip"
     (B,H,W,3) float32; with
@@ -80,12 +83,14 @@ class One2Any(nn.Module):
     config: ModelConfig
     dtype: Any = None
     param_dtype: Any = None
+    conv_policy: ConvPolicy | None = None
 
     def setup(self) -> None:
         cfg = self.config
         dt = self.dtype if self.dtype is not None else cfg.compute_dtype
         pdt = self.param_dtype if self.param_dtype is not None else cfg.storage_dtype
-        kw = dict(dtype=dt, param_dtype=pdt)
+        policy = self.conv_policy if self.conv_policy is not None else cfg.conv_policy
+        kw = dict(dtype=dt, param_dtype=pdt, conv_policy=policy)
         self.vae = VAEEncoder(cfg, **kw)
         self.unet = UNet(cfg, **kw)
         self.fusion = Fusion(cfg, **kw)

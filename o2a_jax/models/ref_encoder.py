@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from o2a_jax.models.config import ModelConfig
 from o2a_jax.nn.conv import Conv2d
 from o2a_jax.nn.embedding import sinusoidal_position_table
+from o2a_jax.nn.kernel_policy import ConvPolicy
 from o2a_jax.nn.norm import BatchNorm
 
 # (kernel, stride, padding) of the three conv stages of the official cond_encoder.
@@ -34,14 +35,16 @@ class ConvBNReLU(nn.Module):
     padding: int
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
     bn_axis_name: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        x = Conv2d(self.features, self.kernel_size, self.stride, self.padding, name="net_0", **kw)(
-            x
-        )
+        conv = dict(kw, conv_policy=self.conv_policy)
+        x = Conv2d(
+            self.features, self.kernel_size, self.stride, self.padding, name="net_0", **conv
+        )(x)
         bn = BatchNorm(name="net_1", param_dtype=self.param_dtype, axis_name=self.bn_axis_name)
         return nn.relu(bn(x, train=train))
 
@@ -51,16 +54,18 @@ class BasicBlock(nn.Module):
 
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
     bn_axis_name: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        conv = dict(kw, conv_policy=self.conv_policy)
         c = x.shape[-1]
-        h = Conv2d(c, 3, padding=1, name="conv1", **kw)(x)
+        h = Conv2d(c, 3, padding=1, name="conv1", **conv)(x)
         bn = dict(param_dtype=self.param_dtype, axis_name=self.bn_axis_name)
         h = nn.relu(BatchNorm(name="bn1", **bn)(h, train=train))
-        h = Conv2d(c, 3, padding=1, name="conv2", **kw)(h)
+        h = Conv2d(c, 3, padding=1, name="conv2", **conv)(h)
         h = BatchNorm(name="bn2", **bn)(h, train=train)
         return nn.relu(h + x)
 
@@ -71,18 +76,20 @@ class ReferenceEncoder(nn.Module):
     config: ModelConfig
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, ref_cond: jax.Array, *, train: bool) -> jax.Array:
         cfg = self.config
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        conv = dict(kw, conv_policy=self.conv_policy)
         widths = (cfg.roe_hidden_channels, cfg.roe_hidden_channels, cfg.roe_text_dim)
         x = ref_cond
         for i, (width, (k, s, p)) in enumerate(zip(widths, ROE_STAGES, strict=True)):
             x = ConvBNReLU(
-                width, k, s, p, name=f"cond_encoder_{i}", bn_axis_name=cfg.bn_axis_name, **kw
+                width, k, s, p, name=f"cond_encoder_{i}", bn_axis_name=cfg.bn_axis_name, **conv
             )(x, train=train)
-        x = BasicBlock(name="cond_encoder_3", bn_axis_name=cfg.bn_axis_name, **kw)(x, train=train)
+        x = BasicBlock(name="cond_encoder_3", bn_axis_name=cfg.bn_axis_name, **conv)(x, train=train)
         b, h, w, c = x.shape
         n = h * w
         if n > cfg.roe_pos_max_len:

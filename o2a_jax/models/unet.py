@@ -23,6 +23,7 @@ from o2a_jax.models.config import ModelConfig
 from o2a_jax.nn.attention import geglu, multi_head_attention
 from o2a_jax.nn.conv import Conv2d, Linear
 from o2a_jax.nn.embedding import timestep_embedding
+from o2a_jax.nn.kernel_policy import ConvPolicy
 from o2a_jax.nn.norm import GroupNorm, LayerNorm
 from o2a_jax.nn.resize import upsample_nearest
 
@@ -36,18 +37,20 @@ class ResBlock(nn.Module):
     out_channels: int
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, x: jax.Array, emb: jax.Array) -> jax.Array:
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        conv = dict(kw, conv_policy=self.conv_policy)
         h = nn.silu(GroupNorm(32, 1e-5, name="in_layers_0", param_dtype=self.param_dtype)(x))
-        h = Conv2d(self.out_channels, 3, padding=1, name="in_layers_2", **kw)(h)
+        h = Conv2d(self.out_channels, 3, padding=1, name="in_layers_2", **conv)(h)
         e = Linear(self.out_channels, name="emb_layers_1", **kw)(nn.silu(emb))
         h = h + e[:, None, None, :].astype(h.dtype)
         h = nn.silu(GroupNorm(32, 1e-5, name="out_layers_0", param_dtype=self.param_dtype)(h))
-        h = Conv2d(self.out_channels, 3, padding=1, name="out_layers_3", **kw)(h)
+        h = Conv2d(self.out_channels, 3, padding=1, name="out_layers_3", **conv)(h)
         if x.shape[-1] != self.out_channels:
-            x = Conv2d(self.out_channels, 1, name="skip_connection", **kw)(x)
+            x = Conv2d(self.out_channels, 1, name="skip_connection", **conv)(x)
         return x + h
 
 
@@ -132,15 +135,17 @@ class SpatialTransformer(nn.Module):
     depth: int = 1
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
     attention_impl: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, context: jax.Array) -> jax.Array:
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        conv = dict(kw, conv_policy=self.conv_policy)
         b, h, w, c = x.shape
         inner = self.num_heads * self.dim_head
         y = GroupNorm(32, 1e-6, name="norm", param_dtype=self.param_dtype)(x)
-        y = Conv2d(inner, 1, name="proj_in", **kw)(y).reshape(b, h * w, inner)
+        y = Conv2d(inner, 1, name="proj_in", **conv)(y).reshape(b, h * w, inner)
         for k in range(self.depth):
             y = BasicTransformerBlock(
                 self.num_heads,
@@ -149,7 +154,7 @@ class SpatialTransformer(nn.Module):
                 name=f"transformer_blocks_{k}",
                 **kw,
             )(y, context)
-        y = Conv2d(c, 1, name="proj_out", **kw)(y.reshape(b, h, w, inner))
+        y = Conv2d(c, 1, name="proj_out", **conv)(y.reshape(b, h, w, inner))
         return y + x
 
 
@@ -158,11 +163,13 @@ class Downsample(nn.Module):
 
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        return Conv2d(x.shape[-1], 3, stride=2, padding=1, name="op", **kw)(x)
+        conv = dict(kw, conv_policy=self.conv_policy)
+        return Conv2d(x.shape[-1], 3, stride=2, padding=1, name="op", **conv)(x)
 
 
 class Upsample(nn.Module):
@@ -170,11 +177,13 @@ class Upsample(nn.Module):
 
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        return Conv2d(x.shape[-1], 3, padding=1, name="conv", **kw)(upsample_nearest(x, 2))
+        conv = dict(kw, conv_policy=self.conv_policy)
+        return Conv2d(x.shape[-1], 3, padding=1, name="conv", **conv)(upsample_nearest(x, 2))
 
 
 class UNet(nn.Module):
@@ -189,11 +198,13 @@ class UNet(nn.Module):
     config: ModelConfig
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, x: jax.Array, context: jax.Array) -> list[jax.Array]:
         cfg = self.config
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        conv = dict(kw, conv_policy=self.conv_policy)
         impl = cfg.attention_implementation
         res_cls = nn.remat(ResBlock) if cfg.remat else ResBlock
         st_cls = nn.remat(SpatialTransformer) if cfg.remat else SpatialTransformer
@@ -201,7 +212,7 @@ class UNet(nn.Module):
         def transformer(ch: int, name: str) -> nn.Module:
             heads, dim_head = cfg.unet_heads(ch)
             return st_cls(
-                heads, dim_head, cfg.unet_transformer_depth, attention_impl=impl, name=name, **kw
+                heads, dim_head, cfg.unet_transformer_depth, attention_impl=impl, name=name, **conv
             )
 
         mc = cfg.unet_model_channels
@@ -210,26 +221,26 @@ class UNet(nn.Module):
         emb = Linear(cfg.unet_time_embed_dim, name="time_embed_0", **kw)(emb)
         emb = Linear(cfg.unet_time_embed_dim, name="time_embed_2", **kw)(nn.silu(emb))
 
-        h = Conv2d(mc, 3, padding=1, name="input_blocks_0_0", **kw)(x)
+        h = Conv2d(mc, 3, padding=1, name="input_blocks_0_0", **conv)(x)
         skips = [h]
         ds, block = 1, 1
         levels = cfg.unet_level_channels
         for level, ch in enumerate(levels):
             for _ in range(cfg.unet_num_res_blocks):
-                h = res_cls(ch, name=f"input_blocks_{block}_0", **kw)(h, emb)
+                h = res_cls(ch, name=f"input_blocks_{block}_0", **conv)(h, emb)
                 if ds in cfg.unet_attention_resolutions:
                     h = transformer(ch, f"input_blocks_{block}_1")(h, context)
                 skips.append(h)
                 block += 1
             if level != len(levels) - 1:
-                h = Downsample(name=f"input_blocks_{block}_0", **kw)(h)
+                h = Downsample(name=f"input_blocks_{block}_0", **conv)(h)
                 skips.append(h)
                 ds *= 2
                 block += 1
 
-        h = res_cls(levels[-1], name="middle_block_0", **kw)(h, emb)
+        h = res_cls(levels[-1], name="middle_block_0", **conv)(h, emb)
         h = transformer(levels[-1], "middle_block_1")(h, context)
-        h = res_cls(levels[-1], name="middle_block_2", **kw)(h, emb)
+        h = res_cls(levels[-1], name="middle_block_2", **conv)(h, emb)
 
         outs = []
         block = 0
@@ -237,13 +248,13 @@ class UNet(nn.Module):
             ch = levels[level]
             for i in range(cfg.unet_num_res_blocks + 1):
                 h = jnp.concatenate([h, skips.pop()], axis=-1)
-                h = res_cls(ch, name=f"output_blocks_{block}_0", **kw)(h, emb)
+                h = res_cls(ch, name=f"output_blocks_{block}_0", **conv)(h, emb)
                 j = 1
                 if ds in cfg.unet_attention_resolutions:
                     h = transformer(ch, f"output_blocks_{block}_1")(h, context)
                     j = 2
                 if level and i == cfg.unet_num_res_blocks:
-                    h = Upsample(name=f"output_blocks_{block}_{j}", **kw)(h)
+                    h = Upsample(name=f"output_blocks_{block}_{j}", **conv)(h)
                     ds //= 2
                 if block in HIER_OUTPUT_BLOCKS:
                     outs.append(h)

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from o2a_jax.models.config import ModelConfig
 from o2a_jax.nn.attention import multi_head_attention
 from o2a_jax.nn.conv import Conv2d
+from o2a_jax.nn.kernel_policy import ConvPolicy
 from o2a_jax.nn.norm import GroupNorm
 
 _EPS = 1e-6
@@ -28,16 +29,18 @@ class VAEResnetBlock(nn.Module):
     out_channels: int
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        conv = dict(kw, conv_policy=self.conv_policy)
         h = nn.swish(GroupNorm(32, _EPS, name="norm1", param_dtype=self.param_dtype)(x))
-        h = Conv2d(self.out_channels, 3, padding=1, name="conv1", **kw)(h)
+        h = Conv2d(self.out_channels, 3, padding=1, name="conv1", **conv)(h)
         h = nn.swish(GroupNorm(32, _EPS, name="norm2", param_dtype=self.param_dtype)(h))
-        h = Conv2d(self.out_channels, 3, padding=1, name="conv2", **kw)(h)
+        h = Conv2d(self.out_channels, 3, padding=1, name="conv2", **conv)(h)
         if x.shape[-1] != self.out_channels:
-            x = Conv2d(self.out_channels, 1, name="nin_shortcut", **kw)(x)
+            x = Conv2d(self.out_channels, 1, name="nin_shortcut", **conv)(x)
         return x + h
 
 
@@ -46,19 +49,21 @@ class VAEAttnBlock(nn.Module):
 
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
     attention_impl: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        conv = dict(kw, conv_policy=self.conv_policy)
         b, h, w, c = x.shape
         y = GroupNorm(32, _EPS, name="norm", param_dtype=self.param_dtype)(x)
         q, k, v = (
-            Conv2d(c, 1, name=n, **kw)(y).reshape(b, h * w, c).astype(self.dtype)
+            Conv2d(c, 1, name=n, **conv)(y).reshape(b, h * w, c).astype(self.dtype)
             for n in ("q", "k", "v")
         )
         a = multi_head_attention(q, k, v, 1, implementation=self.attention_impl)
-        return x + Conv2d(c, 1, name="proj_out", **kw)(a.reshape(b, h, w, c))
+        return x + Conv2d(c, 1, name="proj_out", **conv)(a.reshape(b, h, w, c))
 
 
 class VAEDownsample(nn.Module):
@@ -66,6 +71,7 @@ class VAEDownsample(nn.Module):
 
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -75,6 +81,7 @@ class VAEDownsample(nn.Module):
             stride=2,
             padding=((0, 1), (0, 1)),
             dtype=self.dtype,
+            conv_policy=self.conv_policy,
             param_dtype=self.param_dtype,
             name="conv",
         )(x)
@@ -89,17 +96,19 @@ class VAEDownLevel(nn.Module):
     with_downsample: bool
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
     attention_impl: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        conv = dict(kw, conv_policy=self.conv_policy)
         for j in range(self.num_res_blocks):
-            x = VAEResnetBlock(self.out_channels, name=f"block_{j}", **kw)(x)
+            x = VAEResnetBlock(self.out_channels, name=f"block_{j}", **conv)(x)
             if self.with_attn:
-                x = VAEAttnBlock(attention_impl=self.attention_impl, name=f"attn_{j}", **kw)(x)
+                x = VAEAttnBlock(attention_impl=self.attention_impl, name=f"attn_{j}", **conv)(x)
         if self.with_downsample:
-            x = VAEDownsample(name="downsample", **kw)(x)
+            x = VAEDownsample(name="downsample", **conv)(x)
         return x
 
 
@@ -108,15 +117,17 @@ class VAEMid(nn.Module):
 
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
     attention_impl: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        conv = dict(kw, conv_policy=self.conv_policy)
         c = x.shape[-1]
-        x = VAEResnetBlock(c, name="block_1", **kw)(x)
-        x = VAEAttnBlock(attention_impl=self.attention_impl, name="attn_1", **kw)(x)
-        return VAEResnetBlock(c, name="block_2", **kw)(x)
+        x = VAEResnetBlock(c, name="block_1", **conv)(x)
+        x = VAEAttnBlock(attention_impl=self.attention_impl, name="attn_1", **conv)(x)
+        return VAEResnetBlock(c, name="block_2", **conv)(x)
 
 
 class VAEEncoderNet(nn.Module):
@@ -125,13 +136,15 @@ class VAEEncoderNet(nn.Module):
     config: ModelConfig
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         cfg = self.config
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        conv = dict(kw, conv_policy=self.conv_policy)
         impl = cfg.attention_implementation
-        h = Conv2d(cfg.vae_ch, 3, padding=1, name="conv_in", **kw)(x)
+        h = Conv2d(cfg.vae_ch, 3, padding=1, name="conv_in", **conv)(x)
         res = cfg.vae_resolution
         last = len(cfg.vae_ch_mult) - 1
         for i, mult in enumerate(cfg.vae_ch_mult):
@@ -142,13 +155,13 @@ class VAEEncoderNet(nn.Module):
                 with_downsample=i != last,
                 attention_impl=impl,
                 name=f"down_{i}",
-                **kw,
+                **conv,
             )(h)
             if i != last:
                 res //= 2
-        h = VAEMid(attention_impl=impl, name="mid", **kw)(h)
+        h = VAEMid(attention_impl=impl, name="mid", **conv)(h)
         h = nn.swish(GroupNorm(32, _EPS, name="norm_out", param_dtype=self.param_dtype)(h))
-        return Conv2d(cfg.vae_latent_channels, 3, padding=1, name="conv_out", **kw)(h)
+        return Conv2d(cfg.vae_latent_channels, 3, padding=1, name="conv_out", **conv)(h)
 
 
 class VAEEncoder(nn.Module):
@@ -160,16 +173,18 @@ class VAEEncoder(nn.Module):
     config: ModelConfig
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         cfg = self.config
-        h = VAEEncoderNet(cfg, self.dtype, self.param_dtype, name="encoder")(x)
+        h = VAEEncoderNet(cfg, self.dtype, self.param_dtype, self.conv_policy, name="encoder")(x)
         moments_channels = 2 * cfg.vae_embed_dim if cfg.vae_double_z else cfg.vae_embed_dim
         moments = Conv2d(
             moments_channels,
             1,
             dtype=self.dtype,
+            conv_policy=self.conv_policy,
             param_dtype=self.param_dtype,
             name="quant_conv",
         )(h)
