@@ -17,26 +17,15 @@ Each row of B^T is scaled to the smallest integer vector (the scale moves into G
 transform is small-integer adds on the activations; every transform is written out as explicit
 linear combinations of strided slices, which XLA fuses into elementwise loops.
 
-Layout for XLA:CPU (measured, benchmarks/conv_algorithms.py): the map is processed in chunks of
-whole tile rows of one image (`lax.map`), each with about `chunk_bytes` of transformed input
-(default: 4 MiB, or twice the transformed kernel's n * n * Cin * O floats where the kernel alone
-is more than 4 MiB), so the transformed tiles and products stay in cache while every chunk's
-matmuls read the transformed kernel once: with 4 MiB chunks at 48 x 48, 512 -> 512 (a 38 MB
-transformed kernel, four tile rows per chunk) the kernel reads dominated, and the default rule
-took that conv at batch 4 from 157-166 to 100-115 ms (2-core EPYC, huge pages; at 96 x 96 x 256
-and 192 x 192 x 192 the same time within noise; at 192 x 192 x 128, whose 2.4 MB kernel stays
-under the floor, 4.7 MB chunks measured slower than 4 MiB ones: 220 vs 178 ms); one pass over
-the whole map made F(2x2) slower than XLA's convolution at 192 x 192 x 128 (the 4x larger
-transformed input goes through DRAM, and buffers above 32 MB are page-faulted afresh on every
-call). Where one image's tiles fit the budget (small maps), a chunk holds several whole images
-(at most MULTI_IMAGE_BYTES of transformed input), so the kernel is read once per chunk and each
-matmul has K times the rows: at batch 4, 24 x 24, 512 -> 512: 50-61 -> 29-35 ms; 12 x 12,
-640 -> 640 (F(2)): 26-32 -> 18-20 ms; 24 x 24, 320 -> 320: 15-18 -> 14 ms; at 48 x 48, 512 -> 512
-four images in one chunk (42 MB) measured slower than one (109-115 vs 100-107 ms), hence the
-cap. The (m + 2)^2 matmuls are separate `dot_general`s rather than one batched dot over a
-stacked array: stacking costs one more copy, and one stacked transformed kernel (36 Cin O floats
-for F(4x4), 38 MB at 512 -> 512) is such a page-faulted buffer (F(4x4) at 192 x 192 x 128: 52 ms
-separate vs 62 ms stacked).
+Layout for XLA:CPU (this is a CPU algorithm: `ConvPolicy("cpu_tuned")`): the map is processed
+in chunks of whole tile rows of one image (`lax.map`), each with about `chunk_bytes` of
+transformed input (default: 4 MiB, or twice the transformed kernel's n * n * Cin * O floats
+where the kernel alone is more than 4 MiB), so the transformed tiles and products stay in cache
+while every chunk's matmuls read the transformed kernel once. Where one image's tiles fit the
+budget (small maps), a chunk holds several whole images (at most MULTI_IMAGE_BYTES of
+transformed input), so each matmul has more rows. The (m + 2)^2 matmuls are separate
+`dot_general`s (a stacked batched dot costs one more copy). benchmarks/README.md has the
+measurements behind each of these choices.
 
 Precision (the policy of `o2a_jax.nn.conv`): x and kernel arrive in the compute dtype; both
 transforms run in float32 and their results are rounded to the compute dtype (a no-op for
