@@ -1,0 +1,217 @@
+"""Compile-only TPU figures: the train step and the eval step compiled for named topologies.
+
+Runs on a host without any TPU (libtpu from the `tpu` extra; o2a_jax.tpu_compile). For each
+topology, config, program and per-chip batch it compiles (never runs) and prints per chip:
+argument / temporary / peak GiB against the chip's HBM, FLOPs and bytes accessed per step, the
+roofline step time max(FLOPs / peak, bytes / bandwidth) with the chip's published figures
+(printed in the table), the implied pairs/s per chip, compile seconds; then the largest per-chip
+batch that fits, and one JSON line. `--conv-impls auto,cpu_tuned` adds the same program with the
+CPU algorithms forced, to show what the policy saves on a TPU.
+
+usage:
+  python benchmarks/tpu_compile.py --quick                     # tiny on v5e:2x2
+  python benchmarks/tpu_compile.py --config sd15 --topologies v5e:2x4 --programs train \\
+      --batches 12,24
+  python benchmarks/tpu_compile.py --config sd15 --topologies v5e:1x1 --programs forward \\
+      --batches 4 --conv-impls auto,cpu_tuned
+Compiles take minutes (sd15 train step: ~30 min on one core): the persistent compilation cache
+(`--cache-dir`) makes a rerun fast. Each row runs in its own subprocess (a compile that runs
+out of host memory loses one row, not the table).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def worker(spec: dict) -> dict:
+    """One compile: spec = {topology, config, program, batch, conv_impl, overrides}."""
+    sys.path.insert(0, str(REPO))
+    import dataclasses
+
+    import jax
+
+    from o2a_jax import tpu_compile as tc
+    from o2a_jax.config import apply_overrides
+    from o2a_jax.train_config import load_experiment
+
+    jax.config.update("jax_compilation_cache_dir", spec["cache_dir"])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    cfg = apply_overrides(load_experiment(spec["config"])[1], spec.get("overrides", []))
+    cfg = dataclasses.replace(cfg, model=cfg.model.replace(conv_impl=spec["conv_impl"]))
+    devices = tc.tpu_devices(spec["topology"])
+    chip = tc.chip_of(spec["topology"])
+    start = time.perf_counter()
+    if spec["program"] == "train":
+        lowered, _ = tc.train_step_program(cfg, devices, spec["batch"])
+    elif spec["program"] == "eval":
+        lowered = tc.eval_program(cfg, devices, spec["batch"])
+    else:  # the model forward alone, one chip
+        lowered = tc.forward_program(cfg, devices, spec["batch"])
+    lower_s = time.perf_counter() - start
+    text = lowered.as_text()
+    _, out = tc.compile_and_analyse(lowered, chip, spec["batch"])
+    out.update(
+        lower_seconds=lower_s,
+        convolutions=tc.count_ops(text, "convolution"),
+        model_convolutions=tc.model_convolutions(cfg),
+        chips=len(devices) if spec["program"] != "forward" else 1,
+    )
+    return out
+
+
+def _run(spec: dict, timeout: int) -> dict:
+    env = dict(os.environ, JAX_PLATFORMS="cpu", ALLOW_MULTIPLE_LIBTPU_LOAD="1")
+    cmd = [sys.executable, __file__, "--worker", json.dumps(spec)]
+    try:
+        res = subprocess.run(
+            cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=timeout
+        )
+    except subprocess.TimeoutExpired:
+        return {**spec, "error": f"timeout after {timeout} s"}
+    if res.returncode != 0:
+        lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
+        return {**spec, "error": lines[-1] if lines else f"exit {res.returncode}"}
+    return {**spec, **json.loads(res.stdout.strip().splitlines()[-1])}
+
+
+def _machine() -> dict:
+    import jax
+
+    try:
+        from importlib.metadata import version
+
+        import libtpu  # noqa: F401
+
+        libtpu_version = version("libtpu")
+    except ImportError:
+        libtpu_version = None
+    return {
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "libtpu": libtpu_version,
+        "device": "none (TPU compile only)",
+    }
+
+
+def _table(rows: list[dict]) -> None:
+    from o2a_jax.tpu_compile import CHIPS
+
+    print(
+        f"{'topology':10s} {'config':6s} {'program':7s} {'conv':9s} {'b/chip':>6s} "
+        f"{'args':>6s} {'temp':>6s} {'peak':>6s} {'HBM':>4s} {'fits':>4s} {'TFLOP':>7s} "
+        f"{'GB acc':>7s} {'flop ms':>8s} {'mem ms':>8s} {'mem/flop':>8s} {'pairs/s':>8s} "
+        f"{'convs':>9s} {'compile s':>9s}"
+    )
+    for r in rows:
+        head = (
+            f"{r['topology']:10s} {r['config']:6s} {r['program']:7s} {r['conv_impl']:9s} "
+            f"{r['batch']:6d}"
+        )
+        if "error" in r:
+            print(f"{head} error: {r['error']}")
+            continue
+        gib = 1024**3
+        print(
+            f"{head} {r['argument_bytes'] / gib:6.2f} {r['temp_bytes'] / gib:6.2f} "
+            f"{r['peak_gib']:6.2f} {r['hbm_gib']:4.0f} {'yes' if r['fits'] else 'NO':>4s} "
+            f"{r['flops'] / 1e12:7.3f} {r['bytes_accessed'] / 1e9:7.2f} "
+            f"{1e3 * r['flop_seconds']:8.2f} {1e3 * r['memory_seconds']:8.2f} "
+            f"{r['memory_seconds'] / max(r['flop_seconds'], 1e-30):8.1f} "
+            f"{r['pairs_per_s']:8.1f} {r['convolutions']:4d}/{r['model_convolutions']:<4d} "
+            f"{r['compile_seconds']:9.1f}"
+        )
+    print("GiB per chip; FLOPs and bytes per chip per step (TPU compiler's cost analysis);")
+    print("roofline = max(FLOPs / peak bf16 FLOP/s, bytes / HBM bandwidth), per chip:")
+    for chip in CHIPS.values():
+        print(
+            f"  {chip.name}: {chip.hbm_gib:g} GiB HBM, {chip.peak_flops / 1e12:g} TFLOP/s, "
+            f"{chip.hbm_bytes_per_s / 1e9:g} GB/s"
+        )
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="tiny on v5e:2x2, train + eval")
+    p.add_argument("--config", default="sd15", help="configs/<name> (default sd15)")
+    p.add_argument("--topologies", default="v5e:2x4", help="comma list, e.g. v5e:2x4,v4:2x2x1")
+    p.add_argument("--programs", default="train,eval", help="comma list of train,eval,forward")
+    p.add_argument("--batches", default="12,24", help="per-chip batch sizes, comma list")
+    p.add_argument("--conv-impls", default="auto", help="comma list of auto,xla,cpu_tuned")
+    p.add_argument("--set", action="append", default=[], help="config override KEY=VALUE")
+    p.add_argument("--timeout", type=int, default=4 * 3600, help="seconds per compile")
+    p.add_argument(
+        "--cache-dir",
+        default=str(Path(tempfile.gettempdir()) / "o2a_tpu_compile_cache"),
+        help="persistent compilation cache",
+    )
+    p.add_argument("--worker", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.worker:
+        print(json.dumps(worker(json.loads(args.worker))))
+        return 0
+    if args.quick:
+        args.config, args.topologies, args.batches = "tiny", "v5e:2x2", "8"
+    rows = []
+    for topology in args.topologies.split(","):
+        for program in args.programs.split(","):
+            for conv_impl in args.conv_impls.split(","):
+                for batch in (int(b) for b in args.batches.split(",")):
+                    spec = {
+                        "topology": topology,
+                        "config": args.config,
+                        "program": program,
+                        "batch": batch,
+                        "conv_impl": conv_impl,
+                        "overrides": args.set,
+                        "cache_dir": args.cache_dir,
+                    }
+                    row = _run(spec, args.timeout)
+                    rows.append(row)
+                    print(json.dumps({k: v for k, v in row.items() if k != "cache_dir"}))
+                    sys.stdout.flush()
+    print()
+    _table(rows)
+    largest = {}
+    for r in rows:
+        if r.get("fits"):
+            key = f"{r['topology']}/{r['program']}/{r['conv_impl']}"
+            largest[key] = max(largest.get(key, 0), r["batch"])
+    print("largest per-chip batch that fits (of those tried):", largest or "none")
+    machine = _machine()
+    print("machine:", machine)
+    keep = (
+        "topology", "config", "program", "conv_impl", "batch", "peak_gib", "hbm_gib", "fits",
+        "argument_bytes", "temp_bytes", "flops", "bytes_accessed", "flop_seconds",
+        "memory_seconds", "roofline_seconds", "pairs_per_s", "convolutions",
+        "model_convolutions", "compile_seconds", "error",
+    )  # fmt: skip
+    summary = [{k: r[k] for k in keep if k in r} for r in rows]
+    print(
+        json.dumps(
+            {
+                "benchmark": "tpu_compile",
+                "machine": machine,
+                "rows": summary,
+                "largest_fitting_batch": largest,
+            }
+        )
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,114 @@
+"""Compile-only TPU checks on this CPU host (libtpu, dev extra; o2a_jax.tpu_compile).
+
+Protects: the model lowered for TPU devices runs XLA's convolution for every model conv (no
+CPU algorithm on an accelerator: one `stablehlo.convolution` per Conv2d / ConvTranspose2d,
+counted before compiling, since the TPU compiler itself turns dots into convolutions), and
+every sd15 conv shape resolves to "xla" under "auto" for a TPU; an explicit "cpu_tuned" is
+honoured there (fewer native convolutions); the real train step compiles for v5e:2x2, fits
+its HBM, and the compiled program keeps the state shardings the step declares (ZeRO-2 moments
+split over `data`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import pytest
+
+from o2a_jax import tpu_compile
+from o2a_jax.nn import conv as conv_module
+from o2a_jax.nn.conv import Conv2d
+from o2a_jax.nn.kernel_policy import ConvPolicy
+from o2a_jax.train_config import load_experiment
+
+TOPOLOGY = "v5e:2x2"
+
+
+@pytest.fixture(scope="module")
+def v5e_devices():
+    return tpu_compile.tpu_devices(TOPOLOGY)
+
+
+def _recording_convs(calls: list):
+    """An interceptor recording (module, input shape) of every Conv2d call."""
+
+    def intercept(next_fun, args, kwargs, context):
+        if isinstance(context.module, Conv2d) and context.method_name == "__call__":
+            calls.append((context.module, tuple(args[0].shape)))
+        return next_fun(*args, **kwargs)
+
+    return intercept
+
+
+def _pads(padding):
+    return conv_module._pairs(padding)
+
+
+@pytest.mark.slow
+def test_sd15_forward_for_tpu_has_one_native_convolution_per_model_conv(v5e_devices):
+    cfg = load_experiment("sd15")[1]
+    calls: list = []
+    with nn.intercept_methods(_recording_convs(calls)):
+        lowered = tpu_compile.forward_program(cfg, v5e_devices, 1)
+    text = lowered.as_text()
+    assert tpu_compile.count_ops(text, "convolution") == tpu_compile.model_convolutions(cfg)
+    assert len(calls) > 100
+    cpu_choices = set()
+    for module, x_shape in calls:
+        assert module.conv_policy.impl == "xla", module.path  # resolved for the TPU devices
+        k = module.kernel_size
+        x = jax.ShapeDtypeStruct(x_shape, jnp.float32)
+        kernel = jax.ShapeDtypeStruct((k, k, x_shape[-1], module.features), jnp.float32)
+        args = (x, kernel, module.stride, _pads(module.padding))
+        assert conv_module.conv_algorithm(*args, policy=ConvPolicy("auto").resolved("tpu")) == (
+            "xla"
+        )
+        cpu_choices.add(conv_module.conv_algorithm(*args, policy=ConvPolicy("cpu_tuned")))
+    # the same shapes on the cpu backend take the CPU algorithms: the table is not trivial
+    assert {"winograd2", "im2col", "matmul"} <= cpu_choices
+
+
+def test_explicit_cpu_tuned_is_kept_on_tpu_and_replaces_native_convolutions(v5e_devices):
+    cfg = load_experiment("tiny")[1]
+    auto = tpu_compile.forward_program(cfg, v5e_devices, 1).as_text()
+    forced = dataclasses.replace(cfg, model=cfg.model.replace(conv_impl="cpu_tuned"))
+    tuned = tpu_compile.forward_program(forced, v5e_devices, 1).as_text()
+    n = tpu_compile.model_convolutions(cfg)
+    assert tpu_compile.count_ops(auto, "convolution") == n
+    assert tpu_compile.count_ops(tuned, "convolution") < n
+
+
+def _small_config():
+    """`tiny` with one UNet attention level: every module type, a short TPU compile."""
+    cfg = load_experiment("tiny")[1]
+    return dataclasses.replace(
+        cfg,
+        model=cfg.model.replace(unet_attention_resolutions=(4,)),
+        data=dataclasses.replace(cfg.data, max_symmetries=4),
+    )
+
+
+@pytest.mark.slow
+def test_train_step_compiles_for_v5e_fits_and_keeps_the_declared_state_shardings(v5e_devices):
+    cfg = _small_config()
+    lowered, declared = tpu_compile.train_step_program(cfg, v5e_devices, 2)
+    compiled, figures = tpu_compile.compile_and_analyse(lowered, tpu_compile.chip_of(TOPOLOGY), 2)
+    assert figures["fits"] and 0 < figures["peak_gib"] < 1.0
+    assert figures["flops"] > 0 and figures["bytes_accessed"] > 0
+
+    def specs(tree):
+        return jax.tree.map(lambda s: (s.spec, s.mesh.shape_tuple), tree)
+
+    state_in = compiled.input_shardings[0][0]
+    state_out = compiled.output_shardings[0]
+    assert specs(state_in) == specs(declared)
+    assert specs(state_out) == specs(declared)
+    moments = [
+        s.spec
+        for s in jax.tree.leaves(declared.opt_state)
+        if s.spec != jax.sharding.PartitionSpec()
+    ]
+    assert moments, "ZeRO-2: some AdamW moments must be split over the chips"
