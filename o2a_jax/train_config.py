@@ -1,4 +1,5 @@
-"""Typed training configuration: `TrainConfig` and the whole-experiment `ExperimentConfig`.
+"""Typed training configuration: `TrainConfig`, `ParallelConfig` and the whole-experiment
+`ExperimentConfig`.
 
 Frozen dataclasses built on o2a_jax.config (unknown keys and wrong types raise `ConfigError`
 naming the key). Steps count optimizer updates; one step consumes one global batch of
@@ -9,7 +10,8 @@ from __future__ import annotations
 
 import importlib.util
 import json
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -133,22 +135,98 @@ class TrainConfig:
         return ("vae",) if self.freeze_vae else ()
 
 
+MESH_AXES = ("data", "fsdp")
+"""The axes of o2a_jax.parallel.make_mesh, major to minor (the same tuple as parallel's)."""
+
+
+def _default_mesh() -> dict[str, int]:
+    return {"data": -1, "fsdp": 1}
+
+
+@dataclass(frozen=True)
+class ParallelConfig:
+    """The device mesh: `mesh` maps each axis of parallel.make_mesh to its size.
+
+    `data` x `fsdp` devices: the batch splits over all of them; parameters split over `fsdp`
+    (replicated over `data`) and are all-gathered for the step; with
+    `train.shard_optimizer_state` the optimizer state splits over all devices (ZeRO-2), else
+    like the parameters. A size of -1 (at most one axis) takes all remaining devices. Default
+    {"data": -1, "fsdp": 1}: pure data parallelism over every device. Set it whole, e.g.
+    `--set parallel.mesh='{"data": 4, "fsdp": 2}'`.
+    """
+
+    mesh: dict[str, int] = field(default_factory=_default_mesh)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def __hash__(self) -> int:  # the dict field is not hashable
+        return hash(tuple(sorted(self.mesh.items())))
+
+    def validate(self) -> None:
+        """Raise ConfigError unless `mesh` names exactly the mesh axes with sizes >= 1 or -1."""
+        key = "config key 'parallel.mesh'"
+        if not isinstance(self.mesh, dict):
+            raise ConfigError(f"{key}: {self.mesh!r}, expected a mapping such as {_default_mesh()}")
+        if set(self.mesh) != set(MESH_AXES):
+            raise ConfigError(
+                f"{key}: axes {sorted(self.mesh)}, expected exactly {list(MESH_AXES)}"
+            )
+        for name, size in self.mesh.items():
+            if isinstance(size, bool) or not isinstance(size, int) or not (size >= 1 or size == -1):
+                raise ConfigError(
+                    f"{key}: size {size!r} of axis '{name}', expected an integer >= 1 or -1 "
+                    "(all remaining devices)"
+                )
+        if list(self.mesh.values()).count(-1) > 1:
+            raise ConfigError(f"{key}: {self.mesh}, at most one axis may be -1")
+
+    def resolve(self, num_devices: int) -> dict[str, int]:
+        """{"data": D, "fsdp": F} (mesh order) with -1 filled in and D * F = `num_devices`.
+
+        Raises ConfigError naming `parallel.mesh` when the sizes do not fit the device count.
+        """
+        fixed = math.prod(size for size in self.mesh.values() if size != -1)
+        sizes = dict(self.mesh)
+        for name, size in self.mesh.items():
+            if size == -1:
+                sizes[name] = num_devices // fixed if num_devices % fixed == 0 else 0
+        if math.prod(sizes.values()) != num_devices:
+            raise ConfigError(
+                f"config key 'parallel.mesh': {self.mesh} does not fit the {num_devices} "
+                f"devices (the product of the sizes must be the device count)"
+            )
+        return {name: sizes[name] for name in MESH_AXES}
+
+
 @dataclass(frozen=True)
 class ExperimentConfig:
-    """One experiment: the model, its data and its training (each validated on construction)."""
+    """One experiment: model, data, training and device mesh (each validated on construction)."""
 
     model: ModelConfig
     data: DataConfig
     train: TrainConfig
+    parallel: ParallelConfig = field(default_factory=ParallelConfig)
 
     def __post_init__(self) -> None:
         self.validate()
 
     def validate(self) -> None:
         """Cross-field checks; each part validates itself."""
-        for name, cls in (("model", ModelConfig), ("data", DataConfig), ("train", TrainConfig)):
+        parts = (
+            ("model", ModelConfig),
+            ("data", DataConfig),
+            ("train", TrainConfig),
+            ("parallel", ParallelConfig),
+        )
+        for name, cls in parts:
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"config key '{name}': expected a {cls.__name__}")
+        if self.train.bn_stats == "global" and self.parallel.mesh["fsdp"] != 1:
+            raise ConfigError(
+                "config key 'train.bn_stats': 'global' pools BatchNorm statistics over the "
+                f"`data` axis only, so it needs parallel.mesh fsdp = 1 (got {self.parallel.mesh})"
+            )
 
 
 CONFIGS_DIR = Path(__file__).resolve().parents[1] / "configs"

@@ -57,7 +57,8 @@ class TrainState:
     """Training state. `step` counts batches consumed (skipped updates included).
 
     Everything is replicated over `data` except, with `train.shard_optimizer_state`, the
-    optimizer state (ZeRO stage 2, `state_shardings`).
+    optimizer state (ZeRO stage 2); parameters and their optimizer state split over `fsdp`
+    (`state_shardings`).
     """
 
     step: jax.Array  # () int32
@@ -131,15 +132,18 @@ def make_init_fn(
 def state_shardings(state: TrainState, mesh: jax.sharding.Mesh, shard_optimizer_state: bool):
     """TrainState of NamedShardings for `state` (arrays or ShapeDtypeStructs) on `mesh`.
 
-    Everything replicated; with `shard_optimizer_state` the optimizer state split over `data`
+    Parameters split over `fsdp` (parallel.param_sharding; replicated when its size is 1) and
+    their optimizer state likewise, or with `shard_optimizer_state` over every device
     (parallel.zero_sharding: per device 1 / N of the AdamW moments, e.g. 7.06 GB -> 0.88 GB for
-    sd15 on 8 devices).
+    sd15 on 8 devices); step counters and BatchNorm statistics replicated.
     """
     replicated = parallel.replicated(mesh)
     shardings = jax.tree.map(lambda _: replicated, state)
-    if shard_optimizer_state:
-        shardings = shardings.replace(opt_state=parallel.zero_sharding(state.opt_state, mesh))
-    return shardings
+    opt_sharding = parallel.zero_sharding if shard_optimizer_state else parallel.param_sharding
+    return shardings.replace(
+        params=parallel.param_sharding(state.params, mesh),
+        opt_state=opt_sharding(state.opt_state, mesh),
+    )
 
 
 def host_initial_state(
@@ -156,21 +160,25 @@ def host_initial_state(
     alone took about a minute for `tiny`. Every process draws the same values from the same
     seed; each puts only its addressable shards. Shardings: `state_shardings`.
     """
-    sharding = parallel.replicated(mesh)
     variables = host_init(model_config, seed=seed)
-
-    params = parallel.host_to_replicated(variables["params"], sharding)
-    batch_stats = parallel.host_to_replicated(variables.get("batch_stats", {}), sharding)
-    opt_shapes = jax.eval_shape(optimizer.init, params)
-    opt_sharding = parallel.zero_sharding(opt_shapes, mesh) if shard_optimizer_state else sharding
-    opt_state = jax.jit(optimizer.init, out_shardings=opt_sharding)(params)
+    zero = np.zeros((), np.int32)
+    host = TrainState(
+        step=zero,
+        params=variables["params"],
+        batch_stats=variables.get("batch_stats", {}),
+        opt_state=jax.eval_shape(optimizer.init, variables["params"]),
+        skipped=zero,
+        consecutive_skips=zero,
+    )
+    shardings = state_shardings(host, mesh, shard_optimizer_state)
+    params = parallel.host_put(host.params, shardings.params)
     return TrainState(  # three distinct counters: the step donates every buffer
-        step=parallel.host_to_replicated(np.zeros((), np.int32), sharding),
+        step=parallel.host_put(zero, shardings.step),
         params=params,
-        batch_stats=batch_stats,
-        opt_state=opt_state,
-        skipped=parallel.host_to_replicated(np.zeros((), np.int32), sharding),
-        consecutive_skips=parallel.host_to_replicated(np.zeros((), np.int32), sharding),
+        batch_stats=parallel.host_put(host.batch_stats, shardings.batch_stats),
+        opt_state=jax.jit(optimizer.init, out_shardings=shardings.opt_state)(params),
+        skipped=parallel.host_put(zero, shardings.skipped),
+        consecutive_skips=parallel.host_put(zero, shardings.consecutive_skips),
     )
 
 
@@ -212,39 +220,50 @@ def device_gradients(
     loss_beta: float,
     accumulation_steps: int,
     frozen: tuple[str, ...] = FROZEN,
-    scatter_gradients: bool = False,
+    param_specs: Any = None,
+    gradient_specs: Any = None,
 ) -> tuple[jax.Array, Any, Any, dict]:
     """Global loss and its gradient from one device's rows (run under `parallel.data_parallel`).
 
-    The loss is the global `psum(sum) / psum(count)` over every device and micro-batch and is
-    differentiated as such: under shard_map the gradient of the replicated parameters then is the
-    single-device full-batch gradient (no pmean of gradients). Frozen groups get a stop-gradient
-    (their backward pass is never computed) and a zero gradient. Micro-batches (accumulation)
-    run sequentially in a scan, each with its own BatchNorm batch statistics.
+    The loss is the global `psum(sum) / psum(count)` over every device (`parallel.batch_axes`)
+    and micro-batch and is differentiated as such: under shard_map the gradient of the replicated
+    parameters then is the single-device full-batch gradient (no pmean of gradients). Frozen
+    groups get a stop-gradient (their backward pass is never computed) and a zero gradient.
+    Micro-batches (accumulation) run sequentially in a scan, each with its own BatchNorm batch
+    statistics.
 
-    With `scatter_gradients` (ZeRO-2) the trainable parameters are cast to device-varying
-    before differentiation, so each device gets its own contribution, and
-    `parallel.reduce_scatter_gradient` sums them over `data` keeping only this device's slice:
-    the gradients come out as the local blocks of `parallel.zero_sharding` arrays (their global
-    value is the same full-batch gradient), and no device holds a whole summed gradient.
+    With `param_specs` (FSDP: the parameters' `parallel.param_specs`, leaves split over `fsdp`)
+    `state.params` holds this device's blocks, all-gathered once before the forward pass. With
+    `gradient_specs` (FSDP and / or ZeRO-2: a spec per parameter leaf) the trainable
+    parameters are cast to device-varying before differentiation, so each device gets its own
+    contribution, and `parallel.reduce_gradient` sums them over all devices keeping only this
+    device's block: the gradients come out as the local blocks of arrays with those specs
+    (their global value is the same full-batch gradient), and no device keeps a whole summed
+    gradient. Frozen groups' zero gradients come in `param_specs`' layout.
 
     Args:
-      state: replicated TrainState; its opt_state is never read (the step passes None, so a
-        sharded optimizer state is not gathered into shard_map).
+      state: TrainState, parameters as `param_specs` (default replicated), the rest replicated;
+        its opt_state is never read (the step passes None, so a sharded optimizer state is
+        not gathered into shard_map).
       batch: this device's rows of a pair batch (o2a_jax.data.record fields).
       rng: replicated base key; the step uses `fold_in(fold_in(rng, step), device index)`.
     Returns:
       (loss, grads, new batch_stats averaged over devices, aux) with aux = {"valid_pixels",
-      "sym_selected"}; all replicated except, with `scatter_gradients`, the trainable grads.
+      "sym_selected"}; all replicated except the gradients with `gradient_specs` and the
+      frozen groups' zero gradients with `param_specs`.
     """
-    axis = parallel.DATA_AXIS
+    axes = parallel.batch_axes()
     rng = parallel.device_rng(jax.random.fold_in(rng, state.step))
-    count = jax.lax.psum(3.0 * jnp.sum(batch["query_mask"].astype(jnp.float32)), axis)
+    count = jax.lax.psum(3.0 * jnp.sum(batch["query_mask"].astype(jnp.float32)), axes)
     denom = jnp.maximum(count, 1.0)
-    trainable, fixed = _split_frozen(state.params, frozen)
+    params = state.params
+    if param_specs is not None:
+        params = parallel.gather_params(params, param_specs)
+    trainable, fixed = _split_frozen(params, frozen)
     fixed = jax.lax.stop_gradient(fixed)
-    if scatter_gradients:
-        trainable = jax.lax.pcast(trainable, axis, to="varying")
+    if gradient_specs is not None:
+        layout = jax.tree.map(lambda _: P(), params) if param_specs is None else param_specs
+        trainable = parallel.device_varying(trainable, _split_frozen(layout, frozen)[0])
 
     def loss_fn(train_params, batch_stats, micro, key):
         variables = {"params": {**train_params, **fixed}, "batch_stats": batch_stats}
@@ -256,9 +275,9 @@ def device_gradients(
             rngs={"dropout": key},
         )
         loss_sum, _, choice = roc_loss_terms(out["pred_nocs"], micro, beta=loss_beta)
-        new_stats = jax.lax.pmean(updates.get("batch_stats", {}), axis)
-        selected = jax.lax.psum(jnp.sum((choice > 0).astype(jnp.float32)), axis)
-        return jax.lax.psum(loss_sum, axis) / denom, (new_stats, selected)
+        new_stats = jax.lax.pmean(updates.get("batch_stats", {}), axes)
+        selected = jax.lax.psum(jnp.sum((choice > 0).astype(jnp.float32)), axes)
+        return jax.lax.psum(loss_sum, axes) / denom, (new_stats, selected)
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
 
@@ -282,10 +301,12 @@ def device_gradients(
         (grads, loss, batch_stats, selected), _ = jax.lax.scan(
             micro_step, init, (micro, jnp.arange(accumulation_steps))
         )
-    if scatter_gradients:
-        grads = jax.tree.map(parallel.reduce_scatter_gradient, grads)
-    grads = {**grads, **jax.tree.map(jnp.zeros_like, fixed)}
-    num_samples = jax.lax.psum(jnp.float32(batch["query_mask"].shape[0]), axis)
+    if gradient_specs is not None:
+        specs = _split_frozen(gradient_specs, frozen)[0]
+        grads = jax.tree.map(parallel.reduce_gradient, grads, specs)
+    frozen_blocks = _split_frozen(state.params, frozen)[1]
+    grads = {**grads, **jax.tree.map(jnp.zeros_like, frozen_blocks)}
+    num_samples = jax.lax.psum(jnp.float32(batch["query_mask"].shape[0]), axes)
     aux = {"valid_pixels": count / 3.0, "sym_selected": selected / num_samples}
     return loss, grads, batch_stats, aux
 
@@ -301,15 +322,15 @@ def apply_gradients(
     mesh: jax.sharding.Mesh,
     shard_optimizer_state: bool,
 ) -> tuple[TrainState, dict]:
-    """The optax update from replicated `device_gradients` outputs (global view, GSPMD).
+    """The optax update from `device_gradients` outputs (global view, GSPMD).
 
-    Runs outside `shard_map`. With `shard_optimizer_state` the moments are split over `data`
-    (parallel.zero_sharding) and so are the gradients (reduce-scattered by `device_gradients`
-    on more than one device), so XLA's partitioner runs the update on each device's slice and
-    all-gathers the new parameters (replicated). A non-finite loss or
-    gradient norm skips the whole update (params, batch_stats and opt_state unchanged,
-    selected with `jnp.where`) and counts it. The new state has the layout of
-    `state_shardings(state, mesh, shard_optimizer_state)`.
+    Runs outside `shard_map`. The gradients come in the optimizer state's layout
+    (`_gradient_specs`): with FSDP split over `fsdp` like the parameters, with
+    `shard_optimizer_state` split over every device like the moments (parallel.zero_sharding),
+    so XLA's partitioner runs the update on each device's block and all-gathers the new
+    parameters to their own layout. A non-finite loss or gradient norm skips the whole update
+    (params, batch_stats and opt_state unchanged, selected with `jnp.where`) and counts it. The
+    new state has the layout of `state_shardings(state, mesh, shard_optimizer_state)`.
 
     Returns:
       (new state, metrics): replicated float32 scalars loss, grad_norm, param_norm,
@@ -345,15 +366,20 @@ def apply_gradients(
     return new_state, metrics
 
 
-def _gradient_specs(params: dict, frozen: tuple[str, ...], num_devices: int) -> dict:
-    """Specs of reduce-scattered gradients: trainable leaves as `sharded_spec`, frozen P()."""
+def _gradient_specs(
+    params: dict, frozen: tuple[str, ...], mesh: jax.sharding.Mesh, zero: bool
+) -> dict:
+    """Specs of the gradients leaving shard_map: the optimizer state's layout, i.e. trainable
+    leaves as `parallel.zero_spec` with `zero` (ZeRO-2), else as the parameters
+    (`parallel.param_spec`); frozen leaves (no optimizer state) as the parameters."""
+
+    def spec(x, trainable):
+        if zero and trainable:
+            return parallel.zero_spec(x.shape, mesh)
+        return parallel.param_spec(x.shape, mesh)
+
     return {
-        group: jax.tree.map(
-            lambda x, split=group not in frozen: (
-                parallel.sharded_spec(x.shape, num_devices) if split else P()
-            ),
-            tree,
-        )
+        group: jax.tree.map(lambda x, t=group not in frozen: spec(x, t), tree)
         for group, tree in params.items()
     }
 
@@ -366,33 +392,48 @@ def make_train_step(
     mesh: jax.sharding.Mesh,
     donate: bool = True,
 ) -> Callable[[TrainState, dict, jax.Array], tuple[TrainState, dict]]:
-    """The jitted data-parallel `train_step(state, batch, rng) -> (state, metrics)`.
+    """The jitted data-parallel / FSDP `train_step(state, batch, rng) -> (state, metrics)`.
 
-    `batch` is a global batch split over `data` (see parallel.host_to_global); `rng` is
+    `batch` is a global batch split over every device (see parallel.host_to_global); `rng` is
     replicated and `state` laid out as `state_shardings(state, mesh,
     train_cfg.shard_optimizer_state)` (host_initial_state and checkpoint restores give that
-    layout; the new state keeps it). Gradients per device under shard_map (`device_gradients`,
-    which never sees the optimizer state), then `apply_gradients`. With
+    layout; the new state keeps it). Gradients per device under shard_map over both mesh axes
+    (`device_gradients`, which never sees the optimizer state), then `apply_gradients`.
+    FSDP (`fsdp` size > 1): each device all-gathers the parameters from its blocks at the
+    start and the gradients are reduce-scattered back to the `fsdp` blocks. With
     `train_cfg.shard_optimizer_state` on more than one device this is ZeRO stage 2: gradients
-    are reduce-scattered to the optimizer state's layout inside shard_map, each device updates
-    its slice of the moments, and the parameter update is all-gathered. The state is donated.
+    are reduce-scattered over every device to the optimizer state's layout, each device
+    updates its block of the moments, and the parameter update is all-gathered (over `data`
+    only under FSDP). An `fsdp` size of 1 is the plain data-parallel step: replicated
+    parameters, no gathers. The state is donated.
     """
     zero = train_cfg.shard_optimizer_state and mesh.size > 1
-    per_device = functools.partial(
-        device_gradients,
-        model=model,
-        loss_beta=train_cfg.loss_beta,
-        accumulation_steps=train_cfg.accumulation_steps,
-        frozen=train_cfg.frozen_groups,
-        scatter_gradients=zero,
-    )
+    fsdp = mesh.shape[parallel.FSDP_AXIS] > 1
+    frozen = train_cfg.frozen_groups
 
     def train_step(state: TrainState, batch: dict, rng: jax.Array):
-        out_specs = None
-        if zero:
-            grad_specs = _gradient_specs(state.params, train_cfg.frozen_groups, mesh.size)
-            out_specs = (P(), grad_specs, P(), P())
-        gradients = parallel.data_parallel(per_device, mesh, out_specs)
+        param_specs = parallel.param_specs(state.params, mesh)
+        grad_specs = _gradient_specs(state.params, frozen, mesh, zero)
+        per_device = functools.partial(
+            device_gradients,
+            model=model,
+            loss_beta=train_cfg.loss_beta,
+            accumulation_steps=train_cfg.accumulation_steps,
+            frozen=frozen,
+            param_specs=param_specs if fsdp else None,
+            gradient_specs=grad_specs if zero or fsdp else None,
+        )
+        state_specs = TrainState(
+            step=P(),
+            params=param_specs,
+            batch_stats=P(),
+            opt_state=P(),
+            skipped=P(),
+            consecutive_skips=P(),
+        )
+        gradients = parallel.data_parallel(
+            per_device, mesh, out_specs=(P(), grad_specs, P(), P()), state_specs=state_specs
+        )
         loss, grads, batch_stats, aux = gradients(state.replace(opt_state=None), batch, rng)
         return apply_gradients(
             state,
@@ -493,7 +534,8 @@ def initial_state(
 
     Own latest checkpoint in the workdir > `resume_from` checkpoint directory > `init_from`
     converted weights > fresh initialisation. `resume=True` without any checkpoint raises.
-    Nothing here catches a restore error.
+    Nothing here catches a restore error. The state comes laid out as `state_shardings` on
+    `mesh` whatever mesh a restored checkpoint was saved from.
     """
     image_size = cfg.data.crop_size
     replicated = parallel.replicated(mesh)
@@ -533,8 +575,8 @@ def initial_state(
         _check_like(state, abstract)
     else:  # another module (tests' stand-ins): its own jitted init
         state = jax.jit(init_fn, out_shardings=shardings)(base_rng)
-    if init_from:
-        state = _load_pretrained(state, cfg, init_from, mesh)
+    if init_from:  # the loaded weights come replicated: back to the state's layout
+        state = jax.device_put(_load_pretrained(state, cfg, init_from, mesh), shardings)
         return state, jax.device_put(base_rng, replicated), None, f"init from {init_from}"
     return state, jax.device_put(base_rng, replicated), None, "fresh initialisation"
 
@@ -586,9 +628,9 @@ def train(
         (workdir / "config.json").write_text(json.dumps(config_dict, indent=2) + "\n")
 
     # mesh
-    mesh = parallel.make_mesh()
+    mesh = parallel.make_mesh(shape=cfg.parallel.resolve(jax.device_count()))
     tc.check_devices(mesh.size)
-    log.info("mesh: %d devices over %d processes", mesh.size, jax.process_count())
+    log.info("mesh: %s over %d processes", dict(mesh.shape), jax.process_count())
 
     # input
     loader = make_loader(cfg, source)
