@@ -60,7 +60,14 @@ def worker(spec: dict) -> dict:
         lowered = tc.forward_program(cfg, devices, spec["batch"])
     lower_s = time.perf_counter() - start
     text = lowered.as_text()
-    _, out = tc.compile_and_analyse(lowered, chip, spec["batch"])
+    compiled, out = tc.compile_and_analyse(lowered, chip, spec["batch"])
+    if spec.get("dump_hlo"):
+        name = "_".join(
+            str(spec[k]) for k in ("topology", "config", "program", "conv_impl", "batch")
+        ).replace(":", "-")
+        folder = Path(spec["dump_hlo"])
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / f"{name}.hlo.txt").write_text(compiled.as_text())
     out.update(
         lower_seconds=lower_s,
         convolutions=tc.count_ops(text, "convolution"),
@@ -158,6 +165,7 @@ def main() -> int:
         default=str(Path(tempfile.gettempdir()) / "o2a_tpu_compile_cache"),
         help="persistent compilation cache",
     )
+    p.add_argument("--dump-hlo", default=None, help="folder for each program's optimized HLO")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.worker:
@@ -178,10 +186,12 @@ def main() -> int:
                         "conv_impl": conv_impl,
                         "overrides": args.set,
                         "cache_dir": args.cache_dir,
+                        "dump_hlo": args.dump_hlo,
                     }
                     row = _run(spec, args.timeout)
                     rows.append(row)
-                    print(json.dumps({k: v for k, v in row.items() if k != "cache_dir"}))
+                    shown = {k: v for k, v in row.items() if k not in ("cache_dir", "dump_hlo")}
+                    print(json.dumps(shown))
                     sys.stdout.flush()
     print()
     _table(rows)

@@ -107,8 +107,9 @@ def _with_shardings(tree: Any, shardings: Any) -> Any:
 
 def train_step_program(cfg: ExperimentConfig, devices: list, per_chip_batch: int):
     """(lowered train step, declared state shardings) for `cfg` on `devices` at
-    `per_chip_batch` pairs per chip (global batch = per_chip_batch x chips)."""
-    mesh = parallel.make_mesh(devices)
+    `per_chip_batch` pairs per chip (global batch = per_chip_batch x chips), on the mesh of
+    `cfg.parallel.mesh` (data x fsdp)."""
+    mesh = parallel.make_mesh(devices, cfg.parallel.resolve(len(devices)))
     global_batch = per_chip_batch * mesh.size
     tc = dataclasses.replace(cfg.train, global_batch_size=global_batch)
     model = train_lib.build_model(cfg, devices)
@@ -170,6 +171,54 @@ def model_convolutions(cfg: ExperimentConfig) -> int:
 def count_ops(lowered_text: str, op: str) -> int:
     """Occurrences of StableHLO `op` (e.g. "convolution", "dot_general") in lowered text."""
     return len(re.findall(rf"\bstablehlo\.{op}\b", lowered_text))
+
+
+_SHAPE = re.compile(r"\b(pred|s8|u8|s16|u16|bf16|f16|s32|u32|f32|s64|u64|f64)\[([0-9,]*)\]")
+_ITEM_BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "bf16": 2, "f16": 2}
+_NO_TRAFFIC = ("parameter", "constant", "tuple", "get-tuple-element", "bitcast", "after-all")
+
+
+def _shape_bytes(text: str) -> int:
+    total = 0
+    for dtype, dims in _SHAPE.findall(text):
+        n = 1
+        for d in dims.split(","):
+            n *= int(d) if d else 1
+        total += n * _ITEM_BYTES.get(dtype, 8 if dtype.endswith("64") else 4)
+    return total
+
+
+def traffic_by_scope(hlo_text: str, depth: int = 3) -> dict[str, int]:
+    """Bytes read and written by each top-level instruction of the optimized HLO's entry
+    computation (operands + outputs, from the shapes in the text), summed by the first `depth`
+    parts of the model scope in its `op_name` metadata (e.g. "unet/input_blocks_1_1/..."), as a
+    breakdown of `cost_analysis()["bytes accessed"]` (an approximation: nested computations,
+    e.g. loop bodies, are counted where they are called)."""
+    out: dict[str, int] = {}
+    in_entry = False
+    for line in hlo_text.splitlines():
+        if line.startswith("ENTRY "):
+            in_entry = True
+            continue
+        if not in_entry:
+            continue
+        if line.startswith("}"):
+            break
+        if " = " not in line:
+            continue
+        body = line.split(" = ", 1)[1]
+        head = body.split(", metadata=")[0]
+        opcode = re.search(r"\}?\s*([a-z][a-z0-9-]*)\(", head)
+        if opcode is None or opcode.group(1) in _NO_TRAFFIC:
+            continue
+        name = re.search(r'op_name="([^"]*)"', line)
+        scope = "(no scope)"
+        if name:
+            wrappers = ("jit(", "jvp(", "transpose(", "One2Any", "checkpoint", "remat", "rematted")
+            parts = [p for p in name.group(1).split("/") if not p.startswith(wrappers)]
+            scope = "/".join(parts[:depth]) or "(top)"
+        out[scope] = out.get(scope, 0) + _shape_bytes(head.split(", calls=")[0])
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
 
 
 def compile_and_analyse(lowered, chip: Chip, pairs_per_chip: int) -> tuple[Any, dict[str, Any]]:

@@ -73,8 +73,12 @@ class ModelConfig:
     decoder_num_filters: tuple[int, ...] = (32, 32, 32)
     decoder_deconv_kernels: tuple[int, ...] = (2, 2, 2)
     # Numerics.
-    dtype: DTypeName = "float32"
+    dtype: DTypeName = "float32"  # operands of every conv / matmul / attention
     param_dtype: DTypeName = "float32"
+    # Activations between layers (conv / norm outputs, residual sums). float32 (the official
+    # numerics) or bfloat16 (half the memory traffic); norm statistics, the ROC head's last
+    # conv, the output and the loss stay float32 either way.
+    activation_dtype: DTypeName = "float32"
     remat: bool = False
     attention_impl: Literal["auto", "xla", "cudnn"] = "auto"
     # Convolution algorithms (o2a_jax.nn.kernel_policy): "auto" = "cpu_tuned" on the cpu
@@ -118,6 +122,10 @@ class ModelConfig:
     @property
     def storage_dtype(self) -> Any:
         return jnp.dtype(self.param_dtype)
+
+    @property
+    def activations(self) -> Any:
+        return jnp.dtype(self.activation_dtype)
 
     @property
     def attention_implementation(self) -> str | None:

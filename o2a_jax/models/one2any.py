@@ -71,8 +71,9 @@ class One2Any(nn.Module):
     `dtype` / `param_dtype` / `conv_policy` default to the config's (`conv_policy`: the conv
     algorithms, o2a_jax.nn.kernel_policy; "auto" resolves for the platform compiled for).
     `dtype` is the operand dtype of every convolution, matmul and attention (accumulation in
-    float32); normalisation, residual sums, activations, the ROC head's last conv and the clip
-    are float32.
+    float32); activations between layers (residual sums, norm outputs) are kept in
+    `config.activation_dtype` (float32 by default); norm statistics, the ROC head's last conv,
+    the outputs and the clip are float32.
 
     Outputs (dict): "pred_nocs" (B,H,W,3) float32 clipped to [0, 1], "pred_nocs_preclip"
     (B,H,W,3) float32; with
@@ -99,14 +100,16 @@ class One2Any(nn.Module):
         self.roc_head = ROCHead(cfg, **kw)
 
     def encode_query(self, query_rgb: jax.Array) -> jax.Array:
-        """query_rgb (B,H,W,3) in [0, 1] -> VAE latent mean (B, H/8, W/8, vae_embed_dim)."""
+        """query_rgb (B,H,W,3) in [0, 1] -> VAE latent mean (B, H/8, W/8, vae_embed_dim), in
+        the activation dtype."""
         check_inputs(query_rgb)
-        return self.vae(query_rgb * 2.0 - 1.0)
+        return self.vae((query_rgb * 2.0 - 1.0).astype(self.config.activations))
 
     def encode_reference(self, ref_cond: jax.Array, *, train: bool = False) -> jax.Array:
-        """ref_cond (B,H,W,7) -> reference tokens (B, H/32 * W/32, roe_text_dim)."""
+        """ref_cond (B,H,W,7) -> reference tokens (B, H/32 * W/32, roe_text_dim), in the
+        activation dtype."""
         _check_image("ref_cond", ref_cond, 7)
-        return self.ref_encoder(ref_cond, train=train)
+        return self.ref_encoder(ref_cond.astype(self.config.activations), train=train)
 
     def predict_from_tokens(
         self,
@@ -120,7 +123,7 @@ class One2Any(nn.Module):
         check_inputs(query_rgb)
         check_tokens(ref_tokens, query_rgb.shape[0], self.config)
         latents = self.encode_query(query_rgb)
-        hier = self.unet(latents, ref_tokens)
+        hier = self.unet(latents, ref_tokens.astype(self.config.activations))
         fused, concat = self.fusion(hier)
         dec = self.decoder(fused, train=train)
         preclip = self.roc_head(dec).astype(jnp.float32)

@@ -97,4 +97,4 @@ class ReferenceEncoder(nn.Module):
                 f"reference tokens: {n} tokens exceed roe_pos_max_len={cfg.roe_pos_max_len}"
             )
         table = sinusoidal_position_table(cfg.roe_pos_max_len, c)[:n]
-        return x.reshape(b, n, c) + jnp.asarray(table)[None]
+        return (x.reshape(b, n, c) + jnp.asarray(table)[None]).astype(x.dtype)

@@ -73,7 +73,8 @@ class CrossAttention(nn.Module):
         v = Linear(inner, use_bias=False, name="to_v", **kw)(context)
         q, k, v = (t.astype(self.dtype) for t in (q, k, v))
         a = multi_head_attention(q, k, v, self.num_heads, implementation=self.attention_impl)
-        return Linear(x.shape[-1], name="to_out_0", **kw)(a)
+        # the attention output re-enters the activation dtype (x's) before its projection
+        return Linear(x.shape[-1], name="to_out_0", **kw)(a.astype(x.dtype))
 
 
 class GEGLU(nn.Module):

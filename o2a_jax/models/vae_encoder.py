@@ -63,7 +63,8 @@ class VAEAttnBlock(nn.Module):
             for n in ("q", "k", "v")
         )
         a = multi_head_attention(q, k, v, 1, implementation=self.attention_impl)
-        return x + Conv2d(c, 1, name="proj_out", **conv)(a.reshape(b, h, w, c))
+        # the attention output re-enters the activation dtype (x's) before its projection
+        return x + Conv2d(c, 1, name="proj_out", **conv)(a.reshape(b, h, w, c).astype(x.dtype))
 
 
 class VAEDownsample(nn.Module):

@@ -23,8 +23,9 @@ collection it uses that one, out-major: Conv2d (O, kh, kw, Cin) ("OHWI"), Linear
 every matmul contracts the kernel's minor axis (o2a_jax.models.inference_layout).
 
 Precision policy: inputs and kernels are cast to `dtype` (the compute dtype, e.g. bfloat16),
-products accumulate in float32 and the output is float32 (bias added in float32). So only the
-operands of convolutions / matmuls are rounded to `dtype`; activations stay float32.
+products accumulate in float32, the bias is added in float32, and the output takes the dtype of
+the input activation (so activations stay in the dtype the model keeps them in,
+`ModelConfig.activation_dtype`: float32 by default, where only operands are rounded).
 """
 
 from __future__ import annotations
@@ -380,7 +381,7 @@ class Conv2d(nn.Module):
                 "bias", torch_uniform_init(fan_in), (self.features,), self.param_dtype
             )
             y = y + bias.astype(jnp.float32)
-        return y
+        return y.astype(x.dtype)
 
 
 class ConvTranspose2d(nn.Module):
@@ -422,7 +423,7 @@ class ConvTranspose2d(nn.Module):
                 "bias", torch_uniform_init(fan_in), (self.features,), self.param_dtype
             )
             y = y + bias.astype(jnp.float32)
-        return y
+        return y.astype(x.dtype)
 
 
 class Linear(nn.Module):
@@ -448,4 +449,4 @@ class Linear(nn.Module):
                 "bias", torch_uniform_init(fan_in), (self.features,), self.param_dtype
             )
             y = y + bias.astype(jnp.float32)
-        return y
+        return y.astype(x.dtype)

@@ -1,9 +1,9 @@
 """Normalisation layers with PyTorch semantics and explicit epsilons, computed in float32.
 
 All statistics use the two-pass (mean, then mean of squared deviations) variance in float32
-whatever the input dtype, and the output is float32 (the model keeps activations in float32;
-only convolution / matmul operands use the compute dtype). Parameters: `scale` (torch `weight`)
-and `bias`; BatchNorm keeps `mean` and `var` in the `batch_stats` collection.
+whatever the input dtype; the affine step runs in float32 and the output takes the input's
+dtype (the model's `ModelConfig.activation_dtype`). Parameters: `scale` (torch `weight`) and
+`bias`; BatchNorm keeps `mean` and `var` in the `batch_stats` collection.
 """
 
 from __future__ import annotations
@@ -57,7 +57,8 @@ class GroupNorm(nn.Module):
         inv_std = jax.lax.rsqrt(group_mean(jnp.square(centred)) + self.epsilon)
         scale = self.param("scale", nn.initializers.ones, (c,), self.param_dtype)
         bias = self.param("bias", nn.initializers.zeros, (c,), self.param_dtype)
-        return centred * (inv_std * scale.astype(jnp.float32)) + bias.astype(jnp.float32)
+        y = centred * (inv_std * scale.astype(jnp.float32)) + bias.astype(jnp.float32)
+        return y.astype(x.dtype)
 
 
 class LayerNorm(nn.Module):
@@ -72,7 +73,7 @@ class LayerNorm(nn.Module):
         mean = jnp.mean(xf, axis=-1, keepdims=True)
         var = jnp.mean(jnp.square(xf - mean), axis=-1, keepdims=True)
         y = (xf - mean) * jax.lax.rsqrt(var + self.epsilon)
-        return _affine(y, self, x.shape[-1])
+        return _affine(y, self, x.shape[-1]).astype(x.dtype)
 
 
 class BatchNorm(nn.Module):
@@ -117,4 +118,4 @@ class BatchNorm(nn.Module):
         else:
             mean, var = ra_mean.value, ra_var.value
         y = (xf - mean) * jax.lax.rsqrt(var + self.epsilon)
-        return _affine(y, self, c)
+        return _affine(y, self, c).astype(x.dtype)
