@@ -16,10 +16,11 @@ Strict: every Flax leaf is filled exactly once and every torch key is used, igno
 `keys.py`, or a verified constant buffer; shapes and dtypes are checked; all offenders are
 reported in one `ConversionError`. `flax_to_torch_state_dict` is the exact inverse (a float32 round
 trip is bit-exact for every parameter and statistic); it also emits `num_batches_tracked` (= 0,
-the counter is not kept in Flax) and the constant buffers (regenerated: torch's
-`pos_embed.pe` differs from ours by < 1e-5 because torch's float32 `exp` rounds differently;
-pass the original through `extras` to reproduce it bit for bit), and passes `extras` (e.g. the
-unused post_quant_conv) through. Keys come out in the official state-dict order.
+the counter is not kept in Flax) and the constant buffers (regenerated: torch's float32 `exp`,
+`sin` and `cos` round differently from numpy's, so torch's `pos_embed.pe` differs from ours
+within `nn.embedding.position_table_tolerance`, up to 6.1e-5 at the sd15 size; pass the
+original through `extras` to reproduce it bit for bit), and passes `extras` (e.g. the unused
+post_quant_conv) through. Keys come out in the official state-dict order.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from o2a_jax.convert import keys
 from o2a_jax.models.config import ModelConfig
 from o2a_jax.models.structure import model_structure
 from o2a_jax.nn.conv import Conv2d, ConvTranspose2d, Linear
-from o2a_jax.nn.embedding import sinusoidal_position_table
+from o2a_jax.nn.embedding import position_table_tolerance, sinusoidal_position_table
 from o2a_jax.nn.norm import BatchNorm, GroupNorm, LayerNorm
 
 Transform = Callable[[np.ndarray], np.ndarray]
@@ -78,6 +79,14 @@ def _expected_constant(key: str, config: ModelConfig) -> np.ndarray:
     raise KeyError(key)
 
 
+def _constant_tolerance(key: str, config: ModelConfig) -> np.ndarray:
+    """Per-entry tolerance of a checkpoint's constant buffer against `_expected_constant`:
+    what float32 rounding of another faithful implementation can change."""
+    if key == "text_adapter.pos_embed.pe":
+        return position_table_tolerance(config.roe_pos_max_len, config.roe_text_dim)[None]
+    raise KeyError(key)
+
+
 def _nest(flat: Mapping[str, np.ndarray]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for path, value in flat.items():
@@ -105,12 +114,13 @@ def torch_state_dict_to_flax(
     config: ModelConfig,
     *,
     ignore_prefixes: tuple[str, ...] = (),
-    constant_atol: float = 1e-5,
 ) -> dict[str, dict[str, Any]]:
     """Official torch-layout state dict -> {"params": ..., "batch_stats": ...} (numpy arrays).
 
     `ignore_prefixes`: extra torch key prefixes to skip (opt-in, e.g. a DDP wrapper's heads).
-    Constant buffers must equal the model's own tables within `constant_atol`.
+    Constant buffers must equal the model's own tables within what float32 rounding allows
+    (`nn.embedding.position_table_tolerance`: torch's table of any width is accepted, another
+    table is not).
     Raises ConversionError listing every missing leaf, unknown key, shape/dtype mismatch and
     wrong constant.
     """
@@ -127,8 +137,8 @@ def torch_state_dict_to_flax(
         value = np.asarray(value)
         if key in keys.CONSTANT_BUFFERS:
             want = _expected_constant(key, config)
-            if value.shape != want.shape or not np.allclose(
-                value, want, rtol=0, atol=constant_atol
+            if value.shape != want.shape or not np.all(
+                np.abs(value.astype(np.float64) - want) <= _constant_tolerance(key, config)
             ):
                 diff = float(np.max(np.abs(value - want))) if value.shape == want.shape else "n/a"
                 problems["wrong constant buffers"].append(
@@ -184,9 +194,10 @@ def flax_to_torch_state_dict(
     """Flax variables ({"params", "batch_stats"}) -> official torch-layout state dict.
 
     Emits every mapped leaf under its official key, `num_batches_tracked` = 0 for each
-    BatchNorm, the constant buffers (the model's own tables; torch's differ by < 1e-5 from
-    float32 rounding of exp), and `extras` unchanged: keys not produced otherwise, e.g. the
-    unused post_quant_conv, or a constant buffer to emit verbatim. Keys in official order.
+    BatchNorm, the constant buffers (the model's own tables; torch's differ within float32
+    rounding, `nn.embedding.position_table_tolerance`), and `extras` unchanged: keys not
+    produced otherwise, e.g. the unused post_quant_conv, or a constant buffer to emit
+    verbatim. Keys in official order.
     Raises ConversionError when the variables do not have exactly the model's leaves.
     """
     leaves, types = model_structure(config)
