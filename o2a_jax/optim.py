@@ -66,7 +66,13 @@ def lr_scales(params: Any, unet_lr_scale: float) -> Any:
 
 
 def official_schedule(cfg: TrainConfig) -> optax.Schedule:
-    """Learning rate at update `count` (see TrainConfig for the formula)."""
+    """Learning rate of the update with optax `count` (0 for the first; see TrainConfig).
+
+    The poly decay is the official one: with i = count + 1 - warmup_steps (the official loop
+    increments its iteration counter before computing the lr, so the first update already
+    decays) and T = decay_fraction * steps - warmup_steps, lr = max - (max - min) (i / T)^p
+    for i < T, then min.
+    """
     warmup = cfg.warmup_steps
     decay_end = max(int(cfg.decay_fraction * cfg.steps), warmup + 1)
 
@@ -75,8 +81,8 @@ def official_schedule(cfg: TrainConfig) -> optax.Schedule:
         if cfg.schedule == "constant":
             main = jnp.asarray(cfg.max_lr, jnp.float32)
         else:
-            frac = jnp.clip((t - warmup) / (decay_end - warmup), 0.0, 1.0)
-            main = cfg.min_lr + (cfg.max_lr - cfg.min_lr) * (1.0 - frac) ** cfg.poly_power
+            frac = jnp.clip((t + 1.0 - warmup) / (decay_end - warmup), 0.0, 1.0)
+            main = cfg.max_lr - (cfg.max_lr - cfg.min_lr) * frac**cfg.poly_power
         if warmup == 0:
             return main
         ramp = cfg.warmup_init_lr + (cfg.max_lr - cfg.warmup_init_lr) * t / warmup

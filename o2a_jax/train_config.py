@@ -24,10 +24,11 @@ from o2a_jax.models.config import ModelConfig
 class TrainConfig:
     """Optimisation, schedule, logging and checkpoint settings (validated on construction).
 
-    Schedule "official": optional linear warm-up from `warmup_init_lr` to `max_lr` over
-    `warmup_steps`, then poly decay `min + (max - min) (1 - t / T)^poly_power` until step
-    `decay_fraction * steps`, then constant `min_lr`. Schedule "constant": `max_lr` after the
-    warm-up.
+    Schedule "official" (the official `train.py`): optional linear warm-up from
+    `warmup_init_lr` to `max_lr` over `warmup_steps` (not in the official recipe), then poly
+    decay `max - (max - min) (i / T)^poly_power` with i = 1, 2, ... counting the updates after
+    the warm-up (the first update already decays) and T = `decay_fraction * steps` minus the
+    warm-up, then constant `min_lr`. Schedule "constant": `max_lr` after the warm-up.
     """
 
     steps: int = 200

@@ -708,7 +708,7 @@ def train(
                 rate = window_steps / max(elapsed, 1e-9)
                 updates = done - int(state.skipped)
                 host.update(
-                    lr=float(schedule(updates)),
+                    lr=float(schedule(max(updates - 1, 0))),  # of the last update
                     steps_per_sec=rate,
                     pairs_per_sec=rate * tc.global_batch_size,
                     data_wait_frac=data_wait / max(elapsed, 1e-9),

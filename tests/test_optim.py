@@ -80,20 +80,23 @@ def test_weight_decay_only_on_matrices_and_kernels(params):
 
 
 def test_official_schedule_poly_then_constant_with_warmup():
+    """The official formula, lr = max - (max - min) (i / T)^0.9 with i counting updates from
+    1 (after the warm-up), then min; hand-derived values."""
     cfg = TrainConfig(steps=100, max_lr=1e-3, min_lr=1e-5, warmup_steps=10, warmup_init_lr=1e-4)
     sched = official_schedule(cfg)
 
-    def hand(t):
-        if t < 10:
-            return 1e-4 + (1e-3 - 1e-4) * t / 10
-        frac = min(max((t - 10) / (50 - 10), 0.0), 1.0)
-        return 1e-5 + (1e-3 - 1e-5) * (1 - frac) ** 0.9
+    def hand(count):
+        if count < 10:
+            return 1e-4 + (1e-3 - 1e-4) * count / 10
+        i = count + 1 - 10
+        return 1e-3 - (1e-3 - 1e-5) * min(i / 40, 1.0) ** 0.9
 
-    for t in (0, 5, 10, 11, 30, 49, 50, 51, 75, 99):
-        assert float(sched(t)) == pytest.approx(hand(t), rel=1e-5), t
+    for count in (0, 5, 10, 11, 30, 48, 49, 50, 75, 99):
+        assert float(sched(count)) == pytest.approx(hand(count), rel=1e-5), count
     plain = official_schedule(TrainConfig(steps=100, max_lr=1e-3, min_lr=0.0))
-    assert float(plain(0)) == pytest.approx(1e-3)
-    assert float(plain(25)) == pytest.approx(1e-3 * 0.5**0.9, rel=1e-5)
+    assert float(plain(0)) == pytest.approx(1e-3 * (1 - (1 / 50) ** 0.9), rel=1e-5)  # decays
+    assert float(plain(24)) == pytest.approx(1e-3 * (1 - 0.5**0.9), rel=1e-5)
+    assert float(plain(49)) == pytest.approx(0.0, abs=1e-12)  # i = T: min
     assert float(plain(60)) == 0.0
 
 
