@@ -28,6 +28,7 @@ from o2a_jax.data.config import DataConfig
 from o2a_jax.models.config import ModelConfig, tiny
 from o2a_jax.models.structure import host_init
 from o2a_jax.optim import make_optimizer
+from o2a_jax.parallel import make_mesh
 from o2a_jax.train_config import ExperimentConfig, TrainConfig
 from o2a_jax.train_lib import abstract_params, build_model, initial_state
 
@@ -152,7 +153,7 @@ def test_initial_state_with_init_from_places_the_weights_and_fresh_moments(tmp_p
     cfg = ExperimentConfig(model=config, data=DataConfig(crop_size=64), train=TrainConfig())
     model = build_model(cfg)
     optimizer = make_optimizer(cfg.train, abstract_params(model, 64), cfg.train.frozen_groups)
-    mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("data",))
+    mesh = make_mesh()
     ckpt = Checkpointer(tmp_path / "ckpts", max_to_keep=1, async_save=False)
     try:
         state, _, data_state, origin = initial_state(

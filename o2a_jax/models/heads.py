@@ -5,7 +5,9 @@ conv3x3 s2 on the latent-resolution map, layer2 = conv3x3 s2 on the 1/2 map; con
 the 1/4 map and the nearest-x2-upsampled 1/8 map, then out_layer = conv1x1 -> GroupNorm(16) ->
 ReLU. Decoder: num_deconv x [ConvTranspose2d (no bias), BatchNorm, ReLU], conv3x3 + BatchNorm +
 ReLU, bilinear x2 (align_corners=False) twice. ROC head (`last_layer_nocs`): conv3x3, ReLU,
-conv3x3 -> 3 channels, computed in float32.
+conv3x3 -> 3 channels, computed in float32. Initialisation as the official code: the fusion
+convs trunc_normal(std 0.02) and the decoder's convs normal(std 0.001), biases zero
+(`nn.init.FUSION_INIT`, `DECODER_INIT`); the ROC head torch's default.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import jax.numpy as jnp
 
 from o2a_jax.models.config import ModelConfig
 from o2a_jax.nn.conv import Conv2d, ConvTranspose2d
+from o2a_jax.nn.init import DECODER_INIT, FUSION_INIT
 from o2a_jax.nn.kernel_policy import ConvPolicy
 from o2a_jax.nn.norm import BatchNorm, GroupNorm
 from o2a_jax.nn.resize import upsample_bilinear, upsample_nearest
@@ -38,7 +41,7 @@ class Fusion(nn.Module):
     def __call__(self, feats: list[jax.Array]) -> tuple[jax.Array, jax.Array]:
         cfg = self.config
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        conv = dict(kw, conv_policy=self.conv_policy)
+        conv = dict(kw, conv_policy=self.conv_policy, weight_init=FUSION_INIT)
         p0, p1, _ = cfg.fusion_ldm_prior
         g, eps = cfg.fusion_groups, 1e-5
         a = Conv2d(p0, 3, stride=2, padding=1, name="layer1_0", **conv)(feats[0])
@@ -64,14 +67,22 @@ class Decoder(nn.Module):
     def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
         cfg = self.config
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        conv = dict(kw, conv_policy=self.conv_policy)
+        conv = dict(kw, conv_policy=self.conv_policy, weight_init=DECODER_INIT)
         bn = dict(param_dtype=self.param_dtype, axis_name=cfg.bn_axis_name)
         for i, (filters, k) in enumerate(
             zip(cfg.decoder_num_filters, cfg.decoder_deconv_kernels, strict=True)
         ):
             pad, out_pad = DECONV_CFG[k]
             x = ConvTranspose2d(
-                filters, k, 2, pad, out_pad, use_bias=False, name=f"deconv_layers_{3 * i}", **kw
+                filters,
+                k,
+                2,
+                pad,
+                out_pad,
+                use_bias=False,
+                weight_init=DECODER_INIT,
+                name=f"deconv_layers_{3 * i}",
+                **kw,
             )(x)
             x = nn.relu(BatchNorm(name=f"deconv_layers_{3 * i + 1}", **bn)(x, train=train))
         x = Conv2d(cfg.embed_dim, 3, padding=1, name="conv_layers_0", **conv)(x)

@@ -3,15 +3,15 @@
 `model_structure(config)` traces `init` under `jax.eval_shape` (nothing allocated, nothing
 compiled) and records the Flax module type owning each variable. `host_init(config, seed)`
 fills that structure with numpy draws from the same distributions as the modules' own
-initialisers (torch defaults: U(+-1/sqrt(fan_in)) kernels and biases, unit/zero norms, zero-mean
-unit-variance BatchNorm statistics); unlike a jitted `model.init` it needs no XLA compilation,
-which dominates init time on CPU.
+initialisers (each Conv2d / ConvTranspose2d / Linear's `weight_init`: torch's default
+U(+-1/sqrt(fan_in)) kernels and biases, or the official heads' normal / truncated normal with
+zero bias; unit/zero norms, zero-mean unit-variance BatchNorm statistics); unlike a jitted
+`model.init` it needs no XLA compilation, which dominates init time on CPU.
 """
 
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Callable
 from typing import Any
 
@@ -23,24 +23,38 @@ import numpy as np
 from o2a_jax.models.config import ModelConfig
 from o2a_jax.models.one2any import One2Any
 from o2a_jax.nn.conv import Conv2d, ConvTranspose2d, Linear
+from o2a_jax.nn.init import WeightInit
 from o2a_jax.nn.norm import BatchNorm, GroupNorm, LayerNorm
 
 SEP = "/"
 VARIABLE_MODULES = (Conv2d, ConvTranspose2d, Linear, GroupNorm, LayerNorm, BatchNorm)
 
 
-@functools.lru_cache(maxsize=8)
 def model_structure(config: ModelConfig) -> tuple[dict[str, jax.ShapeDtypeStruct], dict[str, type]]:
     """({"collection/module/path/leaf": ShapeDtypeStruct}, {"module/path": module type}).
 
     Every variable of One2Any belongs to one of VARIABLE_MODULES.
     """
+    leaves, types, _ = _structure(config)
+    return leaves, types
+
+
+def weight_inits(config: ModelConfig) -> dict[str, WeightInit]:
+    """{"module/path": WeightInit} of every Conv2d, ConvTranspose2d and Linear of One2Any."""
+    return _structure(config)[2]
+
+
+@functools.lru_cache(maxsize=8)
+def _structure(config: ModelConfig):
     types: dict[str, type] = {}
+    inits: dict[str, WeightInit] = {}
 
     def record(next_fun, args, kwargs, context):
         mod = context.module
         if context.method_name == "__call__" and isinstance(mod, VARIABLE_MODULES):
             types[SEP.join(mod.path)] = type(mod)
+            if isinstance(mod, (Conv2d, ConvTranspose2d, Linear)):
+                inits[SEP.join(mod.path)] = mod.weight_init
         return next_fun(*args, **kwargs)
 
     model = One2Any(config)
@@ -55,7 +69,7 @@ def model_structure(config: ModelConfig) -> tuple[dict[str, jax.ShapeDtypeStruct
     leaves = {}
     for path, leaf in jax.tree_util.tree_flatten_with_path(abstract)[0]:
         leaves[SEP.join(str(p.key) for p in path)] = leaf
-    return leaves, types
+    return leaves, types, inits
 
 
 def _fan_in(mtype: type, kernel_shape: tuple[int, ...]) -> int:
@@ -74,7 +88,7 @@ def host_init(
     `convert` (e.g. `jnp.asarray`) is applied to each leaf as soon as it is drawn, so a
     full-size model never holds a host copy and a device copy of every leaf at once.
     """
-    leaves, types = model_structure(config)
+    leaves, types, inits = _structure(config)
     rng = np.random.default_rng(seed)
     out: dict[str, dict] = {}
     for path, spec in leaves.items():
@@ -83,8 +97,8 @@ def host_init(
         shape = tuple(spec.shape)
         if leaf in ("kernel", "bias") and mtype in (Conv2d, ConvTranspose2d, Linear):
             kshape = tuple(leaves[SEP.join(["params", *module, "kernel"])].shape)
-            bound = 1.0 / math.sqrt(_fan_in(mtype, kshape))
-            value = rng.uniform(-bound, bound, shape)
+            draw = inits[SEP.join(module)].draw
+            value = draw(rng, leaf, shape, _fan_in(mtype, kshape))
         elif leaf in ("scale", "var"):
             value = np.ones(shape)
         else:

@@ -31,7 +31,6 @@ the input activation (so activations stay in the dtype the model keeps them in,
 from __future__ import annotations
 
 import functools
-import math
 from typing import Any
 
 import flax.linen as nn
@@ -39,6 +38,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from o2a_jax.nn.init import WeightInit
 from o2a_jax.nn.kernel_policy import ConvPolicy, CpuConvRules
 from o2a_jax.nn.winograd import winograd_conv3x3
 
@@ -51,16 +51,6 @@ INFERENCE_KERNELS = "inference_kernels"
 # Flax kernel -> out-major kernel axes, by rank: Linear (in, out) -> (out, in); Conv2d
 # (kh, kw, Cin, O) -> (O, kh, kw, Cin).
 OUT_MAJOR_AXES = {2: (1, 0), 4: (3, 0, 1, 2)}
-
-
-def torch_uniform_init(fan_in: int):
-    """U(-1/sqrt(fan_in), 1/sqrt(fan_in)): torch's default Conv/Linear init (kaiming a=sqrt(5))."""
-    bound = 1.0 / math.sqrt(max(fan_in, 1))
-
-    def init(key: jax.Array, shape: tuple[int, ...], dtype: Any = jnp.float32) -> jax.Array:
-        return jax.random.uniform(key, shape, dtype, -bound, bound)
-
-    return init
 
 
 def _pairs(padding: Padding) -> tuple[tuple[int, int], tuple[int, int]]:
@@ -330,9 +320,10 @@ def conv2d_nhwc(
 
 def _kernel(module: nn.Module, shape: tuple[int, ...], fan_in: int) -> tuple[jax.Array, bool]:
     """(kernel, out_major): `module`'s INFERENCE_KERNELS "kernel" (Flax `shape` transposed by
-    OUT_MAJOR_AXES) where it has one, else its "params" kernel of `shape`."""
+    OUT_MAJOR_AXES) where it has one, else its "params" kernel of `shape` (drawn by its
+    `weight_init`)."""
     if not module.has_variable(INFERENCE_KERNELS, "kernel"):
-        init = torch_uniform_init(fan_in)
+        init = module.weight_init.kernel(fan_in)
         return module.param("kernel", init, shape, module.param_dtype), False
     kernel = module.get_variable(INFERENCE_KERNELS, "kernel")
     expected = tuple(shape[a] for a in OUT_MAJOR_AXES[len(shape)])
@@ -360,6 +351,7 @@ class Conv2d(nn.Module):
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
     conv_policy: ConvPolicy = ConvPolicy()
+    weight_init: WeightInit = WeightInit()  # kernel / bias distribution (default torch's)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -378,7 +370,7 @@ class Conv2d(nn.Module):
         )
         if self.use_bias:
             bias = self.param(
-                "bias", torch_uniform_init(fan_in), (self.features,), self.param_dtype
+                "bias", self.weight_init.bias(fan_in), (self.features,), self.param_dtype
             )
             y = y + bias.astype(jnp.float32)
         return y.astype(x.dtype)
@@ -398,6 +390,7 @@ class ConvTranspose2d(nn.Module):
     use_bias: bool = True
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    weight_init: WeightInit = WeightInit()  # kernel / bias distribution (default torch's)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -406,7 +399,7 @@ class ConvTranspose2d(nn.Module):
         # torch's fan_in for ConvTranspose2d weight (in, out, kh, kw) is out * kh * kw.
         fan_in = self.features * k * k
         kernel = self.param(
-            "kernel", torch_uniform_init(fan_in), (k, k, self.features, cin), self.param_dtype
+            "kernel", self.weight_init.kernel(fan_in), (k, k, self.features, cin), self.param_dtype
         )
         lo = k - 1 - self.padding
         hi = lo + self.output_padding
@@ -420,7 +413,7 @@ class ConvTranspose2d(nn.Module):
         )
         if self.use_bias:
             bias = self.param(
-                "bias", torch_uniform_init(fan_in), (self.features,), self.param_dtype
+                "bias", self.weight_init.bias(fan_in), (self.features,), self.param_dtype
             )
             y = y + bias.astype(jnp.float32)
         return y.astype(x.dtype)
@@ -433,6 +426,7 @@ class Linear(nn.Module):
     use_bias: bool = True
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    weight_init: WeightInit = WeightInit()  # kernel / bias distribution (default torch's)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -446,7 +440,7 @@ class Linear(nn.Module):
         )
         if self.use_bias:
             bias = self.param(
-                "bias", torch_uniform_init(fan_in), (self.features,), self.param_dtype
+                "bias", self.weight_init.bias(fan_in), (self.features,), self.param_dtype
             )
             y = y + bias.astype(jnp.float32)
         return y.astype(x.dtype)
