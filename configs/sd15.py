@@ -1,8 +1,24 @@
-"""The official full-size One2Any (SD-1.5 VAE encoder + UNet) at 192 x 192, paper settings.
+"""The official full-size One2Any (SD-1.5 VAE encoder + UNet) at 192 x 192: the official recipe.
 
-Paper: AdamW, lr 1e-4, batch 96 (8 GPUs x 12), 15 epochs. bf16 compute with float32 parameters
-and optimizer state, and remat, so batch 12 per device fits a 16 GB accelerator (see
-benchmarks/train_step.py). Point it at shard files for real training:
+Against the official scripts (`train.sh`, `train.py`), line by line:
+- model: the SD-1.5 VAE encoder (frozen) and UNet, ROE, fusion, decoder at the official widths;
+  heads initialised as the official code (fusion trunc_normal 0.02, decoder normal 0.001,
+  zero biases; o2a_jax.nn.init).
+- length: 20 epochs (`train.sh`; `test.sh` evaluates epoch 18). The paper says 15; the scripts
+  are what produced the released model, so 20. Steps = epochs x (pairs // 96), resolved at start
+  from the training source and logged (`TrainConfig.for_dataset`).
+- batch: 96 pairs per step (8 GPUs x 12).
+- optimizer: AdamW lr 1e-4, weight decay 0.05, betas (0.9, 0.999), eps 1e-8; the UNet's group
+  at 0.01 x lr; no decay on biases, norm parameters and 1-D parameters.
+- schedule: the official poly decay lr = max - (max - min) (i / T)^0.9, i = 1, 2, ... (the
+  counter is incremented before the lr is computed), T = (epochs // 2) epochs, then min.
+  min_lr 1e-6 is this project's choice: the reference material does not state the official one.
+- loss: smooth-L1 (beta 0.1) on masked pixels, minimum over symmetries, each device's mean over
+  its own pixels averaged over devices (`train.loss_normalization="official"`, DDP's per-GPU
+  losses); BatchNorm statistics per device (DDP without SyncBatchNorm).
+Numerics: float32 parameters, bf16 operands and remat (a TPU / 16 GB choice; the official
+run used float32 on RTX 4090s: `--set model.dtype=float32 --set model.remat=false` for that).
+Point it at shard files for real training:
 
 COMMAND: python train.py --config configs/sd15 --init-from <converted SD-1.5 dir> \
   --set data.source=shards --set data.root=<shard dir> --workdir <run dir>
@@ -13,16 +29,22 @@ from o2a_jax.data.synthetic.config import SyntheticConfig
 from o2a_jax.models.config import sd15
 from o2a_jax.train_config import ExperimentConfig, TrainConfig
 
+EPOCHS = 20
+GLOBAL_BATCH = 96
+
 
 def get_config() -> ExperimentConfig:
     return ExperimentConfig(
         model=sd15(dtype="bfloat16", remat=True),
         data=DataConfig(crop_size=192, synthetic=SyntheticConfig(crop_size=192)),
         train=TrainConfig(
-            steps=150_000,
-            global_batch_size=96,
+            epochs=EPOCHS,
+            global_batch_size=GLOBAL_BATCH,
             max_lr=1e-4,
             min_lr=1e-6,
+            weight_decay=0.05,
+            unet_lr_scale=0.01,
+            loss_normalization="official",
             log_every=50,
             checkpoint_every=2_000,
             max_to_keep=3,

@@ -70,11 +70,12 @@ def official_schedule(cfg: TrainConfig) -> optax.Schedule:
 
     The poly decay is the official one: with i = count + 1 - warmup_steps (the official loop
     increments its iteration counter before computing the lr, so the first update already
-    decays) and T = decay_fraction * steps - warmup_steps, lr = max - (max - min) (i / T)^p
-    for i < T, then min.
+    decays) and T = (decay_steps, else decay_fraction * steps) - warmup_steps,
+    lr = max - (max - min) (i / T)^p for i < T, then min.
     """
     warmup = cfg.warmup_steps
-    decay_end = max(int(cfg.decay_fraction * cfg.steps), warmup + 1)
+    horizon = cfg.decay_steps or int(cfg.decay_fraction * cfg.steps)
+    decay_end = max(horizon, warmup + 1)
 
     def schedule(count):
         t = jnp.asarray(count, jnp.float32)

@@ -8,6 +8,7 @@ naming the key). Steps count optimizer updates; one step consumes one global bat
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import math
@@ -32,6 +33,12 @@ class TrainConfig:
     """
 
     steps: int = 200
+    # Epoch-based length (the official recipe): > 0 sets steps = epochs x (pairs // batch) and
+    # the decay horizon to (epochs // 2) epochs, resolved at start from the data source size
+    # (`for_dataset`); 0 keeps `steps` and `decay_fraction`.
+    epochs: int = 0
+    # Explicit decay horizon T in steps (0: decay_fraction x steps); set by `for_dataset`.
+    decay_steps: int = 0
     global_batch_size: int = 8
     seed: int = 0
     # Optimizer (AdamW; no weight decay on biases, norm scales and 1-D parameters).
@@ -57,6 +64,10 @@ class TrainConfig:
     accumulation_steps: int = 1
     # Loss.
     loss_beta: float = 0.1
+    # "global": the mean over every masked pixel of the global batch (one loss, every pair
+    # weighted by its pixels). "official": each device's mean over its own pixels, averaged
+    # over devices (and micro-batches), as the per-GPU losses of the official DDP run give.
+    loss_normalization: Literal["global", "official"] = "global"
     # BatchNorm batch statistics: per device (the original, DDP without SyncBatchNorm) or over
     # the whole `data` axis. Running statistics are averaged over devices either way.
     bn_stats: Literal["per_device", "global"] = "per_device"
@@ -88,6 +99,8 @@ class TrainConfig:
         """Raise ConfigError naming the first out-of-range field."""
         checks = [
             ("steps", self.steps >= 1, ">= 1"),
+            ("epochs", self.epochs >= 0, ">= 0 (0 = length from steps)"),
+            ("decay_steps", self.decay_steps >= 0, ">= 0 (0 = decay_fraction x steps)"),
             ("global_batch_size", self.global_batch_size >= 1, ">= 1"),
             ("max_lr", self.max_lr > 0, "> 0"),
             ("min_lr", 0 <= self.min_lr <= self.max_lr, "in [0, max_lr]"),
@@ -115,6 +128,24 @@ class TrainConfig:
                 raise ConfigError(
                     f"config key 'train.{key}': {getattr(self, key)!r}, expected {want}"
                 )
+
+    def for_dataset(self, num_pairs: int) -> TrainConfig:
+        """This config with the epoch-based length resolved for a source of `num_pairs`
+        pairs: steps = epochs x (num_pairs // global_batch_size) and decay_steps = (epochs //
+        2) epochs (official train.py; at least 1 step); unchanged when `epochs` is 0."""
+        if not self.epochs:
+            return self
+        per_epoch = num_pairs // self.global_batch_size
+        if per_epoch < 1:
+            raise ConfigError(
+                f"config key 'train.epochs': the source has {num_pairs} pairs, fewer than one "
+                f"global batch of {self.global_batch_size}"
+            )
+        return dataclasses.replace(
+            self,
+            steps=self.epochs * per_epoch,
+            decay_steps=max((self.epochs // 2) * per_epoch, 1),
+        )
 
     def check_devices(self, num_devices: int) -> None:
         """Raise ConfigError unless the batch splits evenly over devices and micro-batches."""

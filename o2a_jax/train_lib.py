@@ -222,8 +222,13 @@ def device_gradients(
     frozen: tuple[str, ...] = FROZEN,
     param_specs: Any = None,
     gradient_specs: Any = None,
+    loss_normalization: str = "global",
 ) -> tuple[jax.Array, Any, Any, dict]:
     """Global loss and its gradient from one device's rows (run under `parallel.data_parallel`).
+
+    `loss_normalization` "global": the loss is the sum over every masked pixel of the global
+    batch divided by their count; "official": each device's (and micro-batch's) mean over its
+    own pixels, averaged over devices and micro-batches, as DDP's per-GPU losses give.
 
     The loss is the global `psum(sum) / psum(count)` over every device (`parallel.batch_axes`)
     and micro-batch and is differentiated as such: under shard_map the gradient of the replicated
@@ -277,6 +282,10 @@ def device_gradients(
         loss_sum, _, choice = roc_loss_terms(out["pred_nocs"], micro, beta=loss_beta)
         new_stats = jax.lax.pmean(updates.get("batch_stats", {}), axes)
         selected = jax.lax.psum(jnp.sum((choice > 0).astype(jnp.float32)), axes)
+        if loss_normalization == "official":
+            local = 3.0 * jnp.sum(micro["query_mask"].astype(jnp.float32))
+            own_mean = loss_sum / jnp.maximum(local, 1.0)
+            return jax.lax.pmean(own_mean, axes) / accumulation_steps, (new_stats, selected)
         return jax.lax.psum(loss_sum, axes) / denom, (new_stats, selected)
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
@@ -422,6 +431,7 @@ def make_train_step(
             frozen=frozen,
             param_specs=param_specs if fsdp else None,
             gradient_specs=grad_specs if zero or fsdp else None,
+            loss_normalization=train_cfg.loss_normalization,
         )
         state_specs = TrainState(
             step=P(),
@@ -619,21 +629,32 @@ def train(
     configured One2Any (same call signature; tests and benchmarks).
     Raises TrainingDiverged after `max_consecutive_skips` consecutive non-finite updates.
     """
-    tc = cfg.train
     workdir = Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
-    setup_compilation_cache(tc.compile_cache_dir or workdir / "jax_cache")
-    config_dict = to_dict(cfg)
-    if jax.process_index() == 0:
-        (workdir / "config.json").write_text(json.dumps(config_dict, indent=2) + "\n")
+    setup_compilation_cache(cfg.train.compile_cache_dir or workdir / "jax_cache")
 
     # mesh
     mesh = parallel.make_mesh(shape=cfg.parallel.resolve(jax.device_count()))
-    tc.check_devices(mesh.size)
+    cfg.train.check_devices(mesh.size)
     log.info("mesh: %s over %d processes", dict(mesh.shape), jax.process_count())
 
-    # input
+    # input (an epoch-based length resolves from the source's size)
+    source = open_source(cfg.data) if source is None else source
+    if cfg.train.epochs:
+        cfg = dataclasses.replace(cfg, train=cfg.train.for_dataset(len(source)))
+        log.info(
+            "length: %d epochs of %d pairs at batch %d = %d steps, decay over %d steps",
+            cfg.train.epochs,
+            len(source),
+            cfg.train.global_batch_size,
+            cfg.train.steps,
+            cfg.train.decay_steps,
+        )
+    tc = cfg.train
     loader = make_loader(cfg, source)
+    config_dict = to_dict(cfg)
+    if jax.process_index() == 0:
+        (workdir / "config.json").write_text(json.dumps(config_dict, indent=2) + "\n")
 
     # shapes
     model = build_model(cfg, mesh.devices.flat) if model is None else model

@@ -88,3 +88,22 @@ def test_the_shared_set_flag_collects_repeated_overrides_in_order():
     cfg = apply_overrides(_Outer(), args.overrides)
     assert cfg.steps == 4 and cfg.inner.name == "sgd"
     assert parser.parse_args([]).overrides == []
+
+
+def test_epoch_based_length_resolves_as_the_official_train_py():
+    """steps = epochs x (pairs // batch); the poly decay ends after epochs // 2 epochs."""
+    from o2a_jax.optim import official_schedule
+    from o2a_jax.train_config import TrainConfig
+
+    tc = TrainConfig(epochs=20, global_batch_size=96, max_lr=1e-4, min_lr=0.0)
+    resolved = tc.for_dataset(1000)  # 10 full batches per epoch
+    assert (resolved.steps, resolved.decay_steps) == (200, 100)
+    sched = official_schedule(resolved)
+    assert float(sched(49)) == pytest.approx(1e-4 * (1 - 0.5**0.9), rel=1e-5)  # i = 50 of 100
+    assert float(sched(99)) == pytest.approx(0.0, abs=1e-12) and float(sched(150)) == 0.0
+    assert TrainConfig(epochs=3, global_batch_size=8).for_dataset(80).decay_steps == 10
+    assert TrainConfig(steps=50).for_dataset(10) == TrainConfig(steps=50)  # epochs = 0
+    with pytest.raises(ConfigError, match="train.epochs"):
+        TrainConfig(epochs=2, global_batch_size=96).for_dataset(95)
+    with pytest.raises(ConfigError, match="train.epochs"):
+        TrainConfig(epochs=-1)

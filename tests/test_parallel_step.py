@@ -56,8 +56,9 @@ def _init(model, optimizer, seed=0, mesh=None, shard_optimizer_state=True):
     return out(jax.random.PRNGKey(seed))
 
 
-def _reference(model, params, batch_stats, batch, groups):
-    """Single-device loss, grads and mean running stats of `groups` equal row groups."""
+def _reference(model, params, batch_stats, batch, groups, normalization="global"):
+    """Single-device loss, grads and mean running stats of `groups` equal row groups
+    ("global": total sum / total count; "official": the mean of the groups' own means)."""
 
     def loss(p):
         sums, counts, stats = [], [], []
@@ -75,15 +76,21 @@ def _reference(model, params, batch_stats, batch, groups):
             counts.append(c)
             stats.append(upd["batch_stats"])
         mean_stats = jax.tree.map(lambda *xs: sum(xs) / len(xs), *stats)
+        if normalization == "official":
+            return sum(s / c for s, c in zip(sums, counts, strict=True)) / groups, mean_stats
         return sum(sums) / sum(counts), mean_stats
 
     (value, stats), grads = jax.value_and_grad(loss, has_aux=True)(params)
     return value, grads, stats
 
 
-def _dp_gradients(model, mesh, state, batch, accumulation_steps=1):
+def _dp_gradients(model, mesh, state, batch, accumulation_steps=1, normalization="global"):
     fn = functools.partial(
-        device_gradients, model=model, loss_beta=0.1, accumulation_steps=accumulation_steps
+        device_gradients,
+        model=model,
+        loss_beta=0.1,
+        accumulation_steps=accumulation_steps,
+        loss_normalization=normalization,
     )
 
     def per_device(s, b, r):
@@ -119,6 +126,19 @@ def test_dp_gradient_equals_single_device_gradient_per_device_bn(mesh8, batch):
     _assert_trees_close(_without_vae(grads), _without_vae(ref_grads))
     assert all(np.all(np.asarray(x) == 0) for x in jax.tree.leaves(grads["vae"]))
     _assert_trees_close(stats, ref_stats)
+
+
+def test_official_loss_normalization_is_the_mean_of_per_device_means(mesh8, batch):
+    """train.loss_normalization="official": DDP's per-GPU mean losses, averaged; its gradient
+    is that objective's (and differs from the global mean where pixel counts differ)."""
+    model = FakeOne2Any()
+    state = _init(model, optax.sgd(0.1))
+    (loss, grads), _ = _dp_gradients(model, mesh8, state, batch, normalization="official")
+    ref = _reference(model, state.params, state.batch_stats, batch, 8, "official")
+    glob = _reference(model, state.params, state.batch_stats, batch, 8)
+    assert float(loss) == pytest.approx(float(ref[0]), rel=1e-5)
+    assert abs(float(ref[0]) - float(glob[0])) > 1e-4 * abs(float(glob[0]))
+    _assert_trees_close(_without_vae(grads), _without_vae(ref[1]))
 
 
 def test_dp_gradient_with_global_bn_equals_plain_full_batch_gradient(mesh8, batch):
