@@ -17,7 +17,7 @@ transposed once at load, inside "host init + transfer"); `--kernel-layout params
 training ("params", Flax) layout instead, and with --torch `--kernel-layout both` times both
 layouts side by side with torch.
 
-Torch: by default the torch numbers are QUOTED from /work/shared/reference/torch_baseline.md
+Torch: by default the torch numbers are QUOTED from the reference material's torch_baseline.md
 (official PyTorch One2Any, fp32 eager, 2 threads: 2787 ms at batch 1, 8386 ms at batch 4),
 measured on an Intel Xeon with AVX-512/AMX, not here. `--torch` instead times the baseline side
 by side on this machine: benchmarks/torch_one2any.py, an eager-torch port of the official
@@ -247,7 +247,7 @@ def huge_pages_ab(args: argparse.Namespace) -> None:
     print(json.dumps(summary))
 
 
-REFERENCE_DIR = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "reference")
+FIXTURE_DIR = os.path.join(os.path.dirname(__file__), "..", "tests", "data", "parity_tiny_a")
 
 
 class _Ready:
@@ -476,7 +476,7 @@ def main() -> None:
         "params layout, or (with --torch) both, side by side",
     )
     p.add_argument("--torch-threads", type=int, default=os.cpu_count())
-    p.add_argument("--fixture", default=os.path.join(REFERENCE_DIR, "parity_tiny_a"))
+    p.add_argument("--fixture", default=FIXTURE_DIR)
     args = p.parse_args()
     if args.torch:
         torch_side_by_side(args)

@@ -16,7 +16,7 @@ semantics over both axes) inside the caller's `jax.jit`. The per-device function
 the parameters it holds a block of (`gather_params`); gradients leave it in the optimizer
 state's layout (`reduce_gradient`).
 
-Gradient rule (measured trap, see /work/shared/reference/README.md): under shard_map's default
+Gradient rule (a measured trap): under shard_map's default
 `check_vma`, the gradient of a replicated (axis-invariant) parameter comes out already summed over
 the axes the batch is split over. So the per-device function must form the *global* loss first,
 `psum(loss_sum) / psum(count)` over `batch_axes()`, and differentiate that; its gradient then equals

@@ -1,22 +1,15 @@
-"""Where the shared reference material lives for tests.
-
-The checkout sits beside `shared/` (`<root>/main` and `<root>/shared`), in the workspace and in
-CI alike; `O2A_REFERENCE_DIR` overrides it. A missing folder is an error, never a skip.
-"""
+"""Where the official reference data live for tests: `tests/data/` in the repository, so a
+clone alone runs the suite. `parity_tiny_a/` is a forward of the official code (its README says
+what it is); `one2any_torch_state_dict.tsv` lists every entry of the official full-size state
+dict (key, shape, dtype, trainable)."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
-REFERENCE_DIR = Path(
-    os.environ.get(
-        "O2A_REFERENCE_DIR", Path(__file__).resolve().parents[2] / "shared" / "reference"
-    )
-)
-if not (REFERENCE_DIR / "parity_tiny_a").is_dir():
-    raise FileNotFoundError(
-        f"reference material not found at {REFERENCE_DIR} (expected parity_tiny_a/ inside); "
-        "set O2A_REFERENCE_DIR to the shared/reference folder"
-    )
-FIXTURE_DIR = REFERENCE_DIR / "parity_tiny_a"
+DATA_DIR = Path(__file__).resolve().parent / "data"
+FIXTURE_DIR = DATA_DIR / "parity_tiny_a"
+STATE_DICT_TSV = DATA_DIR / "one2any_torch_state_dict.tsv"
+for _required in (FIXTURE_DIR / "state_dict.npz", STATE_DICT_TSV):
+    if not _required.is_file():
+        raise FileNotFoundError(f"reference data missing: {_required}")

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from reference_paths import REFERENCE_DIR
+from reference_paths import STATE_DICT_TSV
 
 from o2a_jax.convert import keys
 from o2a_jax.convert.torch_layout import LEAF_RULES
 from o2a_jax.models.config import sd15
 from o2a_jax.models.structure import model_structure
 
-TSV = REFERENCE_DIR / "one2any_torch_state_dict.tsv"
+TSV = STATE_DICT_TSV
 
 
 @pytest.fixture(scope="module")

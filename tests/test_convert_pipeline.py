@@ -4,7 +4,7 @@ official file -> Flax -> orbax -> Flax -> official file is bit-exact; Stable-Dif
 
 import numpy as np
 import pytest
-from reference_paths import FIXTURE_DIR, REFERENCE_DIR
+from reference_paths import FIXTURE_DIR
 
 from o2a_jax.convert import __main__ as cli
 from o2a_jax.convert import checkpoint, formats, pipeline
@@ -12,7 +12,6 @@ from o2a_jax.convert import sd_layouts as L
 from o2a_jax.convert.torch_layout import model_structure
 from o2a_jax.models.config import parity_tiny_a
 
-REFERENCE = REFERENCE_DIR
 NON_SD = ("fusion", "ref_encoder", "decoder", "roc_head")
 
 

@@ -9,13 +9,11 @@ UNet2DConditionModel / AutoencoderKL structure for SD-1.5 (block_out_channels 32
 
 import numpy as np
 import pytest
-from reference_paths import REFERENCE_DIR
+from reference_paths import FIXTURE_DIR, STATE_DICT_TSV
 
 from o2a_jax.convert import formats
 from o2a_jax.convert import sd_layouts as L
 from o2a_jax.models.config import parity_tiny_a, sd15, tiny
-
-REFERENCE = REFERENCE_DIR
 
 CV_UNET = "model.diffusion_model."
 CV_VAE = "first_stage_model."
@@ -23,7 +21,7 @@ CV_VAE = "first_stage_model."
 
 @pytest.fixture(scope="module")
 def fixture_sd():
-    with np.load(REFERENCE / "parity_tiny_a/state_dict.npz") as npz:
+    with np.load(FIXTURE_DIR / "state_dict.npz") as npz:
         return {k: npz[k] for k in npz.files}
 
 
@@ -36,7 +34,7 @@ def fixture_sd_part(fixture_sd):
 def full_size_shapes():
     """{One2Any key: shape} of the official full-size model, from the tsv."""
     out = {}
-    for line in (REFERENCE / "one2any_torch_state_dict.tsv").read_text().splitlines()[1:]:
+    for line in STATE_DICT_TSV.read_text().splitlines()[1:]:
         key, shape = line.split("\t")[:2]
         out[key] = () if shape == "scalar" else tuple(int(s) for s in shape.split("x"))
     return out
