@@ -124,20 +124,21 @@ def train_step_program(cfg: ExperimentConfig, devices: list, per_chip_batch: int
     return step.lower(state, batch, rng), shardings
 
 
+def _abstract_variables(model: One2Any, size: int, sharding) -> Any:
+    """ShapeDtypeStructs of `model`'s variables at crop `size`, every leaf with `sharding`."""
+    shapes = jax.eval_shape(
+        lambda r: model.init(r, *train_lib.dummy_inputs(1, size), train=False),
+        jax.random.PRNGKey(0),
+    )
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), shapes)
+
+
 def eval_program(cfg: ExperimentConfig, devices: list, per_chip_batch: int):
     """The lowered eval step (model forward + default pose solver) for `cfg` on `devices`:
     variables replicated, `per_chip_batch` pairs per chip split over the chips."""
     mesh = parallel.make_mesh(devices)
     model = One2Any(cfg.model.for_devices(devices))
-    size = cfg.data.crop_size
-    variables = jax.eval_shape(
-        lambda r: model.init(r, *train_lib.dummy_inputs(1, size), train=False),
-        jax.random.PRNGKey(0),
-    )
-    variables = jax.tree.map(
-        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=parallel.replicated(mesh)),
-        variables,
-    )
+    variables = _abstract_variables(model, cfg.data.crop_size, parallel.replicated(mesh))
     batch = batch_structs(cfg, per_chip_batch * mesh.size, parallel.batch_sharding(mesh))
     key = jax.ShapeDtypeStruct((2,), jnp.uint32, sharding=parallel.replicated(mesh))
     step = make_pose_step(model_predictor(model), make_solver())
@@ -149,13 +150,7 @@ def forward_program(cfg: ExperimentConfig, devices: list, batch: int):
     model = One2Any(cfg.model.for_devices(devices))
     sharding = NamedSharding(jax.sharding.Mesh(np.asarray(devices[:1]), ("data",)), P())
     size = cfg.data.crop_size
-    variables = jax.eval_shape(
-        lambda r: model.init(r, *train_lib.dummy_inputs(1, size), train=False),
-        jax.random.PRNGKey(0),
-    )
-    variables = jax.tree.map(
-        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), variables
-    )
+    variables = _abstract_variables(model, size, sharding)
     query = jax.ShapeDtypeStruct((batch, size, size, 3), jnp.float32, sharding=sharding)
     ref = jax.ShapeDtypeStruct((batch, size, size, 7), jnp.float32, sharding=sharding)
     forward = jax.jit(lambda v, q, r: model.apply(v, q, r, train=False)["pred_nocs"])

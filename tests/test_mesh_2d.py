@@ -17,6 +17,7 @@ import optax
 import pytest
 from fake_model import FakeOne2Any, random_batch
 from jax.sharding import PartitionSpec as P
+from tree_asserts import assert_trees_close
 
 from configs.tiny import get_config
 from o2a_jax import parallel, train_config
@@ -100,15 +101,6 @@ def _reference(params, batch_stats, batch):
     return value, grads, stats
 
 
-def _close(got, want, rtol=1e-5, atol=1e-7):
-    for (path, g), w in zip(
-        jax.tree_util.tree_leaves_with_path(got), jax.tree.leaves(want), strict=True
-    ):
-        np.testing.assert_allclose(
-            np.asarray(g), np.asarray(w), rtol=rtol, atol=atol, err_msg=jax.tree_util.keystr(path)
-        )
-
-
 def _trainable(tree):
     return {k: v for k, v in tree.items() if k != "vae"}
 
@@ -144,7 +136,7 @@ def test_fsdp_gradients_equal_the_single_device_reference(mesh42):
     assert kernel.addressable_shards[0].data.shape == (3, 3, 4, 3)
     ref_loss, ref_grads, _ = _reference(state.params, state.batch_stats, batch)
     assert float(loss) == pytest.approx(float(ref_loss), rel=1e-5)
-    _close(_trainable(grads), _trainable(ref_grads))
+    assert_trees_close(_trainable(grads), _trainable(ref_grads))
     assert all(np.all(np.asarray(x) == 0) for x in jax.tree.leaves(grads["vae"]))
 
 
@@ -161,9 +153,9 @@ def test_one_sgd_step_on_4x2_matches_the_reference_and_keeps_the_layout(mesh42, 
     step = make_train_step(model=MODEL, optimizer=sgd, train_cfg=cfg, mesh=mesh42, donate=False)
     new, metrics = step(state, parallel.host_to_global(batch, mesh42), jax.random.PRNGKey(0))
     assert float(metrics["loss"]) == pytest.approx(float(ref_loss), rel=1e-5)
-    _close(new.params, want, rtol=1e-5, atol=1e-6)
+    assert_trees_close(new.params, want, rtol=1e-5, atol=1e-6)
     if accumulation_steps == 1:  # (micro-batches update the running statistics in turn)
-        _close(new.batch_stats, ref_stats)
+        assert_trees_close(new.batch_stats, ref_stats)
     for leaf in jax.tree.leaves(new.batch_stats):  # running statistics identical everywhere
         shards = [np.asarray(s.data) for s in leaf.addressable_shards]
         assert len(shards) == 8 and all(np.array_equal(s, shards[0]) for s in shards)
@@ -192,7 +184,7 @@ def test_zero2_adam_steps_on_4x2_equal_those_on_8x1(adam_runs):
     (fsdp, m42), (dp, m81) = runs["4x2"], runs["8x1"]
     assert float(m42["loss"]) == pytest.approx(float(m81["loss"]), rel=1e-5)
     assert float(m42["grad_norm"]) == pytest.approx(float(m81["grad_norm"]), rel=1e-5)
-    _close(
+    assert_trees_close(
         (fsdp.params, fsdp.opt_state, fsdp.batch_stats),
         (dp.params, dp.opt_state, dp.batch_stats),
         rtol=2e-5,

@@ -15,6 +15,7 @@ import optax
 import pytest
 from fake_model import FakeOne2Any, random_batch
 from jax.sharding import PartitionSpec as P
+from tree_asserts import assert_trees_close
 
 from configs.tiny import get_config
 from o2a_jax import parallel
@@ -104,15 +105,6 @@ def _dp_gradients(model, mesh, state, batch, accumulation_steps=1, normalization
     return jax.jit(wrapped)(state, gbatch, jax.random.PRNGKey(0))
 
 
-def _assert_trees_close(got, want, rtol=1e-5, atol=1e-7):
-    for (path, g), w in zip(
-        jax.tree_util.tree_leaves_with_path(got), jax.tree.leaves(want), strict=True
-    ):
-        np.testing.assert_allclose(
-            np.asarray(g), np.asarray(w), rtol=rtol, atol=atol, err_msg=jax.tree_util.keystr(path)
-        )
-
-
 def _without_vae(tree):
     return {k: v for k, v in tree.items() if k != "vae"}
 
@@ -123,9 +115,9 @@ def test_dp_gradient_equals_single_device_gradient_per_device_bn(mesh8, batch):
     (loss, grads), stats = _dp_gradients(model, mesh8, state, batch)
     ref_loss, ref_grads, ref_stats = _reference(model, state.params, state.batch_stats, batch, 8)
     assert float(loss) == pytest.approx(float(ref_loss), rel=1e-5)
-    _assert_trees_close(_without_vae(grads), _without_vae(ref_grads))
+    assert_trees_close(_without_vae(grads), _without_vae(ref_grads))
     assert all(np.all(np.asarray(x) == 0) for x in jax.tree.leaves(grads["vae"]))
-    _assert_trees_close(stats, ref_stats)
+    assert_trees_close(stats, ref_stats)
 
 
 def test_official_loss_normalization_is_the_mean_of_per_device_means(mesh8, batch):
@@ -138,7 +130,7 @@ def test_official_loss_normalization_is_the_mean_of_per_device_means(mesh8, batc
     glob = _reference(model, state.params, state.batch_stats, batch, 8)
     assert float(loss) == pytest.approx(float(ref[0]), rel=1e-5)
     assert abs(float(ref[0]) - float(glob[0])) > 1e-4 * abs(float(glob[0]))
-    _assert_trees_close(_without_vae(grads), _without_vae(ref[1]))
+    assert_trees_close(_without_vae(grads), _without_vae(ref[1]))
 
 
 def test_dp_gradient_with_global_bn_equals_plain_full_batch_gradient(mesh8, batch):
@@ -149,8 +141,8 @@ def test_dp_gradient_with_global_bn_equals_plain_full_batch_gradient(mesh8, batc
         FakeOne2Any(), state.params, state.batch_stats, batch, 1
     )
     assert float(loss) == pytest.approx(float(ref_loss), rel=1e-5)
-    _assert_trees_close(_without_vae(grads), _without_vae(ref_grads))
-    _assert_trees_close(stats, ref_stats)
+    assert_trees_close(_without_vae(grads), _without_vae(ref_grads))
+    assert_trees_close(stats, ref_stats)
 
 
 def test_accumulated_micro_batches_give_the_full_batch_gradient(batch):
@@ -160,7 +152,7 @@ def test_accumulated_micro_batches_give_the_full_batch_gradient(batch):
     (loss, grads), _ = _dp_gradients(model, mesh4, state, batch, accumulation_steps=2)
     ref_loss, ref_grads, _ = _reference(model, state.params, state.batch_stats, batch, 8)
     assert float(loss) == pytest.approx(float(ref_loss), rel=1e-5)
-    _assert_trees_close(_without_vae(grads), _without_vae(ref_grads))
+    assert_trees_close(_without_vae(grads), _without_vae(ref_grads))
 
 
 def test_one_sgd_step_matches_and_running_stats_are_identical_on_every_replica(mesh8, batch):
@@ -174,13 +166,13 @@ def test_one_sgd_step_matches_and_running_stats_are_identical_on_every_replica(m
         model=model, optimizer=sgd, train_cfg=TrainConfig(), mesh=mesh8, donate=False
     )
     new, metrics = step(state, parallel.host_to_global(batch, mesh8), jax.random.PRNGKey(0))
-    _assert_trees_close(new.params, want, rtol=1e-5, atol=1e-6)
+    assert_trees_close(new.params, want, rtol=1e-5, atol=1e-6)
     for leaf in jax.tree.leaves(new.batch_stats):
         shards = [np.asarray(s.data) for s in leaf.addressable_shards]
         assert len(shards) == 8
         for s in shards[1:]:
             np.testing.assert_array_equal(s, shards[0])
-    _assert_trees_close(new.batch_stats, ref_stats)
+    assert_trees_close(new.batch_stats, ref_stats)
     assert float(metrics["valid_pixels"]) == float(batch["query_mask"].sum())
     assert int(new.step) == 1
 

@@ -26,6 +26,13 @@ def timestep_embedding(timesteps: jax.Array, dim: int, max_period: float = 10000
     return emb
 
 
+def _frequencies(d_model: int) -> np.ndarray:
+    """w_i = exp(2i * -ln(10000) / d_model), i < d_model / 2, evaluated in float32 like torch."""
+    return np.exp(
+        np.arange(0, d_model, 2, dtype=np.float32) * np.float32(-math.log(10000.0) / d_model)
+    ).astype(np.float32)
+
+
 def sinusoidal_position_table(max_len: int, d_model: int) -> np.ndarray:
     """Transformer positional table (max_len, d_model) float32 as the official PositionalEncoding.
 
@@ -35,9 +42,7 @@ def sinusoidal_position_table(max_len: int, d_model: int) -> np.ndarray:
     if d_model % 2:
         raise ValueError(f"positional table: d_model must be even, got {d_model}")
     position = np.arange(max_len, dtype=np.float32)[:, None]
-    div = np.exp(
-        np.arange(0, d_model, 2, dtype=np.float32) * np.float32(-math.log(10000.0) / d_model)
-    ).astype(np.float32)
+    div = _frequencies(d_model)
     pe = np.zeros((max_len, d_model), np.float32)
     pe[:, 0::2] = np.sin(position * div)
     pe[:, 1::2] = np.cos(position * div)
@@ -56,9 +61,7 @@ def position_table_tolerance(max_len: int, d_model: int) -> np.ndarray:
     if d_model % 2:
         raise ValueError(f"positional table: d_model must be even, got {d_model}")
     position = np.arange(max_len, dtype=np.float64)[:, None]
-    div = np.exp(
-        np.arange(0, d_model, 2, dtype=np.float32) * np.float32(-math.log(10000.0) / d_model)
-    ).astype(np.float32)
+    div = _frequencies(d_model)
     arg = (position * div.astype(np.float64)).astype(np.float32)
     arg_error = position * 2.0 * np.spacing(div).astype(np.float64) + np.spacing(arg)
     bound = arg_error + 2.0 * 2.0**-24
