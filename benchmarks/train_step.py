@@ -55,37 +55,30 @@ def _setup(cfg):
     from o2a_jax import parallel, train_lib
     from o2a_jax.optim import make_optimizer
 
-    mesh = parallel.make_mesh()
+    mesh = parallel.make_mesh(shape=cfg.parallel.resolve(jax.device_count()))
     cfg.train.check_devices(mesh.size)
-    model = train_lib.build_model(cfg)
+    model = train_lib.build_model(cfg, mesh.devices.flat)
     optimizer = make_optimizer(cfg.train, train_lib.abstract_params(model, cfg.data.crop_size))
     init = train_lib.make_init_fn(model, optimizer, cfg.data.crop_size)
     step = train_lib.make_train_step(
         model=model, optimizer=optimizer, train_cfg=cfg.train, mesh=mesh
     )
-    shapes = jax.eval_shape(init, jax.random.PRNGKey(0))
-    shardings = train_lib.state_shardings(shapes, mesh, cfg.train.shard_optimizer_state)
-    return jax, mesh, init, step, shardings
+    state, shardings = train_lib.abstract_state(init, mesh, cfg.train.shard_optimizer_state)
+    return jax, mesh, init, step, state, shardings
 
 
-def _structs(jax, mesh, init, shardings, batch_shapes):
+def _structs(jax, mesh, state, batch):
+    """(state, batch, rng) ShapeDtypeStructs to lower the step on; `batch`: global structs."""
     from o2a_jax import parallel
 
-    rep, split = parallel.replicated(mesh), parallel.batch_sharding(mesh)
-    state = jax.tree.map(
-        lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh),
-        jax.eval_shape(init, jax.random.PRNGKey(0)),
-        shardings,
-    )
-    batch = {k: jax.ShapeDtypeStruct(s, d, sharding=split) for k, (s, d) in batch_shapes.items()}
-    rng = jax.ShapeDtypeStruct((2,), "uint32", sharding=rep)
+    rng = jax.ShapeDtypeStruct((2,), "uint32", sharding=parallel.replicated(mesh))
     return state, batch, rng
 
 
 def worker_throughput(spec: dict) -> dict:
     """Compiled-step throughput on one fixed batch, then with the loader (data-wait share)."""
     cfg = _config(spec["config"], spec.get("overrides", []))
-    jax, mesh, init, step, shardings = _setup(cfg)
+    jax, mesh, init, step, abstract, shardings = _setup(cfg)
     from o2a_jax import parallel, train_lib
     from o2a_jax.data.loader import open_source
     from o2a_jax.data.shards import ShardedPairSource, write_shards
@@ -107,9 +100,10 @@ def worker_throughput(spec: dict) -> dict:
     state = jax.jit(init, out_shardings=shardings)(jax.random.PRNGKey(0))
     rng = jax.device_put(jax.random.PRNGKey(0), parallel.replicated(mesh))
     first = parallel.host_to_global(next(loader), mesh)
-    structs = _structs(
-        jax, mesh, init, shardings, {k: (v.shape, v.dtype) for k, v in first.items()}
-    )
+    batch_structs = {
+        k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=v.sharding) for k, v in first.items()
+    }
+    structs = _structs(jax, mesh, abstract, batch_structs)
     compiled, compile_s = train_lib.compile_step(step, *structs)
     state, m = compiled(state, first, rng)
     jax.block_until_ready(m)
@@ -144,34 +138,14 @@ def worker_memory(spec: dict) -> dict:
     """Compile (no execution) the sd15 step at batch 12 per device; XLA memory per device."""
     overrides = [f"train.global_batch_size={12 * spec['devices']}", *spec["overrides"]]
     cfg = _config("sd15", overrides)
-    jax, mesh, init, step, shardings = _setup(cfg)
-    from o2a_jax.data.record import PAIR_FIELDS
+    jax, mesh, init, step, abstract, shardings = _setup(cfg)
+    from o2a_jax import parallel
+    from o2a_jax.tpu_compile import batch_structs, memory_figures
 
-    b, h, s = cfg.train.global_batch_size, cfg.data.crop_size, cfg.data.max_symmetries
-    sizes = {"H": h, "W": h, "S": s}
-    shapes = {
-        k: ((b, *(sizes[d] if isinstance(d, str) else d for d in f.shape)), f.dtype)
-        for k, f in PAIR_FIELDS.items()
-    }
+    batch = batch_structs(cfg, cfg.train.global_batch_size, parallel.batch_sharding(mesh))
     t0 = time.perf_counter()
-    lowered = step.lower(*_structs(jax, mesh, init, shardings, shapes))
-    compiled = lowered.compile()
-    mem = compiled.memory_analysis()
-    fields = (
-        "argument_size_in_bytes",
-        "output_size_in_bytes",
-        "temp_size_in_bytes",
-        "alias_size_in_bytes",
-        "generated_code_size_in_bytes",
-    )
-    out = {k: int(getattr(mem, k)) for k in fields}
-    # donated state aliases the outputs: peak = arguments + temporaries + outputs not aliased
-    out["peak_bytes"] = (
-        out["argument_size_in_bytes"]
-        + out["temp_size_in_bytes"]
-        + out["output_size_in_bytes"]
-        - out["alias_size_in_bytes"]
-    )
+    compiled = step.lower(*_structs(jax, mesh, abstract, batch)).compile()
+    out = memory_figures(compiled)
     out.update(compile_s=time.perf_counter() - t0, variant=spec["variant"], devices=mesh.size)
     return out
 
@@ -273,8 +247,8 @@ def main() -> int:
         print(
             f"sd15 {r['variant']:16s} {r['devices']} dev, batch 12/device: peak "
             f"{r['peak_bytes'] / GIB:6.2f} GiB "
-            f"(args {r['argument_size_in_bytes'] / GIB:.2f}, temp "
-            f"{r['temp_size_in_bytes'] / GIB:.2f}) fits 16 GB: "
+            f"(args {r['argument_bytes'] / GIB:.2f}, temp "
+            f"{r['temp_bytes'] / GIB:.2f}) fits 16 GB: "
             f"{r['peak_bytes'] < 16e9}"
         )
     machine = {

@@ -31,7 +31,7 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from o2a_jax import parallel, train_lib
-from o2a_jax.data.record import PAIR_FIELDS
+from o2a_jax.data.record import PAIR_FIELDS, field_shape
 from o2a_jax.eval.predictors import model_predictor
 from o2a_jax.eval.runner import make_pose_step
 from o2a_jax.eval.solver import make_solver
@@ -88,21 +88,13 @@ def tpu_devices(topology: str) -> list:
 
 def batch_structs(cfg: ExperimentConfig, batch: int, sharding) -> dict[str, Any]:
     """ShapeDtypeStructs of a pair batch (o2a_jax.data.record fields) of `batch` pairs."""
-    sizes = {"H": cfg.data.crop_size, "W": cfg.data.crop_size, "S": cfg.data.max_symmetries}
+    crop, symmetries = cfg.data.crop_size, cfg.data.max_symmetries
     return {
         name: jax.ShapeDtypeStruct(
-            (batch, *(sizes[d] if isinstance(d, str) else d for d in spec.shape)),
-            spec.dtype,
-            sharding=sharding,
+            (batch, *field_shape(spec, crop, symmetries)), spec.dtype, sharding=sharding
         )
         for name, spec in PAIR_FIELDS.items()
     }
-
-
-def _with_shardings(tree: Any, shardings: Any) -> Any:
-    return jax.tree.map(
-        lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), tree, shardings
-    )
 
 
 def train_step_program(cfg: ExperimentConfig, devices: list, per_chip_batch: int):
@@ -115,10 +107,8 @@ def train_step_program(cfg: ExperimentConfig, devices: list, per_chip_batch: int
     model = train_lib.build_model(cfg, devices)
     optimizer = make_optimizer(tc, train_lib.abstract_params(model, cfg.data.crop_size))
     init = train_lib.make_init_fn(model, optimizer, cfg.data.crop_size)
-    shapes = jax.eval_shape(init, jax.random.PRNGKey(0))
-    shardings = train_lib.state_shardings(shapes, mesh, tc.shard_optimizer_state)
+    state, shardings = train_lib.abstract_state(init, mesh, tc.shard_optimizer_state)
     step = train_lib.make_train_step(model=model, optimizer=optimizer, train_cfg=tc, mesh=mesh)
-    state = _with_shardings(shapes, shardings)
     batch = batch_structs(cfg, global_batch, parallel.batch_sharding(mesh))
     rng = jax.ShapeDtypeStruct((2,), jnp.uint32, sharding=parallel.replicated(mesh))
     return step.lower(state, batch, rng), shardings
@@ -216,6 +206,23 @@ def traffic_by_scope(hlo_text: str, depth: int = 3) -> dict[str, int]:
     return dict(sorted(out.items(), key=lambda kv: -kv[1]))
 
 
+def memory_figures(compiled) -> dict[str, int]:
+    """Per-device argument / output / alias / temporary bytes of a compiled program and its
+    peak: donated arguments alias outputs, so peak = arguments + temporaries + outputs not
+    aliased. Any backend's compiled executable."""
+    mem = compiled.memory_analysis()
+    out = {
+        "argument_bytes": int(mem.argument_size_in_bytes),
+        "output_bytes": int(mem.output_size_in_bytes),
+        "alias_bytes": int(mem.alias_size_in_bytes),
+        "temp_bytes": int(mem.temp_size_in_bytes),
+    }
+    out["peak_bytes"] = (
+        out["argument_bytes"] + out["temp_bytes"] + out["output_bytes"] - out["alias_bytes"]
+    )
+    return out
+
+
 def compile_and_analyse(lowered, chip: Chip, pairs_per_chip: int) -> tuple[Any, dict[str, Any]]:
     """Compile `lowered`; returns (compiled, its per-chip figures: argument / output / alias /
     temporary / peak bytes, FLOPs, bytes accessed, roofline step seconds (FLOP and memory
@@ -223,19 +230,9 @@ def compile_and_analyse(lowered, chip: Chip, pairs_per_chip: int) -> tuple[Any, 
     start = time.perf_counter()
     compiled = lowered.compile()
     seconds = time.perf_counter() - start
-    mem = compiled.memory_analysis()
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list | tuple) else cost
-    out = {
-        "argument_bytes": int(mem.argument_size_in_bytes),
-        "output_bytes": int(mem.output_size_in_bytes),
-        "alias_bytes": int(mem.alias_size_in_bytes),
-        "temp_bytes": int(mem.temp_size_in_bytes),
-    }
-    # donated arguments alias outputs: peak = arguments + temporaries + outputs not aliased
-    out["peak_bytes"] = (
-        out["argument_bytes"] + out["temp_bytes"] + out["output_bytes"] - out["alias_bytes"]
-    )
+    out = memory_figures(compiled)
     flops, traffic = float(cost.get("flops", 0.0)), float(cost.get("bytes accessed", 0.0))
     flop_s, memory_s = flops / chip.peak_flops, traffic / chip.hbm_bytes_per_s
     step_s = max(flop_s, memory_s)

@@ -182,6 +182,19 @@ def host_initial_state(
     )
 
 
+def abstract_state(
+    init_fn: Callable[[jax.Array], TrainState],
+    mesh: jax.sharding.Mesh,
+    shard_optimizer_state: bool,
+) -> tuple[TrainState, TrainState]:
+    """(TrainState of ShapeDtypeStructs carrying their shardings, TrainState of those
+    NamedShardings) of `init_fn`'s state on `mesh` (`state_shardings`); nothing is computed.
+    What a checkpoint restores into and what a step is lowered on."""
+    shapes = jax.eval_shape(init_fn, jax.random.PRNGKey(0))
+    shardings = state_shardings(shapes, mesh, shard_optimizer_state)
+    return _struct_like(shapes, shardings), shardings
+
+
 def _check_like(state: TrainState, abstract: TrainState) -> None:
     """Raise if `state` differs from the traced init's tree, shapes or dtypes (a bug here)."""
     got = jax.tree.map(lambda x: (x.shape, x.dtype), state)
@@ -551,9 +564,7 @@ def initial_state(
     replicated = parallel.replicated(mesh)
     init_fn = make_init_fn(model, optimizer, image_size)
     base_rng = jax.random.PRNGKey(cfg.train.seed)
-    shapes = jax.eval_shape(init_fn, base_rng)
-    shardings = state_shardings(shapes, mesh, cfg.train.shard_optimizer_state)
-    abstract = _struct_like(shapes, shardings)
+    abstract, shardings = abstract_state(init_fn, mesh, cfg.train.shard_optimizer_state)
     abstract_tree = {"train": abstract, "rng": _struct(base_rng, replicated)}
 
     def restored(ckpt: Checkpointer, origin: str):

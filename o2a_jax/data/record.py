@@ -53,7 +53,8 @@ PAIR_FIELDS: dict[str, FieldSpec] = {
 }
 
 
-def _expected_shape(spec: FieldSpec, crop_size: int, max_symmetries: int) -> tuple[int, ...]:
+def field_shape(spec: FieldSpec, crop_size: int, max_symmetries: int) -> tuple[int, ...]:
+    """The concrete shape of one field of a pair record (no batch axis)."""
     sizes = {"H": crop_size, "W": crop_size, "S": max_symmetries}
     return tuple(sizes[d] if isinstance(d, str) else d for d in spec.shape)
 
@@ -69,7 +70,7 @@ def validate_pair_record(
     lead: tuple[int, ...] | None = None
     for name, spec in PAIR_FIELDS.items():
         value = np.asarray(record[name])
-        want = _expected_shape(spec, crop_size, max_symmetries)
+        want = field_shape(spec, crop_size, max_symmetries)
         shape = value.shape
         if batched:
             if lead is None:
