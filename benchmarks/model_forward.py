@@ -20,7 +20,7 @@ layouts side by side with torch.
 Torch: by default the torch numbers are QUOTED from the reference material's torch_baseline.md
 (official PyTorch One2Any, fp32 eager, 2 threads: 2787 ms at batch 1, 8386 ms at batch 4),
 measured on an Intel Xeon with AVX-512/AMX, not here. `--torch` instead times the baseline side
-by side on this machine: benchmarks/torch_one2any.py, an eager-torch port of the official
+by side on this machine: o2a_jax/parity/torch_model.py, an eager-torch port of the official
 forward that is first checked against the official parity fixture (every array within 1e-4),
 gets the same random sd15 weights and inputs as the JAX model (outputs compared), and runs
 alternately with it, float32, `--torch-threads` threads (default: all cores, as the baseline).
@@ -266,7 +266,7 @@ def _torch_forward(torch, port, query_nchw, ref_nchw):
 
 
 def torch_side_by_side(args: argparse.Namespace) -> None:
-    """float32 forward of this project and of the eager-torch port (benchmarks/torch_one2any.py)
+    """float32 forward of this project and of the eager-torch port (o2a_jax/parity/torch_model.py)
     on the same weights and inputs in this process, calls alternated; one row per batch.
 
     The port is first checked against the official parity fixture (`--fixture`); then both
@@ -284,10 +284,8 @@ def torch_side_by_side(args: argparse.Namespace) -> None:
         raise SystemExit(
             "--torch needs PyTorch: pip install -e '.[torch]' (the CPU build torch==2.13.0)"
         ) from None
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from torch_one2any import TorchOne2Any, check_against_fixture
-
     from o2a_jax.convert.torch_layout import flax_to_torch_state_dict
+    from o2a_jax.parity.torch_model import TorchOne2Any, check_against_fixture
 
     torch.set_num_threads(args.torch_threads)
     fixture_err = check_against_fixture(args.fixture)
@@ -424,7 +422,7 @@ def torch_side_by_side(args: argparse.Namespace) -> None:
     for k, v in machine.items():
         print(f"{k}: {v}")
     print(
-        "torch = benchmarks/torch_one2any.py (eager port of the official forward, checked "
+        "torch = o2a_jax/parity/torch_model.py (eager port of the official forward, checked "
         f"against {os.path.normpath(args.fixture)}); target: JAX <= {TARGET_RATIO} x torch"
     )
     summary = {

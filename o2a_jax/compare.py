@@ -12,6 +12,10 @@ Prints one row per array present in both the reference and the model outputs (ma
 relative error = max-abs / max |ref|), then a JSON object keyed by array name as the last line.
 Exit status: 0 when pred_nocs' max-abs error is within --tolerance, 2 when it is not (the other
 arrays are reported, not judged: their scales differ; see the fixture README for their bounds).
+
+    python -m o2a_jax.compare --train-step --config CONFIG --weights STATE_DICT --batch B.npz
+
+compares training steps instead (o2a_jax.parity.train_step).
 """
 
 from __future__ import annotations
@@ -115,6 +119,11 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "--train-step" in argv:
+        from o2a_jax.parity import train_step
+
+        return train_step.main([a for a in argv if a != "--train-step"])
     args = _parse(argv)
     config = load_config(args.config)
     variables = torch_state_dict_to_flax(load_state_dict(args.weights), config)

@@ -1,9 +1,6 @@
 """The eager-torch port that benchmarks/model_forward.py --torch times as the PyTorch baseline
-(benchmarks/torch_one2any.py): it must reproduce the official code's parity fixture, notice a
+(o2a_jax/parity/torch_model.py): it must reproduce the official code's parity fixture, notice a
 wrong weight, and agree with the Flax model on weights and a shape the fixture does not have."""
-
-import sys
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -15,9 +12,7 @@ from o2a_jax.convert.torch_layout import flax_to_torch_state_dict
 from o2a_jax.models.config import tiny
 from o2a_jax.models.one2any import One2Any
 from o2a_jax.models.structure import host_init
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from torch_one2any import FIXTURE_ATOL, TorchOne2Any, fixture_errors  # noqa: E402
+from o2a_jax.parity.torch_model import FIXTURE_ATOL, TorchOne2Any, fixture_errors
 
 
 @pytest.fixture(scope="module")

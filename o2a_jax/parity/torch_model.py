@@ -1,17 +1,21 @@
-"""One2Any's forward in eager PyTorch over an official-layout state dict: the side-by-side baseline.
+"""One2Any in eager PyTorch over an official-layout state dict: the comparison baseline.
 
 The official model code is not in this project, so `benchmarks/model_forward.py --torch` times
-this instead: a functional re-statement of the official forward (written from the state-dict
-layout in ../shared/reference and this project's Flax model, not copied from the official
-sources) that runs the same torch operators the official eager code runs, in the same order:
+this and `python -m o2a_jax.compare --train-step` trains it: a functional re-statement of the
+official model (written from the official state-dict layout and this project's Flax model, not
+copied from the official sources) that runs the same torch operators the official eager code
+runs, in the same order:
   VAE (ldm Encoder + quant_conv): F.conv2d, F.group_norm(32, eps 1e-6), x * sigmoid(x), the
     (0, 1, 0, 1) pad before each stride-2 conv, mid-block attention as bmm / softmax / bmm;
   UNet (ldm UNetModel, legacy=False): ResBlocks with GroupNorm32 in float32 and SiLU, the
     SpatialTransformer (GroupNorm eps 1e-6, 1x1 conv proj_in / proj_out, LayerNorm, attention
     as einsum / softmax / einsum per (batch x head), GEGLU with exact GELU), nearest x2
     upsampling + conv, stride-2 downsampling convs, the timestep embedding at t = timestep;
-  OV9DEncoder fusion, TextAdapterDepth (eval BatchNorm), the deconv decoder (bilinear x2 twice,
+  OV9DEncoder fusion, TextAdapterDepth, the deconv decoder (bilinear x2 twice,
     align_corners=False) and last_layer_nocs, then clip to [0, 1].
+BatchNorm runs as torch's BatchNorm2d: `train=True` normalises with the batch statistics and
+updates this model's running statistics in place (momentum 0.1, unbiased variance).
+`trainable_parameters()` gives the leaf tensors autograd differentiates (parity.torch_train).
 `check_against_fixture` proves the equivalence numerically: on the official code's parity
 fixture (weights, inputs and outputs written by the official PyTorch model) every intermediate
 must agree within `FIXTURE_ATOL`; the benchmark refuses to time a port that does not.
@@ -48,6 +52,20 @@ class TorchOne2Any:
             k: (v if isinstance(v, torch.Tensor) else torch.from_numpy(np.ascontiguousarray(v)))
             for k, v in state_dict.items()
         }
+        for key in self.sd:  # updated in place by train-mode BatchNorm: never the caller's arrays
+            if key.endswith((".running_mean", ".running_var")):
+                self.sd[key] = self.sd[key].clone()
+        self.train = False
+
+    def trainable_parameters(self, frozen_prefixes: tuple[str, ...] = (VAE,)) -> dict:
+        """{official key: leaf tensor requiring grad} of every weight / bias outside
+        `frozen_prefixes` (default: the VAE); the model reads these tensors from then on (its
+        running statistics and constant buffers are not parameters)."""
+        params = {}
+        for key, value in self.sd.items():
+            if key.endswith((".weight", ".bias")) and not key.startswith(frozen_prefixes):
+                self.sd[key] = params[key] = value.detach().clone().requires_grad_(True)
+        return params
 
     # ---- layers -------------------------------------------------------------------------
     def _w(self, p: str) -> torch.Tensor:
@@ -69,7 +87,7 @@ class TorchOne2Any:
         sd = self.sd
         return F.batch_norm(
             x, sd[p + ".running_mean"], sd[p + ".running_var"], self._w(p), self._b(p),
-            False, 0.1, 1e-5,
+            self.train, 0.1, 1e-5,
         )  # fmt: skip
 
     # ---- VAE encoder ----------------------------------------------------------------------
@@ -252,7 +270,9 @@ class TorchOne2Any:
             x = F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)
         return x
 
-    def forward(self, query_rgb, ref_cond) -> dict[str, torch.Tensor]:
+    def forward(self, query_rgb, ref_cond, *, train: bool = False) -> dict[str, torch.Tensor]:
+        """`train`: BatchNorm with batch statistics, running statistics updated in place."""
+        self.train = train
         tokens = self.encode_reference(ref_cond)
         latents = self.encode_query(query_rgb)
         hier = self.unet(latents, tokens)
