@@ -8,7 +8,8 @@ For each sample the target is chosen, without gradient, among 1 + S candidates:
   symmetry (metres, like every pose here; the official code's millimetre offsets are not
   reproduced) the equivalent relative pose is `T_k = T_rel T_ref P_k inv(T_ref)` and the target
   is `S inv(T_k) x_q + 0.5` for the query points `x_q` (not clipped). Entries of the padded
-  symmetry set at index >= `sym_count` are ignored.
+  symmetry set at index >= `sym_count` are ignored. The inverses are general (affine), so a
+  scale carried by the poses (FoundationPose-layout data) cancels as in `relative_pose`.
 
 The candidate with the smallest per-sample loss wins (ties go to the lower index, so the stored
 map wins when all agree). Because the per-sample mean has the same denominator for every
@@ -18,8 +19,9 @@ The batch loss is the sum of `smooth_l1(pred - target)` over the 3 channels of a
 pixels divided by their number (samples with more pixels weigh more). `roc_loss_terms` returns the
 (sum, count) pair so a data-parallel step can form `psum(sum) / psum(count)`.
 
-Everything is vectorised over the batch and the padded symmetry axis: no Python loop per sample or
-per symmetry, so the traced program does not depend on B or S.
+Everything is vectorised over the batch; the candidates are evaluated `CANDIDATE_CHUNK` at a time
+(one `lax.map` step each), so the loss's memory is bounded by that chunk, not by the size of the
+symmetry set (T-LESS objects need 126 candidates at step 0.05).
 """
 
 from __future__ import annotations
@@ -27,11 +29,14 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from o2a_jax.geometry.pose import compose, invert_rigid
+from o2a_jax.geometry.pose import compose, invert_affine
 from o2a_jax.geometry.roc import points_to_roc
 
 SMOOTH_L1_BETA = 0.1
 """The official smooth-L1 transition point (ROC units)."""
+
+CANDIDATE_CHUNK = 16
+"""Symmetry candidates whose ROC maps are materialised at once ((B, chunk, H, W, 3) float32)."""
 
 LOSS_FIELDS = (
     "query_mask",
@@ -68,8 +73,29 @@ def symmetric_roc_transforms(
       (B, S, 4, 4) `S inv(T_rel T_ref P_k inv(T_ref))`.
     """
     ref = ref_pose[:, None]
-    sym_rel = compose(rel_pose[:, None], compose(ref, compose(sym_transforms, invert_rigid(ref))))
-    return compose(roc_scale[:, None], invert_rigid(sym_rel))
+    sym_rel = compose(rel_pose[:, None], compose(ref, compose(sym_transforms, invert_affine(ref))))
+    return compose(roc_scale[:, None], invert_affine(sym_rel))
+
+
+def _candidate_losses(
+    pred: jax.Array, points: jax.Array, mask: jax.Array, maps: jax.Array, beta: float
+) -> jax.Array:
+    """(B, S) per-sample sums of smooth-L1 between `pred` and each candidate map's ROC of
+    `points`, `CANDIDATE_CHUNK` candidates at a time."""
+    b, num = maps.shape[:2]
+    chunk = min(CANDIDATE_CHUNK, num)
+    blocks = -(-num // chunk)
+    pad = blocks * chunk - num
+    if pad:
+        maps = jnp.concatenate([maps, jnp.broadcast_to(jnp.eye(4), (b, pad, 4, 4))], axis=1)
+    grouped = jnp.moveaxis(maps.reshape(b, blocks, chunk, 4, 4), 1, 0)
+
+    def block_losses(block):  # (B, chunk, 4, 4) -> (B, chunk)
+        roc = points_to_roc(points[:, None], block)  # (B, chunk, H, W, 3)
+        return jnp.sum(mask[:, None] * smooth_l1(pred[:, None] - roc, beta), axis=(2, 3, 4))
+
+    out = jax.lax.map(block_losses, grouped)  # (blocks, B, chunk), one program for any S
+    return jnp.moveaxis(out, 0, 1).reshape(b, blocks * chunk)[:, :num]
 
 
 def _check_shapes(pred: jax.Array, batch: dict) -> None:
@@ -124,10 +150,7 @@ def roc_loss_terms(
 
     detached = jax.lax.stop_gradient(pred)
     stored_loss = jnp.sum(mask * smooth_l1(detached - stored, beta), axis=(1, 2, 3))  # (B,)
-    cand_roc = points_to_roc(points[:, None], maps)  # (B, S, H, W, 3)
-    cand_loss = jnp.sum(
-        mask[:, None] * smooth_l1(detached[:, None] - cand_roc, beta), axis=(2, 3, 4)
-    )  # (B, S)
+    cand_loss = _candidate_losses(detached, points, mask, maps, beta)  # (B, S)
     valid = jnp.arange(num_sym)[None, :] < batch["sym_count"][:, None]
     cand_loss = jnp.where(valid, cand_loss, jnp.inf)
     choice = jnp.argmin(jnp.concatenate([stored_loss[:, None], cand_loss], axis=1), axis=1)

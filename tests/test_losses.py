@@ -128,3 +128,66 @@ def test_no_python_loop_per_sample_or_symmetry():
     assert small == large  # the program does not grow with B or S
     shapes = [tuple(v.aval.shape) for e in jaxpr.eqns for v in e.outvars]
     assert (8, 64) in shapes  # per-sample per-candidate losses computed as one array
+
+
+def _scaled(pose, scale):
+    out = np.array(pose, np.float64)
+    out[:3, :3] *= scale
+    return out
+
+
+def test_candidates_use_a_general_inverse_for_poses_that_carry_a_scale():
+    # FoundationPose-layout poses: the 3x3 block is s R. The symmetric-equivalent pose and its
+    # inverse must be general inverses (float64 numpy definition); a rigid inverse is wrong here.
+    b = random_batch(4, batch=2, size=8, max_symmetries=2)
+    ref = np.stack([_scaled(p, 1.7) for p in b["ref_pose"]]).astype(np.float32)
+    query = np.stack(
+        [_scaled(q @ np.linalg.inv(r) @ p, 1.0) for q, r, p in zip(
+            b["rel_pose"].astype(np.float64), b["ref_pose"].astype(np.float64), ref,
+            strict=True)]
+    )  # fmt: skip
+    rel = (query @ np.linalg.inv(ref.astype(np.float64))).astype(np.float32)
+    flip = np.stack([np.eye(4), np.diag([-1.0, -1.0, 1.0, 1.0])]).astype(np.float32)
+    batch = {**b, "ref_pose": ref, "rel_pose": rel, "sym_transforms": np.stack([flip, flip]),
+             "sym_count": np.array([2, 2], np.int32)}  # fmt: skip
+    maps = symmetric_roc_transforms(
+        *(jnp.asarray(batch[k]) for k in ("roc_scale", "rel_pose", "ref_pose", "sym_transforms"))
+    )
+    for k in range(2):
+        got = np.einsum("bij,bhwj->bhwi", np.asarray(maps[:, k, :3, :3]), b["query_points"])
+        got = got + np.asarray(maps[:, k, None, None, :3, 3]) + 0.5
+        np.testing.assert_allclose(got, _np_candidate_roc(batch, k), atol=5e-5)
+
+
+def test_a_126_candidate_set_is_scored_in_bounded_memory_as_the_float64_definition():
+    # T-LESS objects 1-4: one discrete and one continuous symmetry = 126 transforms.
+    from o2a_jax.geometry.symmetry import symmetry_transforms
+
+    info = {
+        "symmetries_discrete": [np.diag([-1.0, -1.0, 1.0, 1.0]).reshape(-1).tolist()],
+        "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}],
+    }
+    syms, count = symmetry_transforms(info, max_sym_disc_step=0.05, max_count=130)
+    assert count == 126
+    b = random_batch(8, batch=2, size=8, max_symmetries=2)
+    batch = {**b, "sym_transforms": np.stack([syms, syms]),
+             "sym_count": np.array([126, 70], np.int32)}  # fmt: skip
+    pred = np.clip(b["query_roc"] + RNG_PRED.normal(0, 0.05, b["query_roc"].shape), 0, 1)
+    jb = {k: jnp.asarray(v) for k, v in batch.items()}
+    loss_sum, count_px, choice = roc_loss_terms(jnp.asarray(pred, jnp.float32), jb)
+    mask = b["query_mask"].astype(np.float64)[..., None]
+    want_sum, want_choice = 0.0, []
+    for i in range(2):
+        cands = [b["query_roc"][i].astype(np.float64)]
+        cands += [_np_candidate_roc(batch, k)[i] for k in range(batch["sym_count"][i])]
+        per = [np.sum(mask[i] * _np_smooth_l1(pred[i] - c)) for c in cands]
+        want_choice.append(int(np.argmin(per)))
+        want_sum += per[want_choice[-1]]
+    assert [int(c) for c in choice] == want_choice
+    np.testing.assert_allclose(float(loss_sum), want_sum, rtol=1e-5)
+    jaxpr = jax.make_jaxpr(lambda p, bb: roc_loss_terms(p, bb))(jnp.asarray(pred), jb)
+    sizes = [int(np.prod(v.aval.shape)) for e in jaxpr.jaxpr.eqns for v in e.outvars]
+    assert max(sizes) <= 2 * 16 * 8 * 8 * 3  # one chunk of candidate maps, never all 130
+
+
+RNG_PRED = np.random.default_rng(17)

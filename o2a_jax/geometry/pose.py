@@ -33,6 +33,20 @@ def invert_rigid(T):
     return finish(xp, xp.concatenate([top, bottom], axis=-2), dtype)
 
 
+def invert_affine(T):
+    """Inverse of affine transforms `T` (..., 4, 4) with bottom row (0, 0, 0, 1):
+    `[A^-1 | -A^-1 t]`, for poses whose 3x3 block carries a scale (FoundationPose-layout data);
+    equals `invert_rigid` up to rounding when the block is a rotation."""
+    xp, dtype, (T,) = prepare(T)
+    _check_trailing(T, (4, 4), "T")
+    inv = xp.linalg.inv(T[..., :3, :3])
+    trans = -xp.einsum("...ij,...j->...i", inv, T[..., :3, 3])
+    top = xp.concatenate([inv, trans[..., None]], axis=-1)
+    row = xp.asarray([0.0, 0.0, 0.0, 1.0], dtype=T.dtype)
+    bottom = xp.broadcast_to(row, top.shape[:-2] + (1, 4))
+    return finish(xp, xp.concatenate([top, bottom], axis=-2), dtype)
+
+
 def compose(A, B):
     """`A @ B` for poses (..., 4, 4) with broadcasting batch dimensions: apply B first, then A."""
     xp, dtype, (A, B) = prepare(A, B)
