@@ -126,7 +126,21 @@ def test_write_shards_counts_skips_and_keeps_order(tmp_path):
     assert [s["records"] for s in manifest["shards"]] == [2, 2]
     source = ShardedPairSource(tmp_path)
     assert [int(source[i]["obj_id"]) for i in range(len(source))] == [0, 1, 3, 4]
-    assert json.loads((tmp_path / "manifest.json").read_text())["records"] == 4
+    assert json.loads((tmp_path / "pairs.manifest.json").read_text())["records"] == 4
+
+
+def test_shards_of_two_sources_share_a_folder_and_never_overwrite(tmp_path):
+    first = [_real_record(s) for s in range(3)]
+    second = [_real_record(s) for s in range(10, 12)]
+    kw = dict(crop_size=CROP, max_symmetries=NSYM)
+    shards.write_shards(_ListSource(first), tmp_path, 2, prefix="oo3d", **kw)
+    shards.write_shards(_ListSource(second), tmp_path, 1, prefix="gso", **kw)
+    with pytest.raises(shards.ShardFormatError, match="prefix 'gso' exist already"):
+        shards.write_shards(_ListSource(second), tmp_path, 1, prefix="gso", **kw)
+    source = ShardedPairSource(tmp_path)
+    assert source.counts == {"gso": 2, "oo3d": 3}  # file-name order
+    assert sorted(int(source[i]["obj_id"]) for i in range(len(source))) == [0, 1, 2, 10, 11]
+    assert shards.shard_prefix(tmp_path / shards.shard_name(1, 2, "obj-a-b")) == "obj-a-b"
 
 
 def test_shards_cli_writes_a_bop_reader(tmp_path):
@@ -139,8 +153,10 @@ def test_shards_cli_writes_a_bop_reader(tmp_path):
     assert shards._main(argv) == 0
     source = ShardedPairSource(out)
     assert len(source) == 5 and source.crop_size == 16
-    manifest = json.loads((out / "manifest.json").read_text())
+    manifest = json.loads((out / "bop-lm.manifest.json").read_text())
     assert manifest["metadata"]["data_config"]["source"] == "bop"
+    assert source.counts == {"bop-lm": 5}
+    assert shards._main(argv) == 2  # the same prefix again: refused, nothing overwritten
 
 
 # ------------------------------------------------------------------------------ loader

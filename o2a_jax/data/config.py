@@ -71,6 +71,34 @@ class AugmentConfig:
 
 
 @dataclass(frozen=True)
+class SourceConfig:
+    """One member of a combined training source (`DataConfig.sources`): which pairs to read.
+
+    Fields as DataConfig's of the same name; the record settings (crop, ROC rule, symmetries,
+    pixel minimums) are the enclosing DataConfig's, shared by every member. `name` labels the
+    member in the log (default "SOURCE:ROOT-FOLDER"). The official OO3D-9D training filters
+    are `single_object_only=true, min_bbox_visib=50` with `pairing="random_in_scene"`.
+    """
+
+    source: str
+    root: str = ""
+    split: str = "train"
+    name: str = ""
+    pairing: Literal["first_view", "random_in_scene", "pair_list"] = "first_view"
+    pair_list: str = ""
+    models_dir: str = "models_eval"
+    obj_ids: tuple[int, ...] = ()
+    max_pairs: int = 0
+    single_object_only: bool = False
+    min_bbox_visib: int = 0
+
+    @property
+    def label(self) -> str:
+        folder = self.root.rstrip("/").split("/")[-1]
+        return self.name or ":".join(p for p in (self.source, folder) if p)
+
+
+@dataclass(frozen=True)
 class DataConfig:
     """Pair source and pair-record settings.
 
@@ -85,6 +113,12 @@ class DataConfig:
       drawn per query from the same scene folder, fixed by `seed`), "pair_list" (Oryon
       `instance_list.txt` at `pair_list`).
     models_dir: BOP model folder used for model points ("models_eval" or "models").
+    single_object_only, min_bbox_visib: BOP reader query filters (frames showing one object;
+      a visible bbox side of at least this many pixels), the official OO3D-9D training rules.
+    sources: a combined source (the official training set: OO3D-9D + GSO + Objaverse): the
+      members (`SourceConfig`) are opened with this config's record settings, concatenated
+      in order and shuffled together by the loader; `source` / `root` / ... here are then
+      unused. Per-member pair counts are logged at start.
     obj_ids: restrict to these object ids (empty = all). max_pairs: use only the first
       `max_pairs` pairs (0 = all).
     seed, shuffle, prefetch: loader settings (prefetch = batches queued by the background
@@ -111,6 +145,9 @@ class DataConfig:
     models_dir: str = "models_eval"
     obj_ids: tuple[int, ...] = ()
     max_pairs: int = 0
+    single_object_only: bool = False
+    min_bbox_visib: int = 0
+    sources: tuple[SourceConfig, ...] = ()
     seed: int = 0
     shuffle: bool = True
     prefetch: int = 2
@@ -129,9 +166,10 @@ class DataConfig:
                 ("source", self.source in SOURCES, f"one of {SOURCES}"),
                 (
                     "root",
-                    self.source == "synthetic" or bool(self.root),
+                    self.source == "synthetic" or bool(self.root) or bool(self.sources),
                     f"a dataset / shard folder for source {self.source!r}",
                 ),
+                ("min_bbox_visib", self.min_bbox_visib >= 0, ">= 0 px"),
                 ("split", bool(self.split), "a non-empty split name"),
                 ("crop_size", self.crop_size >= 8, ">= 8"),
                 ("crop_ratio", self.crop_ratio >= 1.0, ">= 1"),
@@ -151,6 +189,22 @@ class DataConfig:
             ],
             self,
         )
+        for i, member in enumerate(self.sources):
+            where = f"DataConfig.sources[{i}]"
+            if member.source not in SOURCES:
+                raise ConfigError(f"{where}.source: {member.source!r} is not one of {SOURCES}")
+            if member.source != "synthetic" and not member.root:
+                raise ConfigError(f"{where}.root: a dataset / shard folder for {member.source!r}")
+        labels = [m.label for m in self.sources]
+        if len(set(labels)) != len(labels):
+            raise ConfigError(f"DataConfig.sources: member names {labels} repeat; set 'name'")
+
+    def member(self, index: int) -> DataConfig:
+        """This config with `sources[index]`'s selection in place of its own (no members)."""
+        chosen = self.sources[index]
+        fields = {f.name: getattr(chosen, f.name) for f in dataclasses.fields(chosen)}
+        del fields["name"]
+        return dataclasses.replace(self, sources=(), **fields)
 
     def synthetic_config(self) -> SyntheticConfig:
         """`synthetic` with this config's record settings (see the class doc)."""

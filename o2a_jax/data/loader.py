@@ -320,7 +320,18 @@ class _Head:
 
 
 def open_source(cfg) -> PairSource:
-    """The pair source a `DataConfig` names: synthetic generator, shard folder or reader."""
+    """The pair source a `DataConfig` names: synthetic generator, shard folder, reader, or the
+    concatenation of `cfg.sources` (o2a_jax.data.combined). Logs the pairs per member (per
+    shard prefix for a shard folder)."""
+    if cfg.sources:
+        from .combined import CombinedSource
+
+        members = [
+            (member.label, open_source(cfg.member(i))) for i, member in enumerate(cfg.sources)
+        ]
+        combined = CombinedSource(members)
+        log.info(combined.summary())
+        return combined
     if cfg.source == "synthetic":
         from .synthetic.generator import SyntheticPairSource
 
@@ -329,6 +340,9 @@ def open_source(cfg) -> PairSource:
         from .shards import ShardedPairSource, ShardFormatError
 
         source = ShardedPairSource(cfg.root)
+        log.info(
+            "shards in %s: %s", cfg.root, ", ".join(f"{k} {v}" for k, v in source.counts.items())
+        )
         if (source.crop_size, source.max_symmetries) != (cfg.crop_size, cfg.max_symmetries):
             raise ShardFormatError(
                 f"{cfg.root}: shards hold crop_size {source.crop_size} / max_symmetries "

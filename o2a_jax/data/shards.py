@@ -21,7 +21,10 @@ each field of `record.PAIR_FIELDS` in order, `uint32 length | payload`:
   padding compresses ~20x).
 
 Reading a shard of another format version raises `ShardFormatError` naming the path and both
-versions. CLI: `python -m o2a_jax.data.shards write --source NAME --out DIR --num-shards N ...`.
+versions. File names carry a source prefix (`shard_name`), so shards of several sources
+(OO3D-9D, GSO, Objaverse) live in one folder and read as one set; `ShardedPairSource.counts`
+gives the records per prefix.
+CLI: `python -m o2a_jax.data.shards write --source NAME --out DIR --num-shards N ...`.
 """
 
 from __future__ import annotations
@@ -62,9 +65,17 @@ class ShardFormatError(ValueError):
     """A file is not a pair shard, is truncated, or has an incompatible format / shape."""
 
 
-def shard_name(index: int, count: int) -> str:
-    """File name of shard `index` of `count`."""
-    return f"pairs-{index:05d}-of-{count:05d}{SUFFIX}"
+def shard_name(index: int, count: int, prefix: str = "pairs") -> str:
+    """File name of shard `index` of `count`; `prefix` names the source, so shards of several
+    sources can share one folder."""
+    return f"{prefix}-{index:05d}-of-{count:05d}{SUFFIX}"
+
+
+def shard_prefix(path: str | Path) -> str:
+    """The source prefix of a shard file name written by `write_shards`."""
+    name = Path(path).name
+    parts = name[: -len(SUFFIX)].rsplit("-", 3) if name.endswith(SUFFIX) else [name]
+    return parts[0] if len(parts) == 4 and parts[2] == "of" else name
 
 
 def _codecs(rgb_codec: str) -> dict[str, str]:
@@ -282,6 +293,15 @@ class ShardedPairSource:
         self.crop_size, self.max_symmetries = first.crop_size, first.max_symmetries
         self._starts = np.cumsum([0] + [len(s) for s in self.shards])
 
+    @property
+    def counts(self) -> dict[str, int]:
+        """{source prefix (`shard_prefix`): records}, in file order."""
+        out: dict[str, int] = {}
+        for shard in self.shards:
+            key = shard_prefix(shard.path)
+            out[key] = out.get(key, 0) + len(shard)
+        return out
+
     def __len__(self) -> int:
         return int(self._starts[-1])
 
@@ -303,21 +323,33 @@ def write_shards(
     rgb_codec: str = "png",
     jpeg_quality: int = 95,
     metadata: dict | None = None,
+    prefix: str = "pairs",
 ) -> dict:
     """Write `source[0..n)` (n = len or max_pairs) into `num_shards` files of contiguous ranges.
 
-    Skipped samples (SampleSkipped) are counted and left out. Writes `manifest.json` (counts,
-    skips, format version, metadata) next to the shards and returns it.
+    Files are `{prefix}-IIIII-of-NNNNN.o2ashard`; `{prefix}.manifest.json` (counts, skips,
+    format version, metadata) goes next to them and is returned. Shards of several sources
+    share a folder under different prefixes; existing files of this prefix are never
+    overwritten (ShardFormatError naming them).
+    Skipped samples (SampleSkipped) are counted and left out.
     """
     if num_shards < 1:
         raise ValueError(f"num_shards: expected >= 1, got {num_shards}")
+    if not prefix or "/" in prefix or prefix.startswith("."):
+        raise ValueError(f"prefix: expected a plain file-name prefix, got {prefix!r}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    taken = sorted(p.name for p in out_dir.glob(f"*{SUFFIX}") if shard_prefix(p) == prefix)
+    if taken or (out_dir / f"{prefix}.manifest.json").exists():
+        raise ShardFormatError(
+            f"{out_dir}: shards with prefix {prefix!r} exist already ({taken[:3] or 'manifest'}); "
+            "choose another prefix (--prefix) or folder"
+        )
     n = len(source) if not max_pairs else min(max_pairs, len(source))
     skipped = SkipCounter()
     files, t0 = [], time.perf_counter()
     for s in range(num_shards):
-        path = out_dir / shard_name(s, num_shards)
+        path = out_dir / shard_name(s, num_shards, prefix)
         with ShardWriter(
             path,
             crop_size=crop_size,
@@ -343,13 +375,14 @@ def write_shards(
         "seconds": round(time.perf_counter() - t0, 3),
         "metadata": metadata or {},
     }
-    (out_dir / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    manifest["prefix"] = prefix
+    (out_dir / f"{prefix}.manifest.json").write_text(json.dumps(manifest, indent=2))
     log.info(skipped.summary("pairs"))
     return manifest
 
 
 def _main(argv: Sequence[str] | None = None) -> int:
-    from o2a_jax.config import ConfigError, apply_overrides, to_dict
+    from o2a_jax.config import ConfigError, apply_overrides
 
     from .config import DataConfig
     from .loader import open_source
@@ -368,7 +401,13 @@ def _main(argv: Sequence[str] | None = None) -> int:
     w.add_argument("--rgb-codec", choices=RGB_CODECS, default="png")
     w.add_argument("--jpeg-quality", type=int, default=95)
     w.add_argument("--set", action="append", default=[], help="DataConfig override key=value")
+    w.add_argument(
+        "--prefix",
+        default=None,
+        help="shard file prefix (default: SOURCE-ROOTNAME), so sources can share --out",
+    )
     args = parser.parse_args(argv)
+    prefix = args.prefix or "-".join(p for p in (args.source, Path(args.root).name) if p)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     overrides = [f"root={args.root}", f"source={args.source}", *args.set]
     if args.split:
@@ -379,7 +418,22 @@ def _main(argv: Sequence[str] | None = None) -> int:
     except (ConfigError, DatasetLayoutError, ShardError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    manifest = write_shards(
+    try:
+        manifest = _write(source, args, cfg, prefix)
+    except ShardError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"{'shard':<40}{'records':>10}{'MiB':>10}")
+    for f in manifest["shards"]:
+        print(f"{f['file']:<40}{f['records']:>10}{f['bytes'] / 2**20:>10.2f}")
+    print(f"{manifest['records']} records in {manifest['seconds']} s; skipped {manifest['skips']}")
+    return 0
+
+
+def _write(source, args: argparse.Namespace, cfg, prefix: str) -> dict:
+    from o2a_jax.config import to_dict
+
+    return write_shards(
         source,
         args.out,
         args.num_shards,
@@ -389,12 +443,8 @@ def _main(argv: Sequence[str] | None = None) -> int:
         rgb_codec=args.rgb_codec,
         jpeg_quality=args.jpeg_quality,
         metadata={"data_config": to_dict(cfg)},
+        prefix=prefix,
     )
-    print(f"{'shard':<32}{'records':>10}{'MiB':>10}")
-    for f in manifest["shards"]:
-        print(f"{f['file']:<32}{f['records']:>10}{f['bytes'] / 2**20:>10.2f}")
-    print(f"{manifest['records']} records in {manifest['seconds']} s; skipped {manifest['skips']}")
-    return 0
 
 
 if __name__ == "__main__":

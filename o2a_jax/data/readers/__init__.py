@@ -32,6 +32,8 @@ def open_reader(cfg: DataConfig) -> PairReader:
             pair_list=cfg.pair_list or None,
             models_dir=cfg.models_dir,
             obj_ids=cfg.obj_ids,
+            single_object_only=cfg.single_object_only,
+            min_bbox_visib=cfg.min_bbox_visib,
             seed=cfg.seed,
             **common,
         )
