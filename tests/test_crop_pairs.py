@@ -6,7 +6,7 @@ import pytest
 
 from o2a_jax.data.crop import CropJitter, crop_window, mask_bbox, nearest_indices, square_box
 from o2a_jax.data.pairs import ObjectInfo, View, make_pair_record
-from o2a_jax.data.record import validate_pair_record
+from o2a_jax.data.record import MAX_SYMMETRIES, validate_pair_record
 from o2a_jax.data.skips import QUERY_TOO_FEW_PIXELS, REF_TOO_FEW_PIXELS, SampleSkipped
 from o2a_jax.data.synthetic.config import SyntheticConfig
 from o2a_jax.data.synthetic.generator import SyntheticPairSource
@@ -189,6 +189,21 @@ def test_pair_record_symmetries_in_metres_padded():
     assert record["sym_count"] == 2
     np.testing.assert_allclose(record["sym_transforms"][1][:3, 3], [0.01, 0.0, 0.0])
     np.testing.assert_array_equal(record["sym_transforms"][2], np.eye(4))
+
+
+def test_a_tless_symmetry_set_fits_the_default_record():
+    # T-LESS objects 1-4: one discrete and one continuous symmetry = 2 x 63 transforms at the
+    # loss's step 0.05; the default padded axis (data.record.MAX_SYMMETRIES) holds them.
+    ref, query = _pair_views(np.random.default_rng(5))
+    info = {
+        "diameter": 100.0,
+        "symmetries_discrete": [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]],
+        "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}],
+    }
+    record = make_pair_record(ref, query, ObjectInfo(1, 0.1, info), crop_size=32)
+    assert record["sym_count"] == 126 == 2 * int(np.ceil(np.pi / 0.05))
+    assert record["sym_transforms"].shape == (MAX_SYMMETRIES, 4, 4) and MAX_SYMMETRIES >= 126
+    np.testing.assert_array_equal(record["sym_transforms"][126:], np.tile(np.eye(4), (2, 1, 1)))
 
 
 def test_too_few_pixels_raise_counted_skip_reasons():

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from o2a_jax.config import ConfigError
+from o2a_jax.data.record import MAX_SYMMETRIES
 from o2a_jax.data.synthetic.config import SyntheticConfig
 
 READER_NAMES = ("bop", "foundationpose", "real275")
@@ -135,7 +136,7 @@ class DataConfig:
     crop_ratio: float = 1.2
     crop_mode: Literal["train", "test"] = "train"
     roc_rule: Literal["drop", "clip"] = "drop"
-    max_symmetries: int = 64
+    max_symmetries: int = MAX_SYMMETRIES
     max_sym_disc_step: float = 0.05
     min_ref_pixels: int = 1
     min_query_pixels: int = 50

@@ -44,7 +44,7 @@ from o2a_jax.geometry.symmetry import symmetry_transforms
 
 from . import skips
 from .crop import CROP_MODES, CropJitter, bbox_window, mask_bbox
-from .record import validate_pair_record
+from .record import MAX_SYMMETRIES, validate_pair_record
 from .skips import SampleSkipped
 
 
@@ -194,7 +194,7 @@ def make_pair_record(
     crop_ratio: float = 1.2,
     crop_mode: str = "train",
     roc_rule: str = "drop",
-    max_symmetries: int = 64,
+    max_symmetries: int = MAX_SYMMETRIES,
     max_sym_disc_step: float = 0.05,
     depth_outlier_filter: float | None = None,
     min_ref_pixels: int = 1,

@@ -29,6 +29,10 @@ class FieldSpec:
 
 _F32 = np.dtype(np.float32)
 
+MAX_SYMMETRIES = 128
+"""Default length of the padded symmetry axis S: every object's set fits at step 0.05 up to one
+discrete and one continuous symmetry (2 x 63 = 126, T-LESS objects 1-4)."""
+
 PAIR_FIELDS: dict[str, FieldSpec] = {
     "ref_rgb": FieldSpec(("H", "W", 3), _F32, "reference RGB crop in [0, 1]"),
     "ref_mask": FieldSpec(("H", "W"), np.dtype(bool), "reference object pixels with valid depth"),

@@ -17,6 +17,7 @@ import numpy as np
 from ..data.pairs import make_pair_record
 from ..data.readers import BopReader, Real275Reader
 from ..data.readers.ply import read_ply
+from ..data.record import MAX_SYMMETRIES
 from ..metrics.degree_cm import nocs_symmetry
 from ..render.mesh import Mesh
 from .protocols import Protocol
@@ -28,7 +29,11 @@ MESH_DIR = "models"
 
 
 def pair_kwargs(
-    protocol: Protocol, *, crop_size: int, max_symmetries: int = 64, max_sym_disc_step: float = 0.05
+    protocol: Protocol,
+    *,
+    crop_size: int,
+    max_symmetries: int = MAX_SYMMETRIES,
+    max_sym_disc_step: float = 0.05,
 ) -> dict[str, Any]:
     """`make_pair_record` arguments of the protocol's preprocessing."""
     return {

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from o2a_jax.config import ConfigError
+from o2a_jax.data.record import MAX_SYMMETRIES
 
 
 @dataclass(frozen=True)
@@ -58,7 +59,7 @@ class SyntheticConfig:
     crop_ratio: float = 1.2
     crop_mode: Literal["train", "test"] = "train"
     roc_rule: Literal["drop", "clip"] = "drop"
-    max_symmetries: int = 64
+    max_symmetries: int = MAX_SYMMETRIES
     max_sym_disc_step: float = 0.05
     # Fraction of objects given a discrete or continuous symmetry.
     symmetric_fraction: float = 0.3
