@@ -160,7 +160,7 @@ class TorchTrainer:
         loss.backward()
         grads = {k: p.grad.detach().clone().numpy() for k, p in self.params.items()}
         self.optimizer.step()
-        return {"loss": float(loss), "lr": lr, "choices": choices, "grads": grads}
+        return {"loss": float(loss.detach()), "lr": lr, "choices": choices, "grads": grads}
 
     def state_dict(self) -> dict[str, np.ndarray]:
         return {k: v.detach().clone().numpy() for k, v in self.model.sd.items()}
