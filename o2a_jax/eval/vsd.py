@@ -61,6 +61,13 @@ def vsd_from_depths(
       delta_mm: visibility tolerance, mm.
     """
     maps = {"depth_est_m": depth_est_m, "depth_gt_m": depth_gt_m, "depth_test_m": depth_test_m}
+    for name, depth in maps.items():
+        dtype = np.asarray(depth).dtype
+        if not np.issubdtype(dtype, np.floating):
+            raise ValueError(
+                f"{name}: expected a float depth map in metres, got dtype {dtype} (convert "
+                "raw sensor values with the dataset's depth_scale first)"
+            )
     shape = np.asarray(depth_test_m).shape
     dists = {}
     for name, depth in maps.items():

@@ -20,8 +20,30 @@ from .mode import Precision, check_precision
 DEFAULT_CHUNK_ELEMENTS = 1 << 22
 
 
-def pose_batch(poses, name: str) -> tuple[np.ndarray, tuple[int, ...]]:
-    """Check poses (..., 4, 4) and return them as float64 (P, 4, 4) plus the batch shape."""
+ROTATION_TOL = 1e-4
+"""Max |R R^T - I| entry of a pose's rotation block (float32 poses round-trip well inside it)."""
+
+
+def check_rotations(R: np.ndarray, name: str) -> None:
+    """ValueError naming `name` and the first offending index unless every R (P, 3, 3) is a
+    proper rotation: orthonormal within ROTATION_TOL and det +1 (no shear, scale, reflection)."""
+    gram = np.abs(np.einsum("pij,pkj->pik", R, R) - np.eye(3)).max(axis=(1, 2))
+    det = np.linalg.det(R)
+    bad = np.flatnonzero((gram > ROTATION_TOL) | (det <= 0))
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(
+            f"{name}: pose {i} (flattened): the 3x3 block is not a proper rotation "
+            f"(max |R R^T - I| = {gram[i]:.2e}, tolerance {ROTATION_TOL:g}; det = {det[i]:.4g})"
+        )
+
+
+def pose_batch(poses, name: str, *, rigid: bool = True) -> tuple[np.ndarray, tuple[int, ...]]:
+    """Check poses (..., 4, 4) and return them as float64 (P, 4, 4) plus the batch shape.
+
+    Every pose needs the bottom row (0, 0, 0, 1); with `rigid` its 3x3 block must be a proper
+    rotation (`check_rotations`), else ValueError naming `name`.
+    """
     poses = np.asarray(poses)
     if poses.ndim < 2 or poses.shape[-2:] != (4, 4):
         raise ValueError(f"{name}: expected 4x4 poses of shape (..., 4, 4), got {poses.shape}")
@@ -31,13 +53,24 @@ def pose_batch(poses, name: str) -> tuple[np.ndarray, tuple[int, ...]]:
     if not np.all(np.isfinite(poses)):
         raise ValueError(f"{name}: expected finite poses")
     batch = poses.shape[:-2]
-    return poses.reshape((-1, 4, 4)), batch
+    flat = poses.reshape((-1, 4, 4))
+    bottom = np.abs(flat[:, 3] - [0.0, 0.0, 0.0, 1.0]).max(axis=1) if flat.size else np.zeros(0)
+    if np.any(bottom > 1e-9):
+        i = int(np.argmax(bottom > 1e-9))
+        raise ValueError(
+            f"{name}: pose {i} (flattened): bottom row {flat[i, 3].tolist()}, expected (0, 0, 0, 1)"
+        )
+    if rigid and flat.size:
+        check_rotations(flat[:, :3, :3], name)
+    return flat, batch
 
 
-def pose_pair(pose_est, pose_gt) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+def pose_pair(
+    pose_est, pose_gt, *, rigid: bool = True
+) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
     """Check an estimate / GT pose batch pair of equal shape; float64 (P, 4, 4) each + batch."""
-    est, batch = pose_batch(pose_est, "pose_est")
-    gt, batch_gt = pose_batch(pose_gt, "pose_gt")
+    est, batch = pose_batch(pose_est, "pose_est", rigid=rigid)
+    gt, batch_gt = pose_batch(pose_gt, "pose_gt", rigid=rigid)
     if batch != batch_gt:
         raise ValueError(f"pose_gt: expected the batch shape of pose_est {batch}, got {batch_gt}")
     return est, gt, batch

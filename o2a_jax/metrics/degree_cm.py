@@ -23,7 +23,7 @@ from typing import Literal, get_args
 import numpy as np
 
 from ..geometry.pose import remove_scale, rotation_error_deg, translation_error
-from .arrays import pose_pair
+from .arrays import check_rotations, pose_pair
 from .mode import MetricsMode, check_mode
 
 NocsSymmetry = Literal["none", "y_axis", "y_flip"]
@@ -85,15 +85,25 @@ def rotation_translation_errors(
     """Rotation (degrees) and translation (cm) errors, each float64 of the batch shape.
 
     Args:
-      pose_est, pose_gt: (..., 4, 4) poses, metres (any scale in the 3x3 block is removed).
+      pose_est, pose_gt: (..., 4, 4) poses, metres (a positive uniform scale in the 3x3 block is
+        removed; what remains must be a proper rotation).
       symmetry: one kind for all pairs or one per pair (flattened batch order); ignored in
         "official" mode.
       mode: "default" (NOCS symmetry handling) or "official" (plain clipped angle).
     """
     check_mode(mode)
-    est, gt, batch = pose_pair(pose_est, pose_gt)
+    est, gt, batch = pose_pair(pose_est, pose_gt, rigid=False)
     kinds = _symmetry_per_pair(symmetry, est.shape[0])
+    for name, poses in (("pose_est", est), ("pose_gt", gt)):
+        det = np.linalg.det(poses[:, :3, :3])
+        if np.any(det <= 0):
+            i = int(np.argmax(det <= 0))
+            raise ValueError(
+                f"{name}: pose {i} (flattened): det of the 3x3 block {det[i]:.4g} <= 0"
+            )
     est, gt = remove_scale(est), remove_scale(gt)
+    check_rotations(est[:, :3, :3], "pose_est")
+    check_rotations(gt[:, :3, :3], "pose_gt")
     R_est, R_gt = est[:, :3, :3], gt[:, :3, :3]
     trans_cm = CM_PER_M * translation_error(est, gt)
     if mode == "official":
