@@ -72,19 +72,13 @@ class AugmentConfig:
 
 
 @dataclass(frozen=True)
-class SourceConfig:
-    """One member of a combined training source (`DataConfig.sources`): which pairs to read.
+class SourceSelection:
+    """Which pairs a source reads (the reader and its dataset selection); the record settings
+    are DataConfig's. Fields: see DataConfig."""
 
-    Fields as DataConfig's of the same name; the record settings (crop, ROC rule, symmetries,
-    pixel minimums) are the enclosing DataConfig's, shared by every member. `name` labels the
-    member in the log (default "SOURCE:ROOT-FOLDER"). The official OO3D-9D training filters
-    are `single_object_only=true, min_bbox_visib=50` with `pairing="random_in_scene"`.
-    """
-
-    source: str
+    source: str = "synthetic"
     root: str = ""
     split: str = "train"
-    name: str = ""
     pairing: Literal["first_view", "random_in_scene", "pair_list"] = "first_view"
     pair_list: str = ""
     models_dir: str = "models_eval"
@@ -93,6 +87,18 @@ class SourceConfig:
     single_object_only: bool = False
     min_bbox_visib: int = 0
 
+
+@dataclass(frozen=True)
+class SourceConfig(SourceSelection):
+    """One member of a combined training source (`DataConfig.sources`): a `SourceSelection`
+    and a `name` for the log (default "SOURCE:ROOT-FOLDER"). The record settings (crop, ROC
+    rule, symmetries, pixel minimums) are the enclosing DataConfig's, shared by every member.
+    The official OO3D-9D training filters are `single_object_only=true, min_bbox_visib=50`
+    with `pairing="random_in_scene"`.
+    """
+
+    name: str = ""
+
     @property
     def label(self) -> str:
         folder = self.root.rstrip("/").split("/")[-1]
@@ -100,7 +106,7 @@ class SourceConfig:
 
 
 @dataclass(frozen=True)
-class DataConfig:
+class DataConfig(SourceSelection):
     """Pair source and pair-record settings.
 
     source: "synthetic" (embedded generator, `synthetic` settings), "shards" (shard files under
@@ -129,9 +135,6 @@ class DataConfig:
     so one key controls each setting for every source.
     """
 
-    source: str = "synthetic"
-    root: str = ""
-    split: str = "train"
     crop_size: int = 192
     crop_ratio: float = 1.2
     crop_mode: Literal["train", "test"] = "train"
@@ -141,13 +144,6 @@ class DataConfig:
     min_ref_pixels: int = 1
     min_query_pixels: int = 50
     depth_outlier_filter: float | None = None
-    pairing: Literal["first_view", "random_in_scene", "pair_list"] = "first_view"
-    pair_list: str = ""
-    models_dir: str = "models_eval"
-    obj_ids: tuple[int, ...] = ()
-    max_pairs: int = 0
-    single_object_only: bool = False
-    min_bbox_visib: int = 0
     sources: tuple[SourceConfig, ...] = ()
     seed: int = 0
     shuffle: bool = True
@@ -203,8 +199,7 @@ class DataConfig:
     def member(self, index: int) -> DataConfig:
         """This config with `sources[index]`'s selection in place of its own (no members)."""
         chosen = self.sources[index]
-        fields = {f.name: getattr(chosen, f.name) for f in dataclasses.fields(chosen)}
-        del fields["name"]
+        fields = {f.name: getattr(chosen, f.name) for f in dataclasses.fields(SourceSelection)}
         return dataclasses.replace(self, sources=(), **fields)
 
     def synthetic_config(self) -> SyntheticConfig:
