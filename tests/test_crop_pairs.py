@@ -402,3 +402,26 @@ def test_invalid_depth_outside_the_mask_still_raises_naming_the_view():
     bad = View(query.rgb, depth, query.mask, query.K, query.pose)
     with pytest.raises(ValueError, match="query_view.depth"):
         make_pair_record(ref, bad, ObjectInfo(1), crop_size=16)
+
+
+def test_eval_builds_every_query_with_one_pixel_as_the_official_loaders():
+    # Training drops queries under 50 pixels; evaluation must score them (the official test
+    # loaders keep every query with >= 1 pixel), so a 20-pixel query is built with the
+    # protocols' settings and only a query without any pixel is a (counted) skip.
+    from o2a_jax.eval.protocols import get_protocol
+    from o2a_jax.eval.sources import pair_kwargs
+
+    ref, query = _pair_views(np.random.default_rng(6))
+    small = np.zeros_like(query.mask)
+    small[40:44, 50:55] = True  # 20 pixels
+    tiny_query = View(query.rgb, query.depth, small, query.K, query.pose)
+    obj = ObjectInfo(1, 0.1)
+    with pytest.raises(SampleSkipped):
+        make_pair_record(ref, tiny_query, obj, crop_size=32)  # the training default: 50
+    for name in ("linemod", "ycbv", "synthetic"):
+        kwargs = pair_kwargs(get_protocol(name), crop_size=32)
+        record = make_pair_record(ref, tiny_query, obj, **kwargs)
+        assert int(record["query_mask"].sum()) > 0, name  # (the crop zooms in on the object)
+        empty = View(query.rgb, query.depth, np.zeros_like(small), query.K, query.pose)
+        with pytest.raises(SampleSkipped, match=QUERY_TOO_FEW_PIXELS):
+            make_pair_record(ref, empty, obj, **kwargs)

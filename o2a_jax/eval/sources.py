@@ -35,8 +35,12 @@ def pair_kwargs(
     max_symmetries: int = MAX_SYMMETRIES,
     max_sym_disc_step: float = 0.05,
 ) -> dict[str, Any]:
-    """`make_pair_record` arguments of the protocol's preprocessing."""
+    """`make_pair_record` arguments of the protocol's preprocessing. Every query and reference
+    with at least one object pixel with valid depth is built, as the official test loaders
+    do; a query too small to solve is then scored as a failure (`runner`), not dropped."""
     return {
+        "min_ref_pixels": 1,
+        "min_query_pixels": 1,
         "crop_size": crop_size,
         "crop_ratio": protocol.crop_ratio,
         "crop_mode": protocol.crop_mode,
