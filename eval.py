@@ -19,6 +19,7 @@ from o2a_jax import host_memory
 from o2a_jax.eval.loading import load_experiment_config
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
 from o2a_jax.eval.protocols import get_protocol, known_protocols
+from o2a_jax.eval.solver import SolverSettings
 from o2a_jax.metrics.mode import MODES
 
 
@@ -45,6 +46,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--workdir", help="output folder (default eval_out/<dataset>)")
     p.add_argument("--max-pairs", type=int, help="evaluate at most this many pairs")
     p.add_argument("--metrics-mode", default="default", choices=MODES)
+    p.add_argument(
+        "--solver",
+        choices=("official", "default"),
+        help="pose solver, independent of --metrics-mode (default: the metrics mode's own)",
+    )
     p.add_argument("--batch-size", type=int, default=8)
     return p.parse_args(argv)
 
@@ -63,6 +69,9 @@ def main(argv: list[str] | None = None) -> int:
             max_pairs=args.max_pairs,
             metrics_mode=args.metrics_mode,
             batch_size=args.batch_size,
+            solver=None
+            if args.solver is None
+            else SolverSettings(official=args.solver == "official"),
         )
         summary = evaluate(request, config=config)
     except (FileNotFoundError, ValueError) as err:

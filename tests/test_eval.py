@@ -25,6 +25,7 @@ from o2a_jax.eval.predictors import oracle_predictor
 from o2a_jax.eval.progress import ProgressBar
 from o2a_jax.eval.protocols import get_protocol, known_protocols
 from o2a_jax.eval.runner import EvalPair
+from o2a_jax.eval.solver import SolverSettings
 from o2a_jax.eval.synthetic_source import MODEL_POINTS, open_synthetic_source
 from o2a_jax.eval.vsd import vsd_from_depths
 from o2a_jax.models.config import tiny
@@ -363,3 +364,28 @@ def test_progress_bar_shows_count_rate_eta_and_counters():
     line = stream.getvalue().splitlines()[-1]
     assert line.startswith("[###########-------------] 5/11 pairs")
     assert "| 2.0 pairs/s | ETA 0:03 | invalid 1 | skipped 2 |" in line
+
+
+def test_solver_and_metrics_mode_are_chosen_independently(tmp_path):
+    # --metrics-mode official alone takes the official solver (the official pipeline);
+    # --solver overrides it either way, and the reports record both choices.
+    cfg = small_experiment(num_heldout_pairs=2)
+    cases = {
+        "both_official": (None, True),
+        "official_metrics_default_solver": (SolverSettings(official=False), False),
+    }
+    for name, (solver, want_official) in cases.items():
+        summary = evaluate(
+            _request(tmp_path, name, metrics_mode="official", solver=solver),
+            predictor=oracle_predictor,
+            synthetic_config=cfg.data.synthetic,
+        )
+        saved = json.loads((tmp_path / name / reports.RESULTS_JSON).read_text())["summary"]
+        assert summary["solver"]["official"] is want_official, name
+        assert saved["solver"]["official"] is want_official and saved["metrics_mode"] == "official"
+    default = evaluate(
+        _request(tmp_path, "default_metrics_official_solver", solver=SolverSettings(official=True)),
+        predictor=oracle_predictor,
+        synthetic_config=cfg.data.synthetic,
+    )
+    assert default["solver"]["official"] is True and default["metrics_mode"] == "default"

@@ -41,6 +41,8 @@ class EvalRequest:
     for "synthetic"); workdir: where the reports go; max_pairs: limit (None = all);
     metrics_mode: "default" | "official"; batch_size: pairs per jitted call; crop_size: crop
     side when no checkpoint config gives one; num_overlays: pose pictures written.
+    solver: the pose solver's settings, independent of `metrics_mode`; None = the solver of
+    the metrics mode (the official solver with "official" metrics, else the corrected RANSAC).
     """
 
     dataset: str = "synthetic"
@@ -53,12 +55,12 @@ class EvalRequest:
     seed: int = 0
     progress: bool = True
     num_overlays: int = 6
-    solver: SolverSettings = SolverSettings()
+    solver: SolverSettings | None = None
 
 
 def _solver_settings(request: EvalRequest) -> SolverSettings:
-    if request.metrics_mode == "official" and not request.solver.official:
-        return SolverSettings(**{**request.solver.__dict__, "official": True})
+    if request.solver is None:
+        return SolverSettings(official=request.metrics_mode == "official")
     return request.solver
 
 
