@@ -389,3 +389,43 @@ def test_solver_and_metrics_mode_are_chosen_independently(tmp_path):
         synthetic_config=cfg.data.synthetic,
     )
     assert default["solver"]["official"] is True and default["metrics_mode"] == "default"
+
+
+def test_official_mode_renders_vsd_from_the_float16_poses(monkeypatch):
+    # [O2A] the official evaluator casts poses to float16 (translation to mm in float16) before
+    # MSSD, MSPD and VSD; VSD must get those poses in official mode, the exact ones otherwise.
+    from types import SimpleNamespace
+
+    from o2a_jax.data.pairs import View
+    from o2a_jax.eval import scoring
+
+    seen = []
+    monkeypatch.setattr(
+        scoring, "vsd_error", lambda r, m, est, gt, *a: seen.append((est, gt)) or np.zeros(10)
+    )
+    rng = np.random.default_rng(0)
+    est = np.tile(np.eye(4), (2, 1, 1))
+    est[:, :3, 3] = rng.uniform(-0.1, 0.1, (2, 3)) + [0, 0, 0.712345]
+    gt = est.copy()
+    gt[:, 0, 3] += 0.0012345
+    K = np.array([[500.0, 0, 32], [0, 500, 24], [0, 0, 1]])
+    view = View(np.zeros((48, 64, 3)), np.ones((48, 64)), np.ones((48, 64), bool), K, np.eye(4))
+    group = [SimpleNamespace(query_view=view, record={"query_K_full": K, "ref_K_full": K})] * 2
+    model = scoring.ObjectModel(1, rng.uniform(-0.05, 0.05, (30, 3)), 0.1, None, mesh=object())
+    protocol = SimpleNamespace(metrics=("ar",), query_intrinsics="query")
+    for mode in ("official", "default"):
+        seen.clear()
+        scoring._ar_parts(group, est, gt, model, protocol, mode, renderer=object())
+        for row, (e, g) in enumerate(seen):
+            if mode == "official":
+                for got, exact in ((e, est[row]), (g, gt[row])):
+                    want = exact.astype(np.float16)
+                    want[:3, 3] = want[:3, 3] * np.float16(1000)
+                    want = want.astype(np.float64)
+                    want[:3, 3] /= 1000
+                    np.testing.assert_array_equal(got, want)
+                assert np.abs(e - est[row]).max() > 1e-5  # the rounding is really there
+            else:
+                np.testing.assert_array_equal(e, est[row])
+                np.testing.assert_array_equal(g, gt[row])
+        assert len(seen) == 2

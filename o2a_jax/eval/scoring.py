@@ -157,6 +157,10 @@ def _ar_parts(group, est, gt, model, protocol, mode, renderer) -> dict[str, list
     mssd = bop.mssd_error(est, gt, model.points, sym, count, mode=mode)
     mspd = bop.mspd_error(est, gt, model.points, K, sym, count, mode=mode)
     mssd_ok = bop.mssd_correct(mssd, model.diameter_m)
+    # [O2A] the official evaluator renders VSD from the float16 poses it scores MSSD / MSPD with
+    vsd_est, vsd_gt = (
+        (bop.official_pose_m(est), bop.official_pose_m(gt)) if mode == "official" else (est, gt)
+    )
     out: dict[str, list] = {"mssd_mm": [], "mspd_px": [], "vsd": [], "image_width": []}
     for key in ("ar_mssd", "ar_mspd", "ar_vsd", "ar"):
         out[key] = []
@@ -170,8 +174,8 @@ def _ar_parts(group, est, gt, model, protocol, mode, renderer) -> dict[str, list
             vsd = vsd_error(
                 renderer,
                 model.mesh,
-                est[row],
-                gt[row],
+                vsd_est[row],
+                vsd_gt[row],
                 np.asarray(o.query_view.depth, np.float64),
                 K[row],
                 model.diameter_m,

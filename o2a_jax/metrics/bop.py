@@ -85,6 +85,15 @@ def _official_pose_mm(poses: np.ndarray) -> np.ndarray:
     return half.astype(np.float64)
 
 
+def official_pose_m(poses) -> np.ndarray:
+    """The official evaluator's float16 poses (translation scaled to mm in float16), back in
+    metres as float64 (P, 4, 4): what the official code feeds MSSD, MSPD and VSD."""
+    poses = np.asarray(poses, np.float64).reshape(-1, 4, 4)
+    out = _official_pose_mm(poses)
+    out[:, :3, 3] /= MM_PER_M
+    return out
+
+
 def _pose_mm(poses: np.ndarray) -> np.ndarray:
     out = poses.copy()
     out[:, :3, 3] *= MM_PER_M
