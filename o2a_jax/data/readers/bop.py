@@ -83,21 +83,26 @@ def _floats(value: Any, n: int, what: str) -> np.ndarray:
     return arr
 
 
-def _parse_frame(scene_dir, im_key, cam, gts, infos) -> list[BopInstance]:
-    """Instances of one frame; ValueError / KeyError / TypeError on a broken entry."""
-    im_id = int(im_key)
-    K = _floats(cam["cam_K"], 9, "cam_K").reshape(3, 3)
-    depth_scale = float(cam.get("depth_scale", 1.0))
-    out = []
-    for k, gt in enumerate(gts):
-        pose = np.eye(4)
-        pose[:3, :3] = _floats(gt["cam_R_m2c"], 9, "cam_R_m2c").reshape(3, 3)
-        pose[:3, 3] = _floats(gt["cam_t_m2c"], 3, "cam_t_m2c") / 1000.0
-        bbox = None
-        if infos is not None and k < len(infos) and "bbox_visib" in infos[k]:
-            bbox = tuple(int(v) for v in infos[k]["bbox_visib"])
-        out.append(BopInstance(scene_dir, im_id, k, int(gt["obj_id"]), K, depth_scale, pose, bbox))
-    return out
+def _parse_camera(cam) -> tuple[np.ndarray, float]:
+    """(K, depth_scale) of one scene_camera.json entry; ValueError / KeyError naming the field
+    (no default: a missing depth_scale would silently rescale every depth map)."""
+    if "depth_scale" not in cam:
+        raise KeyError("depth_scale (depth units of the PNG; no default is assumed)")
+    depth_scale = float(cam["depth_scale"])
+    if not (np.isfinite(depth_scale) and depth_scale > 0):
+        raise ValueError(f"depth_scale: expected a positive number, got {cam['depth_scale']!r}")
+    return _floats(cam["cam_K"], 9, "cam_K").reshape(3, 3), depth_scale
+
+
+def _parse_instance(scene_dir, im_id, k, K, depth_scale, gt, info) -> BopInstance:
+    """One scene_gt.json annotation; ValueError / KeyError / TypeError on a broken entry."""
+    pose = np.eye(4)
+    pose[:3, :3] = _floats(gt["cam_R_m2c"], 9, "cam_R_m2c").reshape(3, 3)
+    pose[:3, 3] = _floats(gt["cam_t_m2c"], 3, "cam_t_m2c") / 1000.0
+    bbox = None
+    if info is not None and "bbox_visib" in info:
+        bbox = tuple(int(v) for v in info["bbox_visib"])
+    return BopInstance(scene_dir, im_id, k, int(gt["obj_id"]), K, depth_scale, pose, bbox)
 
 
 class BopReader(PairReader):
@@ -153,6 +158,7 @@ class BopReader(PairReader):
             for inst in self._index(single_object_only)
             if (not wanted or inst.obj_id in wanted) and self._big_enough(inst, min_bbox_visib)
         ]
+        self._check_objects()
         self._pairs = self._make_pairs(pairing, pair_list, seed)
         self._finish_index()
         log.info(
@@ -176,6 +182,7 @@ class BopReader(PairReader):
         )
         for path in candidates:
             if path.is_file():
+                self._models_info_path = path
                 try:
                     return {int(k): v for k, v in load_json(path).items()}
                 except SampleSkipped as err:
@@ -195,6 +202,9 @@ class BopReader(PairReader):
         return found
 
     def _index(self, single_object_only: bool) -> list[BopInstance]:
+        """Every annotated instance; a broken camera entry skips its frame, a broken annotation
+        only its instance, an image annotated in scene_gt.json without a camera entry is a
+        counted skip (each with file, image and field in the log)."""
         instances: list[BopInstance] = []
         for scene_dir in self._scene_dirs():
             try:
@@ -205,18 +215,50 @@ class BopReader(PairReader):
             except SampleSkipped as err:
                 self.skips.add(err.reason, err.detail)
                 continue
+            for im_key in sorted(set(gts) - set(cams), key=str):
+                self.skips.add(
+                    skips.ANNOTATION_INVALID,
+                    f"{scene_dir / 'scene_camera.json'}: no entry for image {im_key} "
+                    f"(annotated in scene_gt.json)",
+                    count=len(gts[im_key]) or 1,
+                )
             for im_key, cam in cams.items():
                 if im_key not in gts:
                     continue
                 try:
-                    frame = _parse_frame(scene_dir, im_key, cam, gts[im_key], infos.get(im_key))
+                    K, depth_scale = _parse_camera(cam)
                 except (KeyError, TypeError, ValueError) as err:
-                    self.skips.add(skips.ANNOTATION_INVALID, f"{scene_dir} frame {im_key}: {err}")
+                    where = f"{scene_dir / 'scene_camera.json'} image {im_key}"
+                    self.skips.add(skips.ANNOTATION_INVALID, f"{where}: {err}")
                     continue
-                if single_object_only and len(frame) != 1:
+                if single_object_only and len(gts[im_key]) != 1:
                     continue
-                instances.extend(frame)
+                frame_infos = infos.get(im_key) or []
+                for k, gt in enumerate(gts[im_key]):
+                    info = frame_infos[k] if k < len(frame_infos) else None
+                    try:
+                        inst = _parse_instance(scene_dir, int(im_key), k, K, depth_scale, gt, info)
+                    except (KeyError, TypeError, ValueError) as err:
+                        where = f"{scene_dir / 'scene_gt.json'} image {im_key} annotation {k}"
+                        self.skips.add(skips.ANNOTATION_INVALID, f"{where}: {err}")
+                        continue
+                    instances.append(inst)
         return instances
+
+    def _check_objects(self) -> None:
+        """DatasetLayoutError naming models_info's path and the object ids it lacks (or whose
+        diameter it lacks) among the indexed instances: no diameter is guessed."""
+        ids = sorted({inst.obj_id for inst in self.instances})
+        missing = [i for i in ids if i not in self._models_info]
+        no_diameter = [
+            i for i in ids if i in self._models_info and "diameter" not in self._models_info[i]
+        ]
+        if missing or no_diameter:
+            raise DatasetLayoutError(
+                f"{self._models_info_path}: objects {missing} have no entry"
+                + (f", objects {no_diameter} no 'diameter'" if no_diameter else "")
+                + " (needed: the diameter in mm and the symmetries of every annotated object)"
+            )
 
     @staticmethod
     def _big_enough(inst: BopInstance, min_bbox: int) -> bool:
@@ -279,8 +321,13 @@ class BopReader(PairReader):
     def object_info(self, obj_id: int) -> ObjectInfo:
         """Id, diameter (m) and models_info entry (mm) of `obj_id`."""
         entry = self._models_info.get(obj_id)
-        diameter = float(entry["diameter"]) / 1000.0 if entry and "diameter" in entry else 0.0
-        return ObjectInfo(obj_id=obj_id, diameter_m=diameter, models_info=entry)
+        if entry is None or "diameter" not in entry:
+            raise DatasetLayoutError(
+                f"{self._models_info_path}: no entry with a 'diameter' for object {obj_id}"
+            )
+        return ObjectInfo(
+            obj_id=obj_id, diameter_m=float(entry["diameter"]) / 1000.0, models_info=entry
+        )
 
     def pair_instances(self, index: int) -> tuple[BopInstance, BopInstance]:
         """(reference, query) instances of pair `index`."""
