@@ -67,6 +67,48 @@ def test_ply_reads_extra_vertex_properties_little_endian(tmp_path):
     np.testing.assert_array_equal(mesh.faces, [[0, 1, 1]])
 
 
+@pytest.mark.parametrize("order", ["<", ">"])
+def test_ply_with_per_face_texcoord_lists_reads(tmp_path, order):
+    """A textured BOP model (T-LESS / YCB-V style): faces carry `vertex_indices` and a 6-float
+    `texcoord` list; written by hand, both byte orders, and the ascii equivalent."""
+    fmt = {"<": "binary_little_endian", ">": "binary_big_endian"}[order]
+    header = (
+        f"ply\nformat {fmt} 1.0\nelement vertex 4\nproperty float x\nproperty float y\n"
+        "property float z\nelement face 2\nproperty list uchar int vertex_indices\n"
+        "property list uchar float texcoord\nend_header\n"
+    )
+    verts = np.array([[0, 0, 0], [10, 0, 0], [0, 20, 0], [0, 0, 30]], order + "f4")
+    row = np.dtype([("n", "u1"), ("v", order + "i4", (3,)), ("m", "u1"), ("t", order + "f4", (6,))])
+    faces = np.array(
+        [(3, (0, 1, 2), 6, (0, 0, 1, 0, 0, 1)), (3, (1, 2, 3), 6, (1, 1, 0, 1, 1, 0))], row
+    )
+    path = tmp_path / "textured.ply"
+    path.write_bytes(header.encode() + verts.tobytes() + faces.tobytes())
+    mesh = read_ply(path)
+    np.testing.assert_array_equal(mesh.vertices, verts.astype(np.float64))
+    np.testing.assert_array_equal(mesh.faces, [[0, 1, 2], [1, 2, 3]])
+    ascii_body = "\n".join(" ".join(map(str, v)) for v in verts.tolist())
+    ascii_body += "\n3 0 1 2 6 0 0 1 0 0 1\n3 1 2 3 6 1 1 0 1 1 0\n"
+    text = tmp_path / "textured_ascii.ply"
+    text.write_text(header.replace(fmt, "ascii") + ascii_body)
+    np.testing.assert_array_equal(read_ply(text).faces, [[0, 1, 2], [1, 2, 3]])
+
+
+def test_ply_with_mixed_polygon_faces_is_a_clear_error(tmp_path):
+    header = (
+        "ply\nformat binary_little_endian 1.0\nelement vertex 4\nproperty float x\n"
+        "property float y\nproperty float z\nelement face 2\n"
+        "property list uchar int vertex_indices\nend_header\n"
+    )
+    verts = np.zeros((4, 3), "<f4")
+    tri = np.array([(3, (0, 1, 2))], np.dtype([("n", "u1"), ("v", "<i4", (3,))]))
+    quad = np.array([(4, (0, 1, 2, 3))], np.dtype([("n", "u1"), ("v", "<i4", (4,))]))
+    path = tmp_path / "mixed.ply"
+    path.write_bytes(header.encode() + verts.tobytes() + tri.tobytes() + quad.tobytes())
+    with pytest.raises(ValueError, match=r"mixed\.ply.*vertex_indices"):
+        read_ply(path)
+
+
 # ------------------------------------------------------------------------------------- BOP
 K_BOP = [500.0, 0.0, 32.0, 0.0, 510.0, 24.0, 0.0, 0.0, 1.0]
 # (scene, im_id) -> list of (obj_id, mask box, R rotvec, t mm)

@@ -1,8 +1,10 @@
 """Minimal PLY reader (numpy): vertices and triangle faces of ascii / binary PLY files.
 
 Supports `format ascii 1.0`, `binary_little_endian 1.0` and `binary_big_endian 1.0`, any scalar
-vertex properties (x, y, z required) and a `face` element whose list property holds the vertex
-indices. BOP models are in millimetres; callers convert units.
+vertex properties (x, y, z required) and a `face` element whose list property `vertex_indices`
+(or `vertex_index`, else its first list) holds the triangles; further list properties (e.g. the
+per-face `texcoord` of textured BOP models) are read past. BOP models are in millimetres; callers
+convert units.
 """
 
 from __future__ import annotations
@@ -67,7 +69,9 @@ def _parse_header(raw: bytes, path: Path) -> tuple[str, list[_Element], int]:
 
 
 def _read_binary(data: bytes, offset: int, el: _Element, order: str, path: Path):
-    """(scalar structured array, list arrays, new offset) of one binary element."""
+    """(scalar structured array, {list name: (count, length) int64 array}, new offset) of one
+    binary element. Lists of the same length in every row are read in one numpy view; a list
+    whose length varies (faces that are not all triangles) is an error naming it."""
     scalar_dtype = np.dtype([(n, order + t) for n, t in el.scalars])
     if not el.lists:
         arr = np.frombuffer(data, scalar_dtype, el.count, offset)
@@ -78,15 +82,23 @@ def _read_binary(data: bytes, offset: int, el: _Element, order: str, path: Path)
             {n: np.zeros((0, 0), np.int64) for n, _, _ in el.lists},
             offset,
         )
-    if len(el.lists) != 1:
-        raise ValueError(f"{path}: element '{el.name}' with several list properties unsupported")
-    name, ctype, itype = el.lists[0]
-    first = np.frombuffer(data, order + ctype, 1, offset + scalar_dtype.itemsize)[0]
-    row = np.dtype([("s", scalar_dtype), ("n", order + ctype), ("v", order + itype, (int(first),))])
+    fields: list = [("s", scalar_dtype)]
+    pos = offset + scalar_dtype.itemsize
+    for i, (_, ctype, itype) in enumerate(el.lists):  # the first row's lengths fix the layout
+        length = int(np.frombuffer(data, order + ctype, 1, pos)[0])
+        fields += [(f"n{i}", order + ctype), (f"v{i}", order + itype, (length,))]
+        pos += np.dtype(order + ctype).itemsize + length * np.dtype(order + itype).itemsize
+    row = np.dtype(fields)
     arr = np.frombuffer(data, row, el.count, offset)
-    if not np.all(arr["n"] == first):
-        raise ValueError(f"{path}: element '{el.name}': only uniform list lengths are supported")
-    return arr["s"], {name: arr["v"].astype(np.int64)}, offset + el.count * row.itemsize
+    lists = {}
+    for i, (name, _, _) in enumerate(el.lists):
+        if not np.all(arr[f"n{i}"] == arr[f"n{i}"][0]):
+            raise ValueError(
+                f"{path}: element '{el.name}' list '{name}': lengths differ between rows "
+                "(only uniform lists, e.g. all-triangle faces, are supported)"
+            )
+        lists[name] = np.array(arr[f"v{i}"])  # (count, length), the file's item type
+    return arr["s"], lists, offset + el.count * row.itemsize
 
 
 def _read_ascii(lines: list[bytes], start: int, el: _Element, path: Path):
@@ -100,13 +112,18 @@ def _read_ascii(lines: list[bytes], start: int, el: _Element, path: Path):
         table = np.array([r[:n_s] for r in rows], dtype=np.float64)
         for j, (n, _) in enumerate(el.scalars):
             scalars[n] = table[:, j]
+    items: dict[str, list] = {name: [] for name, _, _ in el.lists}
+    for r in rows:
+        pos = n_s
+        for name, _, _ in el.lists:
+            count = int(r[pos])
+            items[name].append(r[pos + 1 : pos + 1 + count])
+            pos += 1 + count
     lists = {}
-    if el.lists:
-        name = el.lists[0][0]
-        items = [r[n_s + 1 : n_s + 1 + int(r[n_s])] for r in rows]
-        if len({len(x) for x in items}) > 1:
-            raise ValueError(f"{path}: element '{el.name}': only uniform list lengths supported")
-        lists[name] = np.array(items, dtype=np.int64)
+    for name, values in items.items():
+        if len({len(x) for x in values}) > 1:
+            raise ValueError(f"{path}: element '{el.name}' list '{name}': lengths differ")
+        lists[name] = np.array(values, dtype=np.float64)  # _collect casts the vertex indices
     return scalars, lists, start + el.count
 
 
@@ -143,7 +160,10 @@ def _collect(el, scalars, lists, vertex, faces):
     if el.name == "vertex":
         return scalars, faces
     if el.name == "face" and lists:
-        return vertex, next(iter(lists.values()))
+        for name in ("vertex_indices", "vertex_index"):
+            if name in lists:
+                return vertex, lists[name].astype(np.int64)
+        return vertex, next(iter(lists.values())).astype(np.int64)
     return vertex, faces
 
 
