@@ -52,6 +52,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="pose solver, independent of --metrics-mode (default: the metrics mode's own)",
     )
     p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument(
+        "--all-targets",
+        action="store_true",
+        help="every annotated instance, even where test_targets_bop19.json lists the targets",
+    )
     return p.parse_args(argv)
 
 
@@ -69,6 +74,7 @@ def main(argv: list[str] | None = None) -> int:
             max_pairs=args.max_pairs,
             metrics_mode=args.metrics_mode,
             batch_size=args.batch_size,
+            all_targets=args.all_targets,
             solver=None
             if args.solver is None
             else SolverSettings(official=args.solver == "official"),

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..data.skips import SkipCounter
 from ..metrics.mode import check_mode
 from ..models.inference_layout import inference_variables
 from ..render.rasterizer import NumpyRasterizer
@@ -43,6 +44,8 @@ class EvalRequest:
     side when no checkpoint config gives one; num_overlays: pose pictures written.
     solver: the pose solver's settings, independent of `metrics_mode`; None = the solver of
     the metrics mode (the official solver with "official" metrics, else the corrected RANSAC).
+    all_targets: evaluate every annotated instance even where the dataset lists its BOP
+    targets (`test_targets_bop19.json`).
     """
 
     dataset: str = "synthetic"
@@ -56,6 +59,7 @@ class EvalRequest:
     progress: bool = True
     num_overlays: int = 6
     solver: SolverSettings | None = None
+    all_targets: bool = False
 
 
 def _solver_settings(request: EvalRequest) -> SolverSettings:
@@ -149,7 +153,12 @@ def evaluate(
         "steady_pairs_per_s": run.pairs_per_s,
         "num_invalid_runner": run.num_invalid,
     }
-    summary = scoring.summarize(results, protocol, mode, skips=run.skips, extra=extra)
+    skips = dict(run.skips)
+    index_skips = getattr(source, "skips", None)  # found while indexing the dataset
+    if isinstance(index_skips, SkipCounter) and index_skips.total:
+        for reason, count in index_skips.as_dict().items():
+            skips[f"index: {reason}"] = skips.get(f"index: {reason}", 0) + count
+    summary = scoring.summarize(results, protocol, mode, skips=skips, extra=extra)
     table = scoring.summary_table(results, protocol, mode)
     files = reports.write_reports(
         request.workdir,
@@ -176,5 +185,7 @@ def _open_source(protocol: Protocol, request: EvalRequest, experiment, synthetic
         raise ValueError(f"--data-root: required for dataset {protocol.name!r}")
     crop = experiment.data.crop_size if experiment is not None else 192
     kwargs = pair_kwargs(protocol, crop_size=crop)
-    source, models = open_dataset_source(protocol, Path(request.data_root), record_kwargs=kwargs)
+    source, models = open_dataset_source(
+        protocol, Path(request.data_root), record_kwargs=kwargs, all_targets=request.all_targets
+    )
     return source, models, crop

@@ -8,6 +8,8 @@ object id (model points, diameter, models_info, mesh). Records are built by
 
 from __future__ import annotations
 
+import json
+import logging
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -18,6 +20,7 @@ from ..data.pairs import make_pair_record
 from ..data.readers import BopReader, Real275Reader
 from ..data.readers.ply import read_ply
 from ..data.record import MAX_SYMMETRIES
+from ..data.skips import SkipCounter
 from ..metrics.degree_cm import nocs_symmetry
 from ..render.mesh import Mesh
 from .protocols import Protocol
@@ -26,6 +29,11 @@ from .scoring import ObjectModel
 
 MESH_DIR = "models"
 """BOP folder with the meshes rendered for VSD (models_eval holds the resampled points)."""
+
+log = logging.getLogger(__name__)
+
+TARGETS_FILE = "test_targets_bop19.json"
+MISSING_TARGET = "listed_target_without_pair"
 
 
 def pair_kwargs(
@@ -63,13 +71,45 @@ class BopEvalSource:
     `reference_query` False drops the pairs whose query is the reference image itself.
     """
 
-    def __init__(self, reader: BopReader, *, reference_query: bool, tracking: bool) -> None:
+    def __init__(
+        self,
+        reader: BopReader,
+        *,
+        reference_query: bool,
+        tracking: bool,
+        targets: Mapping[tuple[int, int, int], int] | None = None,
+    ) -> None:
         self.reader = reader
         self.tracking = tracking
+        self.skips = SkipCounter({**reader.skips.as_dict()})
         self.indices = [
             i for i in range(len(reader))
             if reference_query or reader.pair_instances(i)[0] != reader.pair_instances(i)[1]
         ]  # fmt: skip
+        if targets is not None:
+            self.indices = self._restrict(targets)
+
+    def _restrict(self, targets: Mapping[tuple[int, int, int], int]) -> list[int]:
+        """The pairs whose query is a listed target ((scene, image, object) -> instance count:
+        the first `inst_count` instances of that object in that image); listed instances
+        without a pair are counted skips (`MISSING_TARGET`)."""
+        kept, used = [], dict.fromkeys(targets, 0)
+        for i in self.indices:
+            q = self.reader.pair_instances(i)[1]
+            key = (_scene_number(q.scene_dir), q.im_id, q.obj_id)
+            if key in used and used[key] < targets[key]:
+                used[key] += 1
+                kept.append(i)
+        missing = sum(targets[k] - n for k, n in used.items())
+        if missing:
+            first = next(k for k, n in used.items() if n < targets[k])
+            self.skips.add(
+                MISSING_TARGET,
+                f"{missing} listed target instance(s) without a pair, e.g. scene {first[0]} "
+                f"image {first[1]} object {first[2]}",
+                count=missing,
+            )
+        return kept
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -169,11 +209,38 @@ def _find_pair_list(root: Path) -> Path:
     return found[0]
 
 
+def read_bop_targets(path: Path) -> dict[tuple[int, int, int], int]:
+    """{(scene_id, im_id, obj_id): inst_count} of a BOP `test_targets_bop19.json`; ValueError
+    naming the file, entry and field on anything else."""
+    try:
+        entries = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: unreadable BOP target list ({err})") from err
+    if not isinstance(entries, list):
+        raise ValueError(f"{path}: expected a list of targets, got {type(entries).__name__}")
+    out: dict[tuple[int, int, int], int] = {}
+    for i, entry in enumerate(entries):
+        try:
+            key = (int(entry["scene_id"]), int(entry["im_id"]), int(entry["obj_id"]))
+            out[key] = out.get(key, 0) + int(entry["inst_count"])
+        except (KeyError, TypeError, ValueError) as err:
+            raise ValueError(
+                f"{path}: entry {i}: expected scene_id, im_id, obj_id, inst_count ({err!r})"
+            ) from err
+    return out
+
+
 def open_dataset_source(
-    protocol: Protocol, data_root: str | Path, *, record_kwargs: Mapping[str, Any]
+    protocol: Protocol,
+    data_root: str | Path,
+    *,
+    record_kwargs: Mapping[str, Any],
+    all_targets: bool = False,
 ):
     """(source, object models) of a dataset protocol under `data_root`.
 
+    BOP layouts: when `<data_root>/test_targets_bop19.json` exists the queries are its targets
+    (the BOP challenge's test set), unless `all_targets` (every annotated instance).
     Raises FileNotFoundError / `DatasetLayoutError` (a ValueError) naming what is missing.
     """
     root = Path(data_root)
@@ -192,7 +259,18 @@ def open_dataset_source(
             obj_ids=tuple(protocol.objects),
             pair_kwargs=record_kwargs,
         )
-        source = BopEvalSource(
-            reader, reference_query=protocol.include_reference_query, tracking=protocol.tracking
+        target_file = root / TARGETS_FILE
+        targets = (
+            None if all_targets or not target_file.is_file() else read_bop_targets(target_file)
         )
+        source = BopEvalSource(
+            reader,
+            reference_query=protocol.include_reference_query,
+            tracking=protocol.tracking,
+            targets=targets,
+        )
+        if targets is not None:
+            log.info(
+                "%s: %d listed targets, %d pairs", target_file, sum(targets.values()), len(source)
+            )
     return source, source.object_models()
