@@ -16,6 +16,7 @@ import logging
 import sys
 
 from o2a_jax import host_memory
+from o2a_jax.eval.failures import UNSCORABLE_POLICIES
 from o2a_jax.eval.loading import load_experiment_config
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
 from o2a_jax.eval.protocols import get_protocol, known_protocols
@@ -51,6 +52,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         choices=("official", "default"),
         help="pose solver, independent of --metrics-mode (default: the metrics mode's own)",
     )
+    p.add_argument(
+        "--unscorable",
+        choices=UNSCORABLE_POLICIES,
+        help="an unsolvable query: 'failure' in every metric, or 'official' (scored with the "
+        "fallback pose T_ref, as the official code does); default: the metrics mode's own",
+    )
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument(
         "--all-targets",
@@ -75,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             metrics_mode=args.metrics_mode,
             batch_size=args.batch_size,
             all_targets=args.all_targets,
+            unscorable=args.unscorable,
             solver=None
             if args.solver is None
             else SolverSettings(official=args.solver == "official"),

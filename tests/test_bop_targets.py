@@ -1,18 +1,22 @@
-"""BOP target lists and index skips in the eval reports (issue 17 items 1 and 5).
+"""Every BOP target counts in the eval reports (issue 17 items 1 and 5).
 
 Protects: a `test_targets_bop19.json` at the data root restricts the queries to its targets
-(inst_count instances of the object in that image), `--all-targets` evaluates every instance,
-a listed target without a pair and the frames the reader skipped while indexing are counted in
-results.json's `skipped_by_reason` (prefixed "index: "), and a malformed target list is an
-error naming the file and entry. The BOP folder is the hand-written one of test_readers.
+(inst_count instances of the object in that image), `--all-targets` evaluates every instance;
+a listed target without a pair, an instance whose annotation the reader dropped, and a query
+without object pixels are failure rows (an error in every metric, counted by reason in
+results.json and report.md), a 20-pixel query is scored, and the recall is over all targets;
+a malformed target list is an error naming the file and entry. The BOP folder is the
+hand-written one of test_readers.
 """
 
 from __future__ import annotations
 
 import json
 
+import cv2
+import numpy as np
 import pytest
-from test_readers import _write_bop
+from test_readers import _box_mask, _write_bop
 
 from o2a_jax.eval import reports
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
@@ -65,13 +69,52 @@ def test_index_skips_and_missing_targets_reach_the_report(tmp_path):
         batch_size=2, progress=False, num_overlays=0,
     )  # fmt: skip
     summary = evaluate(request, predictor=oracle_predictor)
-    saved = json.loads((tmp_path / "out" / reports.RESULTS_JSON).read_text())["summary"]
-    assert summary["num_pairs"] == 2
-    assert saved["skipped_by_reason"] == {
-        f"index: {MISSING_TARGET}": 1,
+    saved = json.loads((tmp_path / "out" / reports.RESULTS_JSON).read_text())
+    assert summary["num_pairs"] == 3 and summary["num_scored"] == 2  # 3 listed instances
+    assert saved["summary"]["failed_by_reason"] == {f"index: {MISSING_TARGET}": 1}
+    assert saved["summary"]["index_skips"] == {MISSING_TARGET: 1, "annotation_invalid": 1}
+    failed = [p for p in saved["pairs"] if not p["scored"]]
+    assert [(p["scene_id"], p["im_id"], p["obj_id"]) for p in failed] == [(2, 1, 2)]
+    assert "left out while indexing" in (tmp_path / "out" / reports.REPORT_MD).read_text()
+
+
+def test_small_and_empty_queries_count_and_recall_is_over_all_targets(tmp_path):
+    root = _write_bop(tmp_path / "lm")  # scene 2 frame 5 (object 2): broken camera entry
+    masks = root / "test" / "000001" / "mask_visib"
+    cv2.imwrite(str(masks / "000007_000000.png"), _box_mask(6, 8, 10, 13))  # 20 pixels
+    cv2.imwrite(str(masks / "000003_000001.png"), _box_mask(0, 0, 0, 0))  # no pixel
+    request = EvalRequest(
+        dataset="linemod", data_root=str(root), workdir=str(tmp_path / "out"),
+        batch_size=2, progress=False, num_overlays=0,
+    )  # fmt: skip
+    summary = evaluate(request, predictor=oracle_predictor)
+    saved = json.loads((tmp_path / "out" / reports.RESULTS_JSON).read_text())
+    pairs = {(p["scene_id"], p["im_id"], p["obj_id"]): p for p in saved["pairs"]}
+    # six annotated instances with a pair + the instance of the broken frame
+    assert len(pairs) == summary["num_pairs"] == 7
+    small, empty, broken = pairs[(1, 7, 1)], pairs[(1, 3, 1)], pairs[(2, 5, 2)]
+    assert (cv2.imread(str(masks / "000007_000000.png"), 0) > 0).sum() == 20
+    assert small["scored"] and small["valid"] and small["add_01d_correct"] == 1
+    assert not empty["scored"] and empty["failure"] == "query_too_few_pixels"
+    assert not broken["scored"] and broken["failure"] == "index: annotation_invalid"
+    assert "scene_camera.json" in broken["failure_detail"]
+    assert summary["failed_by_reason"] == {
         "index: annotation_invalid": 1,
+        "query_too_few_pixels": 1,
     }
-    assert saved["num_skipped"] == 2
+    rows = {r["label"]: r for r in saved["summary"]["table"]["rows"]}
+    protocol = get_protocol("linemod")
+    for obj_id in (1, 2):
+        mine = [p for p in pairs.values() if p["obj_id"] == obj_id]
+        row = rows[protocol.object_name(obj_id)]
+        assert row["count"] == len(mine) == (3 if obj_id == 1 else 4)
+        expected = np.mean([p["scored"] and p["add_01d_correct"] for p in mine])
+        assert row["values"]["ADD(S)-0.1d"] == pytest.approx(expected)
+    # the oracle solves every scored target exactly: recall = scored / all targets
+    assert rows[protocol.object_name(1)]["values"]["ADD(S)-0.1d"] == pytest.approx(2 / 3)
+    assert rows[protocol.object_name(2)]["values"]["ADD(S)-0.1d"] == pytest.approx(3 / 4)
+    report = (tmp_path / "out" / reports.REPORT_MD).read_text()
+    assert "targets: 7" in report and "query_too_few_pixels 1" in report
 
 
 def test_a_malformed_target_list_names_the_file_and_entry(tmp_path):

@@ -8,6 +8,7 @@ import dataclasses
 import importlib.util
 import io
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,7 @@ from o2a_jax.config import to_dict
 from o2a_jax.data.skips import SampleSkipped
 from o2a_jax.data.synthetic.bop_export import write_bop_dataset
 from o2a_jax.data.synthetic.generator import SyntheticPairSource
-from o2a_jax.eval import reports
+from o2a_jax.eval import reports, scoring
 from o2a_jax.eval.loading import load_model, random_variables
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
 from o2a_jax.eval.predictors import oracle_predictor
@@ -74,6 +75,9 @@ class Unsolvable:
     def __len__(self) -> int:
         return len(self.source)
 
+    def meta(self, index: int):
+        return self.source.meta(index)
+
     def __getitem__(self, index: int) -> EvalPair:
         pair = self.source[index]
         if index != self.bad:
@@ -125,7 +129,7 @@ def test_oracle_roc_gives_exact_poses_through_crop_solver_metrics_and_reports(tm
     assert "Metric mode: `default`" in (out / reports.REPORT_MD).read_text()
 
 
-def test_unsolvable_query_is_marked_invalid_counted_and_skips_are_counted(tmp_path):
+def test_unsolvable_and_unbuildable_queries_are_failures_in_every_metric(tmp_path):
     cfg = small_experiment(num_heldout_pairs=6)
     protocol = get_protocol("synthetic")
     source, models = open_synthetic_source(protocol, cfg.data.synthetic)
@@ -133,15 +137,63 @@ def test_unsolvable_query_is_marked_invalid_counted_and_skips_are_counted(tmp_pa
     summary = evaluate(
         _request(tmp_path, "invalid"), predictor=oracle_predictor, source=(defective, models)
     )
-    pairs = json.loads((tmp_path / "invalid" / reports.RESULTS_JSON).read_text())["pairs"]
-    assert summary["num_pairs"] == 5 and summary["num_skipped"] == 1
-    assert summary["skipped_by_reason"] == {"query_too_few_pixels": 1}
+    data = json.loads((tmp_path / "invalid" / reports.RESULTS_JSON).read_text())
+    pairs = data["pairs"]
+    # every target stays: 4 scored, the unsolvable one and the unbuildable one failed
+    assert [p["index"] for p in pairs] == list(range(6))
+    assert summary["num_pairs"] == 6 and summary["num_scored"] == 4
+    assert summary["failed_by_reason"] == {"query_too_few_pixels": 1, "solver_failed": 1}
+    assert summary["num_failed"] == 2 and summary["num_invalid"] == 1
+    assert summary["unscorable"] == "failure"
+    bad = next(p for p in pairs if p["index"] == 1)
+    assert not bad["scored"] and not bad["valid"] and bad["num_points"] == 3
+    assert np.allclose(bad["pred_rel_pose"], np.eye(4))  # the fallback pose, kept for reference
+    skipped = next(p for p in pairs if p["index"] == 4)
+    assert skipped["failure"] == "query_too_few_pixels" and skipped["pred_pose"] is None
+    assert skipped["obj_id"] == source.meta(4).obj_id
+    for p in (bad, skipped):  # an error in every metric; null (not Infinity) in the JSON
+        assert p["add_01d_correct"] == 0 and p["add_m"] is None and p["adds_m"] is None
+        assert all(p[k] == 0 for k in p if re.fullmatch(r"\d+deg\d+cm", k))
+    assert all(p["scored"] and p["add_01d_correct"] == 1 for p in pairs if p["index"] not in (1, 4))
+    table = data["summary"]["table"]
+    for row in table["rows"]:  # per object: recall over all its targets, failures included
+        mine = [p for p in pairs if reports_label(protocol, p["obj_id"]) == row["label"]]
+        assert row["count"] == len(mine)
+        assert row["values"]["ADD(S)-0.1d"] == pytest.approx(
+            np.mean([p["add_01d_correct"] for p in mine])
+        )
+        adds = [np.inf if p["adds_m"] is None else p["adds_m"] for p in mine]
+        assert row["values"]["ADD-S AUC"] == pytest.approx(vocap_ref(adds), abs=1e-12)
+    csv_rows = list(
+        csv.DictReader(io.StringIO((tmp_path / "invalid" / reports.BOP_CSV).read_text()))
+    )
+    assert len(csv_rows) == 4  # a failed target has no estimate in the BOP results
+    report = (tmp_path / "invalid" / reports.REPORT_MD).read_text()
+    assert "failed 2" in report and "solver_failed 1" in report
+    assert "query_too_few_pixels 1" in report
+
+    # the official handling: the unsolvable query is scored with T_ref, as the official code does
+    summary = evaluate(
+        _request(tmp_path, "official", unscorable="official"),
+        predictor=oracle_predictor,
+        source=(defective, models),
+    )
+    pairs = json.loads((tmp_path / "official" / reports.RESULTS_JSON).read_text())["pairs"]
+    assert summary["num_scored"] == 5 and summary["failed_by_reason"] == {"query_too_few_pixels": 1}
     assert summary["num_invalid"] == 1
     bad = next(p for p in pairs if p["index"] == 1)
-    assert not bad["valid"] and bad["num_points"] == 3 and bad["inlier_ratio"] == 0.0
-    # the official fallback: identity relative pose, so the prediction is the reference pose
-    assert np.allclose(bad["pred_rel_pose"], np.eye(4))
-    assert all(p["valid"] and p["add_01d_correct"] == 1 for p in pairs if p["index"] != 1)
+    assert bad["scored"] and not bad["valid"] and np.allclose(bad["pred_rel_pose"], np.eye(4))
+    assert bad["add_m"] == pytest.approx(
+        add_ref(bad["pred_pose"], bad["gt_pose"], _points(models, bad))
+    )
+
+
+def reports_label(protocol, obj_id: int) -> str:
+    return protocol.object_name(obj_id)
+
+
+def _points(models, pair) -> np.ndarray:
+    return models[pair["obj_id"]].points
 
 
 def test_eval_cli_on_tiny_checkpoint_writes_every_file_and_its_numbers_recompute(tmp_path):
@@ -353,6 +405,15 @@ def test_linemod_protocol_on_a_bop_folder_with_the_oracle_quotes_the_paper(tmp_p
     header = next(line for line in report.splitlines() if line.startswith("| method |"))
     names = {get_protocol("linemod").object_name(p["obj_id"]) for p in pairs}
     assert all(name in header for name in names)
+    # our row says which metrics it used; beside the paper's numbers a default-mode row is
+    # labelled as not like for like, an official-mode row as the same rules
+    assert "| o2a-jax (this run, default metrics) |" in report
+    assert reports.PAPER_COMPARISON_NOTE["default"] in report
+    official = scoring.summary_table(pairs, get_protocol("linemod"), "official")
+    text = reports.markdown_report(summary, official, get_protocol("linemod"))
+    assert "| o2a-jax (this run, official metrics) |" in text
+    assert reports.PAPER_COMPARISON_NOTE["official"] in text
+    assert reports.PAPER_COMPARISON_NOTE["default"] not in text
 
 
 def test_progress_bar_shows_count_rate_eta_and_counters():

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from o2a_jax.data.readers.ply import read_ply, write_ply
 from o2a_jax.data.readers.real275 import REAL275_K
 from o2a_jax.data.synthetic.bop_export import write_bop_dataset
 from o2a_jax.data.synthetic.generator import SyntheticPairSource
@@ -148,6 +149,7 @@ def write_real275(heldout: SyntheticPairSource, root: Path) -> list[str]:
         np.savetxt(
             root / "obj_models/real_test" / f"{name}_vertices.txt", _vertices(heldout, obj_id)
         )
+        _write_obj(root / "obj_models/real_test" / f"{name}.obj", heldout.object_model(obj_id))
     rng = np.random.default_rng(7)
     base = {o: _random_rotation(rng) for o in order}
     meshes = [heldout.object_model(o) for o in order]
@@ -233,6 +235,14 @@ def rotated_oracle(variables, batch):
     return jnp.stack(turned + [roc[..., 2]], axis=-1) + 0.5
 
 
+def _write_obj(path: Path, mesh) -> None:
+    """The NOCS-style OBJ of `mesh` (metres): `v` lines, then `f` lines with 1-based `i/t/n`
+    references (texture and normal indices are read past)."""
+    lines = [f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in np.asarray(mesh.vertices, np.float64)]
+    lines += [f"f {a + 1}/1/1 {b + 1}/1/1 {c + 1}/1/1" for a, b, c in np.asarray(mesh.faces)]
+    path.write_text("# test model\n" + "\n".join(lines) + "\n")
+
+
 def _vertices(heldout: SyntheticPairSource, obj_id: int) -> np.ndarray:
     return np.asarray(heldout.object_model(obj_id).vertices, np.float64)
 
@@ -258,7 +268,7 @@ def _read_outputs(out: Path, summary: dict) -> tuple[list[dict], dict[str, dict]
     overlays = list((out / reports.OVERLAY_DIR).glob("*.png"))
     assert len(overlays) == min(2, len(pairs))
     assert data["summary"]["num_pairs"] == summary["num_pairs"] == len(pairs)
-    assert data["summary"]["num_invalid"] == 0 and data["summary"]["num_skipped"] == 0
+    assert data["summary"]["num_invalid"] == 0 and data["summary"]["num_failed"] == 0
     with open(out / reports.BOP_CSV) as f:
         rows = list(csv.DictReader(f))
     assert [(int(r["scene_id"]), int(r["im_id"]), int(r["obj_id"])) for r in rows] == [
@@ -363,6 +373,9 @@ def _check_ar(pairs, by_label, *, points, diameters, K_of, width: int, vsd: bool
     for column, field in columns.items():
         expected = np.mean([np.mean([p[field] for p in g]) for g in per_obj.values()])
         assert mean[column] == pytest.approx(expected, abs=1e-12)
+        # the paper's mean for Real275 / TYO-L: over all pairs
+        pooled = by_label["pooled"]["values"][column]
+        assert pooled == pytest.approx(np.mean([p[field] for p in pairs]), abs=1e-12)
     recall = [
         np.mean([add_ref(p["pred_pose"], p["gt_pose"], points[o]) <= 0.1 * diameters[o] for p in g])
         for o, g in per_obj.items()
@@ -371,9 +384,11 @@ def _check_ar(pairs, by_label, *, points, diameters, K_of, width: int, vsd: bool
 
 
 def _check_report_ar_row(report: str, by_label: dict, paper: tuple[float, float]) -> None:
-    mean = by_label["mean"]["values"]
-    ours = f"| o2a-jax (this run) | {100 * mean['AR']:.1f} | {100 * mean['ADD(S)-0.1d']:.1f} |"
+    mean = by_label["pooled"]["values"]  # the paper's mean is over its pairs
+    label = "o2a-jax (this run, default metrics)"  # these protocol tests run the default mode
+    ours = f"| {label} | {100 * mean['AR']:.1f} | {100 * mean['ADD(S)-0.1d']:.1f} |"
     assert ours in report.splitlines()
+    assert "not a like-for-like comparison" in report
     assert f"| One2Any (paper) | {paper[0]:.1f} | {paper[1]:.1f} |" in report.splitlines()
 
 
@@ -551,7 +566,7 @@ def test_real275_pair_list_is_evaluated_cross_scene_with_ar_and_add_recomputed(
     _check_pose_errors(pairs, points, rotated=True)
     _check_ar(
         pairs, by_label, points=points, diameters=diameters, K_of=lambda p: REAL275_K, width=640,
-        vsd=False,
+        vsd=True,
     )  # fmt: skip
     mean = by_label["mean"]["values"]
     assert 0.0 < mean["AR"] < 1.0
@@ -605,3 +620,15 @@ def test_tyol_same_scene_pair_list_with_vsd_in_the_ar_recomputed(experiment, hel
     )  # fmt: skip
     assert 0.0 < by_label["mean"]["values"]["AR"] < 1.0
     _check_report_ar_row(report, by_label, (42.0, 34.6))
+
+    # VSD renders models/ in default mode, models_eval/ in official mode (the official evaluator)
+    protocol = get_protocol("tyol")
+    for o in points:
+        ply = read_ply(root / "models_eval" / f"obj_{o:06d}.ply")
+        write_ply(root / "models_eval" / f"obj_{o:06d}.ply", 2.0 * ply.vertices, ply.faces)
+    kw = pair_kwargs(protocol, crop_size=16)
+    for mode, folder in (("default", "models"), ("official", "models_eval")):
+        _, models = open_dataset_source(protocol, root, record_kwargs=kw, metrics_mode=mode)
+        for o, model in models.items():
+            want = read_ply(root / folder / f"obj_{o:06d}.ply").vertices / 1000.0
+            np.testing.assert_allclose(model.mesh.vertices, want, rtol=1e-6, err_msg=mode)

@@ -11,6 +11,7 @@ from o2a_jax.data import skips
 from o2a_jax.data.config import READER_NAMES, DataConfig
 from o2a_jax.data.readers import READERS, BopReader, DatasetLayoutError, open_reader
 from o2a_jax.data.readers.foundationpose import FoundationPoseReader
+from o2a_jax.data.readers.obj import read_obj
 from o2a_jax.data.readers.ply import read_ply, write_ply
 from o2a_jax.data.readers.real275 import REAL275_K, Real275Reader
 from o2a_jax.data.record import validate_pair_record
@@ -107,6 +108,27 @@ def test_ply_with_mixed_polygon_faces_is_a_clear_error(tmp_path):
     path.write_bytes(header.encode() + verts.tobytes() + tri.tobytes() + quad.tobytes())
     with pytest.raises(ValueError, match=r"mixed\.ply.*vertex_indices"):
         read_ply(path)
+
+
+def test_obj_faces_are_zero_based_fans_with_every_reference_form(tmp_path):
+    """A hand-written OBJ (the NOCS / Real275 mesh format): 1-based `i`, `i/t`, `i//n`,
+    `i/t/n` and negative references, a quad split into a fan; normals and groups read past."""
+    path = tmp_path / "model.obj"
+    path.write_text(
+        "# quad and triangle\no model\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvn 0 0 1\n"
+        "vt 0 0\nf 1/1/1 2/1/1 3//1 4\nv 0 0 2\nf -1 1/1 2\n"
+    )
+    mesh = read_obj(path)
+    np.testing.assert_array_equal(mesh.vertices[4], [0, 0, 2])
+    np.testing.assert_array_equal(mesh.faces, [[0, 1, 2], [0, 2, 3], [4, 0, 1]])
+    bad = tmp_path / "bad.obj"
+    bad.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 4\n")
+    with pytest.raises(ValueError, match=r"bad\.obj: line 4: face reference '4' outside the 3"):
+        read_obj(bad)
+    empty = tmp_path / "points.obj"
+    empty.write_text("v 0 0 0\n")
+    with pytest.raises(ValueError, match=r"points\.obj: no faces"):
+        read_obj(empty)
 
 
 # ------------------------------------------------------------------------------------- BOP

@@ -61,12 +61,12 @@ def _table_reference(pairs: list[dict]) -> dict[str, dict[str, float]]:
 
     def entries(group: list[dict]) -> dict[str, float]:
         row = {
-            "ADD(S)-0.1d": np.mean([p["adds_01d_m"] <= 0.1 * p["diameter_m"] for p in group]),
-            "ADD AUC": vocap_ref([p["add_m"] for p in group]),
-            "ADD-S AUC": vocap_ref([p["adds_m"] for p in group]),
+            "ADD(S)-0.1d": np.mean([_err(p, "adds_01d_m") <= 0.1 * p["diameter_m"] for p in group]),
+            "ADD AUC": vocap_ref([_err(p, "add_m") for p in group]),
+            "ADD-S AUC": vocap_ref([_err(p, "adds_m") for p in group]),
         }
         for n, m in DEGREE_CM:
-            hits = [p["rot_deg"] <= n and p["trans_cm"] <= m for p in group]
+            hits = [_err(p, "rot_deg") <= n and _err(p, "trans_cm") <= m for p in group]
             row[f"{n}°{m} cm"] = np.mean(hits)
         for column in ("AR", "AR_MSSD", "AR_MSPD", "AR_VSD"):
             row[column] = np.mean([p[column.lower()] for p in group])
@@ -82,8 +82,20 @@ def _table_reference(pairs: list[dict]) -> dict[str, dict[str, float]]:
     return table
 
 
+def _err(p: dict, key: str) -> float:
+    """An error of results.json; a failed target's errors are null there (+inf)."""
+    return np.inf if p[key] is None else p[key]
+
+
 def _check_pair(p: dict, points: np.ndarray) -> None:
-    """One pair's errors recomputed from its poses, and its AR parts from its errors."""
+    """One pair's errors recomputed from its poses, and its AR parts from its errors; a failed
+    target (the solver found no pose) is an error in every metric."""
+    if not p["scored"]:
+        assert not p["valid"] and p["failure"] == "solver_failed"
+        assert all(p[k] is None for k in ("add_m", "adds_m", "adds_01d_m", "rot_deg", "trans_cm"))
+        assert p["add_01d_correct"] == 0 and p["ar"] == p["ar_vsd"] == 0.0
+        assert all(p[f"{n}deg{m}cm"] == 0 for n, m in DEGREE_CM)
+        return
     pred, gt = np.asarray(p["pred_pose"]), np.asarray(p["gt_pose"])
     assert p["add_m"] == pytest.approx(add_ref(pred, gt, points), rel=1e-4, abs=1e-7)
     assert p["adds_m"] == pytest.approx(adds_ref(pred, gt, points), rel=1e-4, abs=1e-7)
@@ -151,8 +163,12 @@ def test_train_py_checkpoint_evaluated_by_eval_py_writes_every_file_and_numbers_
     summary, pairs = data["summary"], data["pairs"]
     assert summary["dataset"] == "synthetic" and summary["model"] == "One2Any"
     assert summary["step"] == STEPS and str(work) in summary["checkpoint"]
-    assert summary["num_pairs"] == len(pairs) == MAX_PAIRS and summary["num_skipped"] == 0
+    assert summary["num_pairs"] == len(pairs) == MAX_PAIRS
     assert summary["num_invalid"] == sum(not p["valid"] for p in pairs)
+    assert summary["num_scored"] == sum(p["scored"] for p in pairs)
+    assert summary["failed_by_reason"] == (
+        {"solver_failed": summary["num_invalid"]} if summary["num_invalid"] else {}
+    )
 
     # The held-out objects of the run's own config, never seen in training.
     config = from_dict(ExperimentConfig, json.loads((work / "config.json").read_text()))
@@ -182,8 +198,9 @@ def test_train_py_checkpoint_evaluated_by_eval_py_writes_every_file_and_numbers_
 
     with open(out / reports.BOP_CSV) as f:
         csv_rows = list(csv.DictReader(f))
-    assert len(csv_rows) == len(pairs)
-    for row, p in zip(csv_rows, pairs, strict=True):
+    scored = [p for p in pairs if p["scored"]]
+    assert len(csv_rows) == len(scored)
+    for row, p in zip(csv_rows, scored, strict=True):
         R = np.array(row["R"].split(), float).reshape(3, 3)
         t = np.array(row["t"].split(), float)
         assert np.allclose(R, np.asarray(p["pred_pose"])[:3, :3], atol=1e-6)

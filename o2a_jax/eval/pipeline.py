@@ -17,6 +17,7 @@ from ..models.inference_layout import inference_variables
 from ..render.rasterizer import NumpyRasterizer
 from ..train_config import ExperimentConfig
 from . import reports, scoring
+from .failures import FailedTarget, check_policy, default_policy
 from .loading import load_model
 from .predictors import (
     Predictor,
@@ -46,6 +47,9 @@ class EvalRequest:
     the metrics mode (the official solver with "official" metrics, else the corrected RANSAC).
     all_targets: evaluate every annotated instance even where the dataset lists its BOP
     targets (`test_targets_bop19.json`).
+    unscorable: what an unsolvable query counts as (`failures.UNSCORABLE_POLICIES`): "failure"
+    in every metric, or "official" (scored with the fallback pose T_ref, as the official code
+    does); None = the metrics mode's (`failures.default_policy`).
     """
 
     dataset: str = "synthetic"
@@ -60,6 +64,23 @@ class EvalRequest:
     num_overlays: int = 6
     solver: SolverSettings | None = None
     all_targets: bool = False
+    unscorable: str | None = None
+
+
+def _unscorable(request: EvalRequest) -> str:
+    if request.unscorable is None:
+        return default_policy(request.metrics_mode)
+    return check_policy(request.unscorable)
+
+
+def _failed_targets(source, run) -> list[FailedTarget]:
+    """Failed targets of a run: the pairs the source could not build (by index, with their ids
+    from `source.meta`) and the targets found unusable while indexing (`failed_targets`)."""
+    failed = [
+        FailedTarget(source.meta(index), reason, detail, index)
+        for index, reason, detail in run.skipped
+    ]
+    return failed + list(getattr(source, "failed_targets", []))
 
 
 def _solver_settings(request: EvalRequest) -> SolverSettings:
@@ -95,6 +116,7 @@ def evaluate(
     """
     protocol = protocol or get_protocol(request.dataset)
     mode = check_mode(request.metrics_mode)
+    unscorable = _unscorable(request)
     if request.batch_size < 1:
         raise ValueError(f"--batch-size: expected >= 1, got {request.batch_size}")
     loaded = None
@@ -137,9 +159,14 @@ def evaluate(
         progress=request.progress,
         sequence_inputs=sequence_inputs,
     )
+    renderer = NumpyRasterizer()
     results = scoring.score_outcomes(
-        run.outcomes, models, protocol, mode=mode, renderer=NumpyRasterizer()
+        run.outcomes, models, protocol, mode=mode, renderer=renderer, unscorable=unscorable
     )
+    results += scoring.failure_results(
+        _failed_targets(source, run), models, protocol, mode=mode, renderer=renderer
+    )
+    results.sort(key=lambda r: (r["index"] is None, r["index"] or 0))
     extra = {
         "checkpoint": loaded.description if loaded else "injected predictor",
         "model": "One2Any" if loaded else getattr(predictor, "__name__", "predictor"),
@@ -153,12 +180,15 @@ def evaluate(
         "steady_pairs_per_s": run.pairs_per_s,
         "num_invalid_runner": run.num_invalid,
     }
-    skips = dict(run.skips)
     index_skips = getattr(source, "skips", None)  # found while indexing the dataset
-    if isinstance(index_skips, SkipCounter) and index_skips.total:
-        for reason, count in index_skips.as_dict().items():
-            skips[f"index: {reason}"] = skips.get(f"index: {reason}", 0) + count
-    summary = scoring.summarize(results, protocol, mode, skips=skips, extra=extra)
+    summary = scoring.summarize(
+        results,
+        protocol,
+        mode,
+        unscorable=unscorable,
+        index_skips=index_skips.as_dict() if isinstance(index_skips, SkipCounter) else None,
+        extra=extra,
+    )
     table = scoring.summary_table(results, protocol, mode)
     files = reports.write_reports(
         request.workdir,
@@ -186,6 +216,10 @@ def _open_source(protocol: Protocol, request: EvalRequest, experiment, synthetic
     crop = experiment.data.crop_size if experiment is not None else 192
     kwargs = pair_kwargs(protocol, crop_size=crop)
     source, models = open_dataset_source(
-        protocol, Path(request.data_root), record_kwargs=kwargs, all_targets=request.all_targets
+        protocol,
+        Path(request.data_root),
+        record_kwargs=kwargs,
+        all_targets=request.all_targets,
+        metrics_mode=request.metrics_mode,
     )
     return source, models, crop

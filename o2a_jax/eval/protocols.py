@@ -69,6 +69,10 @@ class Protocol:
     objects: object id -> name for per-object tables (empty = ids as names).
     groups: category name -> object ids (YCB-V).
     paper_table: key into `paper_numbers.PAPER_TABLES`, or None when the paper has no table.
+    pair_mean: the paper's mean is over its pairs (Real275, TYO-L): the table gets a "pooled"
+      row (every pair at once) and the paper layout quotes it.
+    official_vsd_mesh_dir: the BOP folder whose meshes the official evaluator renders for VSD
+      in official mode (TYO-L: "models_eval"); None = `models/` in both modes.
     split: the dataset split folder the readers use.
     notes: protocol facts a reader of the report should know.
     """
@@ -87,6 +91,8 @@ class Protocol:
     objects: dict[int, str] = field(default_factory=dict)
     groups: dict[str, tuple[int, ...]] = field(default_factory=dict)
     paper_table: str | None = None
+    pair_mean: bool = False
+    official_vsd_mesh_dir: str | None = None
     split: str = "test"
     notes: tuple[str, ...] = ()
 
@@ -183,8 +189,12 @@ PROTOCOLS: dict[str, Protocol] = {
             metrics=("ar", "add_01d", "nm_cm"),
             include_reference_query=False,
             paper_table="real275",
+            pair_mean=True,
             split="real_test",
-            notes=("GT masks (oracle); AR per pair with the query depth as test depth",),
+            notes=(
+                "GT masks (oracle); AR per pair with the query depth as test depth, VSD on the "
+                "NOCS meshes (obj_models/real_test/<name>.obj); paper mean = over the pairs",
+            ),
         ),
         Protocol(
             name="tyol",
@@ -193,7 +203,13 @@ PROTOCOLS: dict[str, Protocol] = {
             metrics=("ar", "add_01d"),
             include_reference_query=False,
             paper_table="tyol",
-            notes=("GT masks (oracle); same-scene pairs, query id >= reference id + 10",),
+            pair_mean=True,
+            official_vsd_mesh_dir="models_eval",
+            notes=(
+                "GT masks (oracle); same-scene pairs, query id >= reference id + 10; paper mean "
+                "= over the pairs; VSD renders models/ (official mode: models_eval/, as the "
+                "official evaluator)",
+            ),
         ),
     )
 }

@@ -28,7 +28,7 @@ from . import drawing
 from .paper_numbers import paper_value
 from .protocols import Protocol
 from .runner import PairOutcome
-from .scoring import PAPER_METRIC, ObjectModel
+from .scoring import AR_WITHOUT_VSD_NOTE, PAPER_METRIC, ObjectModel, ar_without_vsd
 
 RESULTS_JSON = "results.json"
 REPORT_MD = "report.md"
@@ -45,25 +45,42 @@ OVERLAY_MIN_SIDE = 192
 BOP_CSV_HEADER = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
 
 
+def _json_ready(value: Any) -> Any:
+    """`value` with every non-finite float replaced by None (strict JSON has no Infinity: the
+    errors of a failed target are +inf in memory, null in the file)."""
+    if isinstance(value, float):
+        return value if np.isfinite(value) else None
+    if isinstance(value, Mapping):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_ready(v) for v in value]
+    return value
+
+
 def write_results_json(path: Path, summary: Mapping[str, Any], results: Sequence[Mapping]) -> None:
-    """results.json: the summary and every per-pair result."""
-    path.write_text(json.dumps({"summary": summary, "pairs": list(results)}, indent=1) + "\n")
+    """results.json: the summary and every per-pair result (strict JSON: non-finite -> null)."""
+    data = _json_ready({"summary": summary, "pairs": list(results)})
+    path.write_text(json.dumps(data, indent=1, allow_nan=False) + "\n")
 
 
 def write_bop_csv(path: Path, results: Sequence[Mapping[str, Any]]) -> None:
     """BOP results CSV of the predicted absolute poses (t converted m -> mm).
 
     The BOP toolkit requires one time per image: the per-pair times of an image are summed and
-    written on each of its rows. score = the solver's inlier ratio.
+    written on each of its rows. score = the solver's inlier ratio. Failed targets have no
+    estimate and no row (the BOP toolkit counts a missing estimate as an error).
     """
     per_image: dict[tuple[int, int], float] = {}
     for r in results:
-        key = (int(r["scene_id"]), int(r["im_id"]))
-        per_image[key] = per_image.get(key, 0.0) + float(r["time_s"])
+        if r.get("time_s") is not None:
+            key = (int(r["scene_id"]), int(r["im_id"]))
+            per_image[key] = per_image.get(key, 0.0) + float(r["time_s"])
     with path.open("w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(BOP_CSV_HEADER)
         for r in results:
+            if not r.get("scored", True):
+                continue
             pose = np.asarray(r["pred_pose"], np.float64)
             rot = " ".join(f"{v:.8f}" for v in pose[:3, :3].reshape(-1))
             trans = " ".join(f"{v:.6f}" for v in pose[:3, 3] * 1000.0)
@@ -81,8 +98,37 @@ def write_bop_csv(path: Path, results: Sequence[Mapping[str, Any]]) -> None:
             )
 
 
+def _reasons(counts: Mapping[str, int]) -> str:
+    if not counts:
+        return ""
+    return ": " + ", ".join(f"{reason} {n}" for reason, n in counts.items())
+
+
+def _ms(seconds: float | None, note: str, missing: str = "n/a") -> str:
+    if seconds is None:
+        return missing
+    return f"{1000.0 * seconds:.1f} ms" + (f" {note}" if note else "")
+
+
 def _fmt(value: float | None) -> str:
     return "–" if value is None else f"{value:.1f}"
+
+
+def _ours_label(table: MetricsTable, short: bool = False) -> str:
+    """Our row's label: the metric mode is part of it, so a default-mode row beside the paper's
+    (official-code) numbers says so."""
+    if table.mode == "official":
+        return "ours, official" if short else "o2a-jax (this run, official metrics)"
+    return "ours, default" if short else "o2a-jax (this run, default metrics)"
+
+
+PAPER_COMPARISON_NOTE = {
+    "official": "This run uses the official rules (`--metrics-mode official`), as the paper's "
+    "numbers do: the rows compare like for like.",
+    "default": "This run uses the default (corrected) metrics; the paper's numbers come from the "
+    "official code. The rows are not a like-for-like comparison: rerun with `--metrics-mode "
+    "official` for that.",
+}
 
 
 def paper_layout_markdown(table: MetricsTable, protocol: Protocol) -> str:
@@ -107,7 +153,7 @@ def paper_layout_markdown(table: MetricsTable, protocol: Protocol) -> str:
         labels = [r.label for r in table.rows] + ["mean"]
         head = "| method | " + " | ".join(labels) + " |"
         sep = "|---|" + "---:|" * len(labels)
-        mine = "| o2a-jax (this run) | " + " | ".join(_fmt(ours(x, col)) for x in labels) + " |"
+        mine = f"| {_ours_label(table)} | " + " | ".join(_fmt(ours(x, col)) for x in labels) + " |"
         paper = (
             "| One2Any (paper) | "
             + " | ".join(_fmt(paper_value(key, "add_01d", x)) for x in labels)
@@ -126,7 +172,8 @@ def paper_layout_markdown(table: MetricsTable, protocol: Protocol) -> str:
         lines = [
             f"AUC (%), {protocol.title}; our mean = AUC pooled over all samples",
             "",
-            "| row | ADD-S (ours) | ADD-S (paper) | ADD (ours) | ADD (paper) |",
+            f"| row | ADD-S ({_ours_label(table, short=True)}) | ADD-S (paper) | "
+            f"ADD ({_ours_label(table, short=True)}) | ADD (paper) |",
             "|---|---:|---:|---:|---:|",
         ]
         for label in rows:
@@ -138,16 +185,19 @@ def paper_layout_markdown(table: MetricsTable, protocol: Protocol) -> str:
             )
         return "\n".join(lines) + "\n"
     if key in ("real275", "tyol"):
+        ar = "AR without VSD" if ar_without_vsd(protocol, table.columns) else "AR"
         lines = [
-            f"{protocol.title}",
+            f"{protocol.title}; our row = the mean over all pairs, as the paper's",
             "",
-            "| method | AR | ADD-0.1d |",
+            f"| method | {ar} | ADD-0.1d |",
             "|---|---:|---:|",
-            f"| o2a-jax (this run) | {_fmt(ours('mean', 'AR'))} | "
-            f"{_fmt(ours('mean', 'ADD(S)-0.1d'))} |",
+            f"| {_ours_label(table)} | {_fmt(ours('pooled', 'AR'))} | "
+            f"{_fmt(ours('pooled', 'ADD(S)-0.1d'))} |",
             f"| One2Any (paper) | {_fmt(paper_value(key, 'ar', 'mean'))} | "
             f"{_fmt(paper_value(key, 'add_01d', 'mean'))} |",
         ]
+        if ar == "AR without VSD":
+            lines += ["", AR_WITHOUT_VSD_NOTE + "."]
         return "\n".join(lines) + "\n"
     return "The paper reports no table for this protocol; see the per-object table below.\n"
 
@@ -158,24 +208,35 @@ def markdown_report(summary: Mapping[str, Any], table: MetricsTable, protocol: P
         f"# Evaluation: {protocol.title}",
         "",
         f"- metric mode: `{summary['metrics_mode']}` ({table.to_dict()['mode_description']})",
-        f"- pairs evaluated: {summary['num_pairs']}; invalid (unsolvable, scored with the "
-        f"fallback pose T_ref): {summary['num_invalid']}; skipped (no pair record): "
-        f"{summary['num_skipped']} {summary['skipped_by_reason'] or ''}",
-        f"- time per pair (crop excluded; model + solver, batched): mean "
-        f"{1000.0 * summary['mean_time_per_pair_s']:.1f} ms including compilation, steady "
+        f"- targets: {summary['num_pairs']} (every one in the tables), scored "
+        f"{summary['num_scored']}, failed {summary['num_failed']} (each an error in every "
+        f"metric){_reasons(summary['failed_by_reason'])}",
+        f"- unsolvable queries: {summary['num_invalid']}, "
         + (
-            f"{1000.0 * summary['steady_time_per_pair_s']:.1f} ms"
-            if summary.get("steady_time_per_pair_s") is not None
-            else "n/a (one batch)"
+            "scored with the official fallback pose T_ref (`--unscorable official`)"
+            if summary["unscorable"] == "official"
+            else "counted as failures (`--unscorable failure`)"
         ),
+        "- time per pair (crop excluded; model + solver, batched): mean "
+        + _ms(summary["mean_time_per_pair_s"], "including compilation")
+        + ", steady "
+        + _ms(summary.get("steady_time_per_pair_s"), "", missing="n/a (one batch)"),
     ]
+    if summary.get("index_skips"):
+        lines.append(
+            "- left out while indexing the dataset (targets among them are failures above): "
+            + ", ".join(f"{k} {v}" for k, v in summary["index_skips"].items())
+        )
     for k in ("checkpoint", "step", "model", "batch_size", "data_root"):
         if k in summary:
             lines.append(f"- {k}: {summary[k]}")
     lines += ["", "## Protocol settings", ""]
     lines += [f"- {k}: `{v}`" for k, v in summary["protocol"].items()]
     lines += [f"- note: {n}" for n in summary["protocol_notes"]]
-    lines += ["", "## Results in the paper's layout", "", paper_layout_markdown(table, protocol)]
+    lines += ["", "## Results in the paper's layout", ""]
+    if protocol.paper_table is not None:
+        lines += [PAPER_COMPARISON_NOTE[table.mode], ""]
+    lines.append(paper_layout_markdown(table, protocol))
     if protocol.paper_table is not None:
         quoted = ", ".join(c.name for c in table.columns if c.name in PAPER_METRIC)
         lines.append(f"Paper numbers: the One2Any rows of the paper's table ({quoted}).")
@@ -187,7 +248,9 @@ def markdown_report(summary: Mapping[str, Any], table: MetricsTable, protocol: P
 def _curve_charts(results: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
     add = np.asarray([r["add_m"] for r in results])
     adds = np.asarray([r["adds_m"] for r in results])
-    rel = np.asarray([r["adds_01d_m"] / r["diameter_m"] for r in results])
+    rel = np.asarray(
+        [r["adds_01d_m"] / r["diameter_m"] if r["scored"] else np.inf for r in results]
+    )
     rot = np.asarray([r["rot_deg"] for r in results])
     trans = np.asarray([r["trans_cm"] for r in results])
     cm = np.linspace(0.0, 10.0, 201)

@@ -10,8 +10,9 @@ and the padding is dropped):
 
 A query is *invalid* when it has fewer than `min_points` mask pixels or the solver reports a
 failure; its relative pose is then the identity (the official fallback, so its prediction is
-`T_ref`), it stays in every metric and is counted. Pairs a source cannot build raise
-`SampleSkipped`; they are counted by reason and the run goes on.
+`T_ref`) and `valid` is False (`failures` decides whether it is scored with that pose or as a
+failure). Pairs a source cannot build raise `SampleSkipped`; the run records their indices and
+reasons (`RunOutput.skipped`) and goes on.
 
 Sources are random-access (`len` + `source[i] -> EvalPair`), so `max_pairs` and the progress
 bar's ETA are exact. A batch never mixes two tracking sequences (`PairMeta.sequence`); inputs
@@ -80,11 +81,14 @@ class EvalPair:
 
 
 class PairSource(Protocol):
-    """Random-access evaluation pairs; `source[i]` may raise `SampleSkipped`."""
+    """Random-access evaluation pairs; `source[i]` may raise `SampleSkipped`, `meta(i)` gives
+    pair i's ids without reading its files (to count a skipped pair against its object)."""
 
     def __len__(self) -> int: ...
 
     def __getitem__(self, index: int) -> EvalPair: ...
+
+    def meta(self, index: int) -> PairMeta: ...
 
 
 @dataclass
@@ -116,10 +120,12 @@ class PairOutcome:
 
 @dataclass
 class RunOutput:
-    """All outcomes plus counters: invalid queries, skipped pairs by reason, timing."""
+    """All outcomes plus counters: invalid queries, skipped pairs by reason (and each skipped
+    pair's (index, reason, detail) in `skipped`), timing."""
 
     outcomes: list[PairOutcome]
     skips: dict[str, int]
+    skipped: list[tuple[int, str, str]]
     num_invalid: int
     wall_s: float
     first_batch_s: float
@@ -224,6 +230,7 @@ def run_pairs(
     if max_pairs is not None:
         order = order[:max_pairs]
     skips = SkipCounter()
+    skipped: list[tuple[int, str, str]] = []
     bar = ProgressBar(len(order), enabled=progress)
     key = jax.random.key(seed)
     outcomes: list[PairOutcome] = []
@@ -272,6 +279,7 @@ def run_pairs(
             pair = source[index]
         except SampleSkipped as skip:
             skips.add(skip.reason, f"pair {index}: {skip.detail}")
+            skipped.append((index, skip.reason, skip.detail))
             bar.update(1, invalid=state["invalid"], skipped=skips.total)
             continue
         _check_record(pair.record, index)
@@ -294,6 +302,7 @@ def run_pairs(
     return RunOutput(
         outcomes=outcomes,
         skips=skips.as_dict(),
+        skipped=skipped,
         num_invalid=state["invalid"],
         wall_s=wall,
         first_batch_s=state["first"],

@@ -8,7 +8,8 @@ Per-pair fields (all JSON-able; metres unless named otherwise):
   add_m, adds_m (ADD-S, GT -> estimate: the ADI of the AUC), adds_01d_m (the ADD(S) error of
   ADD(S)-0.1d, direction by mode), add_01d_correct (0/1), rot_deg, trans_cm,
   "<n>deg<m>cm" flags (0/1), and with AR: mssd_mm, mspd_px, vsd (10 errors, one per tau, or
-  None), ar_mssd, ar_mspd, ar_vsd (per-pair mean correctness), ar (mean of the available ones).
+  None), ar_mssd, ar_mspd, ar_vsd (per-pair mean correctness), ar (mean of the available ones);
+  scored (False for a failed target, `failures`) and failure (its reason, else None).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from ..metrics.mode import MetricsMode, check_mode, max_sym_disc_step
 from ..metrics.tables import Column, MetricsTable, build_table
 from ..render.base import Renderer
 from ..render.mesh import Mesh
+from .failures import SOLVER_FAILED, FailedTarget, check_policy, counts_by_reason, failure_row
 from .protocols import Protocol
 from .runner import PairOutcome
 from .vsd import vsd_error
@@ -73,6 +75,7 @@ def score_outcomes(
     *,
     mode: MetricsMode = "default",
     renderer: Renderer | None = None,
+    unscorable: str = "failure",
 ) -> list[dict[str, Any]]:
     """Per-pair result dicts (ids, poses, validity, every error of the module docstring).
 
@@ -82,8 +85,12 @@ def score_outcomes(
       protocol: decides whether AR (MSSD, MSPD, VSD) is computed.
       mode: metric mode ("default" [DEF] / "official" [O2A]).
       renderer: renders model depth for VSD (None: VSD skipped, AR over MSSD and MSPD).
+      unscorable: "failure": an invalid outcome (the solver found no pose) is a failure row
+        (`failures.failure_row`, reason SOLVER_FAILED, its fallback poses kept for reference);
+        "official": it is scored with its fallback pose T_ref, as the official code does.
     """
     check_mode(mode)
+    check_policy(unscorable)
     results: list[dict[str, Any] | None] = [None] * len(outcomes)
     by_obj: dict[int, list[int]] = {}
     for i, o in enumerate(outcomes):
@@ -143,8 +150,47 @@ def score_outcomes(
             res.update({k: int(v[row]) for k, v in deg_cm.items()})
             if ar_parts is not None:
                 res.update({k: v[row] for k, v in ar_parts.items()})
+            res.update(scored=True, failure=None)
+            if not o.valid and unscorable == "failure":
+                target = FailedTarget(o.meta, SOLVER_FAILED, f"{o.num_points} points", o.index)
+                keep = ("pred_rel_pose", "gt_rel_pose", "pred_pose", "gt_pose", "num_points",
+                        "time_s", "first_batch")  # fmt: skip
+                res = _failure_row(
+                    target, models, protocol, mode, renderer, extra={k: res[k] for k in keep}
+                )
             results[i] = res
     return [r for r in results if r is not None]
+
+
+def _failure_row(target, models, protocol, mode, renderer, extra=None) -> dict[str, Any]:
+    model = models.get(int(target.meta.obj_id))
+    with_ar = "ar" in protocol.metrics
+    fields = None
+    if model is not None:
+        fields = {"diameter_m": float(model.diameter_m), "symmetric": model.symmetric}
+    labels = tuple(degree_cm.degree_cm_label(n, m) for n, m in degree_cm.degree_cm_thresholds(mode))
+    return failure_row(
+        target,
+        degree_cm_fields=labels,
+        with_ar=with_ar,
+        with_vsd=with_ar and renderer is not None and model is not None and model.mesh is not None,
+        model_fields=fields,
+        extra=extra,
+    )
+
+
+def failure_results(
+    targets: Sequence[FailedTarget],
+    models: Mapping[int, ObjectModel],
+    protocol: Protocol,
+    *,
+    mode: MetricsMode = "default",
+    renderer: Renderer | None = None,
+) -> list[dict[str, Any]]:
+    """The results rows of targets without a pose (`failures.failure_row`): in every metric a
+    failure; `models` may lack an object that only has failed targets."""
+    check_mode(mode)
+    return [_failure_row(t, models, protocol, mode, renderer) for t in targets]
 
 
 def _ar_parts(group, est, gt, model, protocol, mode, renderer) -> dict[str, list] | None:
@@ -232,15 +278,32 @@ def summary_table(
     if protocol.groups:
         groups = {g: m for g, m in protocol.groups.items() if set(m) <= present} or None
     auc = any(m.startswith("auc") for m in protocol.metrics)
+    columns = table_columns(protocol, mode, results)
+    notes = [AR_WITHOUT_VSD_NOTE] if ar_without_vsd(protocol, columns) else []
+    if protocol.pair_mean:
+        notes.append("pooled = the mean over all pairs (the paper's mean for this benchmark)")
     return build_table(
         results,
-        table_columns(protocol, mode, results),
+        columns,
         mode=mode,
         labels={k: protocol.object_name(k) for k in present},
         groups=groups,
-        pooled=auc,
+        pooled=auc or protocol.pair_mean,
         title=protocol.title,
+        notes=notes,
     )
+
+
+AR_WITHOUT_VSD_NOTE = (
+    "AR here is the mean of AR_MSSD and AR_MSPD only: VSD was not computed (no mesh or no test "
+    "depth), so it is not the BOP AR (mean of VSD, MSSD and MSPD) the paper reports"
+)
+
+
+def ar_without_vsd(protocol: Protocol, columns: Sequence[Column]) -> bool:
+    """The protocol reports AR but the table has no AR_VSD column."""
+    names = {c.name for c in columns}
+    return "ar" in protocol.metrics and "AR_VSD" not in names
 
 
 def summarize(
@@ -248,25 +311,40 @@ def summarize(
     protocol: Protocol,
     mode: MetricsMode,
     *,
-    skips: Mapping[str, int],
+    unscorable: str = "failure",
+    index_skips: Mapping[str, int] | None = None,
     extra: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """JSON summary: counts (pairs, invalid, skipped), the table (unscaled fractions), settings."""
+    """JSON summary: counts, the table (unscaled fractions), settings.
+
+    num_pairs: every target in the table (scored or failed); num_scored; num_failed and
+    failed_by_reason (`failures`); num_invalid: queries the solver could not solve (failed
+    under the "failure" policy, scored with T_ref under "official"); index_skips: what the
+    reader left out while indexing (its targets among them are also failure rows).
+    """
     if not results:
-        raise ValueError("results: no pair was evaluated (all skipped?)")
+        raise ValueError("results: no target to evaluate (the source is empty)")
     table = summary_table(results, protocol, mode)
-    invalid = sum(1 for r in results if not r["valid"])
-    times = np.asarray([r["time_s"] for r in results])
-    steady = np.asarray([r["time_s"] for r in results if not r.get("first_batch")])
+    failed = counts_by_reason(results)
+    invalid = sum(
+        1 for r in results if not r["valid"] and (r["scored"] or r["failure"] == SOLVER_FAILED)
+    )
+    timed = [r for r in results if r.get("time_s") is not None]
+    times = np.asarray([r["time_s"] for r in timed])
+    steady = np.asarray([r["time_s"] for r in timed if not r.get("first_batch")])
     return {
         "dataset": protocol.name,
         "title": protocol.title,
         "metrics_mode": mode,
+        "unscorable": unscorable,
         "num_pairs": len(results),
+        "num_scored": sum(1 for r in results if r["scored"]),
+        "num_failed": int(sum(failed.values())),
+        "failed_by_reason": failed,
         "num_invalid": invalid,
-        "num_skipped": int(sum(skips.values())),
-        "skipped_by_reason": dict(skips),
-        "mean_time_per_pair_s": float(times.mean()),
+        "index_skips": dict(index_skips or {}),
+        "ar_without_vsd": ar_without_vsd(protocol, table.columns),
+        "mean_time_per_pair_s": float(times.mean()) if times.size else None,
         "steady_time_per_pair_s": float(steady.mean()) if steady.size else None,
         "protocol": protocol.settings(),
         "protocol_notes": list(protocol.notes),

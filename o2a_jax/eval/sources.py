@@ -18,17 +18,20 @@ import numpy as np
 
 from ..data.pairs import make_pair_record
 from ..data.readers import BopReader, Real275Reader
+from ..data.readers.obj import read_obj
 from ..data.readers.ply import read_ply
 from ..data.record import MAX_SYMMETRIES
 from ..data.skips import SkipCounter
 from ..metrics.degree_cm import nocs_symmetry
 from ..render.mesh import Mesh
+from .failures import INDEX_PREFIX, FailedTarget
 from .protocols import Protocol
 from .runner import EvalPair, PairMeta
 from .scoring import ObjectModel
 
 MESH_DIR = "models"
-"""BOP folder with the meshes rendered for VSD (models_eval holds the resampled points)."""
+"""BOP folder with the meshes rendered for VSD (models_eval holds the resampled points); the
+official evaluator renders `Protocol.official_vsd_mesh_dir` instead in official mode."""
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +72,10 @@ class BopEvalSource:
 
     The query view is read once and used both for the record and as VSD test depth.
     `reference_query` False drops the pairs whose query is the reference image itself.
+    `skips` tallies what the reader left out while indexing; `failed_targets` lists the targets
+    among them (`failures.FailedTarget`, reason "index: ..."): with a BOP target list, each
+    listed instance without a pair; with a pair list, each line that names an unusable view;
+    otherwise each annotated instance of a protocol object whose annotation was unusable.
     """
 
     def __init__(
@@ -78,21 +85,34 @@ class BopEvalSource:
         reference_query: bool,
         tracking: bool,
         targets: Mapping[tuple[int, int, int], int] | None = None,
+        pair_list: bool = False,
+        mesh_dir: str = MESH_DIR,
     ) -> None:
         self.reader = reader
         self.tracking = tracking
+        self.mesh_dir = mesh_dir
         self.skips = SkipCounter({**reader.skips.as_dict()})
         self.indices = [
             i for i in range(len(reader))
             if reference_query or reader.pair_instances(i)[0] != reader.pair_instances(i)[1]
         ]  # fmt: skip
+        dropped = reader.dropped_pairs if pair_list else reader.dropped
+        self.failed_targets = [
+            FailedTarget(
+                PairMeta(scene_id=_scene_number(Path(d.scene)), im_id=d.im_id, obj_id=d.obj_id),
+                INDEX_PREFIX + d.reason,
+                d.detail,
+            )
+            for d in dropped
+        ]
         if targets is not None:
             self.indices = self._restrict(targets)
 
     def _restrict(self, targets: Mapping[tuple[int, int, int], int]) -> list[int]:
         """The pairs whose query is a listed target ((scene, image, object) -> instance count:
-        the first `inst_count` instances of that object in that image); listed instances
-        without a pair are counted skips (`MISSING_TARGET`)."""
+        the first `inst_count` instances of that object in that image); each listed instance
+        without a pair is a failed target, with the reader's reason when it dropped that
+        instance, else `MISSING_TARGET` (also counted in `skips`)."""
         kept, used = [], dict.fromkeys(targets, 0)
         for i in self.indices:
             q = self.reader.pair_instances(i)[1]
@@ -100,19 +120,46 @@ class BopEvalSource:
             if key in used and used[key] < targets[key]:
                 used[key] += 1
                 kept.append(i)
-        missing = sum(targets[k] - n for k, n in used.items())
+        dropped: dict[tuple[int, int, int], list[FailedTarget]] = {}
+        for f in self.failed_targets:
+            dropped.setdefault((f.meta.scene_id, f.meta.im_id, f.meta.obj_id), []).append(f)
+        failed = []
+        for key, n in used.items():
+            known = dropped.get(key, [])
+            for j in range(targets[key] - n):
+                if j < len(known):
+                    failed.append(known[j])
+                    continue
+                meta = PairMeta(scene_id=key[0], im_id=key[1], obj_id=key[2])
+                detail = f"listed in {TARGETS_FILE}, no usable annotated instance"
+                failed.append(FailedTarget(meta, INDEX_PREFIX + MISSING_TARGET, detail))
+        self.failed_targets = failed
+        missing = sum(f.reason == INDEX_PREFIX + MISSING_TARGET for f in failed)
         if missing:
-            first = next(k for k, n in used.items() if n < targets[k])
+            first = next(f.meta for f in failed if f.reason == INDEX_PREFIX + MISSING_TARGET)
             self.skips.add(
                 MISSING_TARGET,
-                f"{missing} listed target instance(s) without a pair, e.g. scene {first[0]} "
-                f"image {first[1]} object {first[2]}",
+                f"{missing} listed target instance(s) without a pair, e.g. scene "
+                f"{first.scene_id} image {first.im_id} object {first.obj_id}",
                 count=missing,
             )
         return kept
 
     def __len__(self) -> int:
         return len(self.indices)
+
+    def meta(self, index: int) -> PairMeta:
+        """The ids of pair `index` (no file is read)."""
+        ref, query = self.reader.pair_instances(self.indices[index])
+        sequence = f"{ref.scene_dir.name}/{ref.obj_id}/{ref.im_id}" if self.tracking else ""
+        return PairMeta(
+            scene_id=_scene_number(query.scene_dir),
+            im_id=query.im_id,
+            obj_id=query.obj_id,
+            ref_scene_id=_scene_number(ref.scene_dir),
+            ref_im_id=ref.im_id,
+            sequence=sequence,
+        )
 
     def __getitem__(self, index: int) -> EvalPair:
         ref, query = self.reader.pair_instances(self.indices[index])
@@ -123,19 +170,11 @@ class BopEvalSource:
             self.reader.object_info(query.obj_id),
             **self.reader.pair_kwargs,
         )
-        sequence = f"{ref.scene_dir.name}/{ref.obj_id}/{ref.im_id}" if self.tracking else ""
-        meta = PairMeta(
-            scene_id=_scene_number(query.scene_dir),
-            im_id=query.im_id,
-            obj_id=query.obj_id,
-            ref_scene_id=_scene_number(ref.scene_dir),
-            ref_im_id=ref.im_id,
-            sequence=sequence,
-        )
-        return EvalPair(meta, record, query_view)
+        return EvalPair(self.meta(index), record, query_view)
 
     def object_models(self) -> dict[int, ObjectModel]:
-        """Model points (models_eval), diameters, symmetries and meshes (models/) per object."""
+        """Model points (models_eval), diameters, symmetries and meshes (`mesh_dir`) per
+        object."""
         ids = sorted({self.reader.pair_instances(i)[1].obj_id for i in self.indices})
         out = {}
         for obj_id in ids:
@@ -145,7 +184,7 @@ class BopEvalSource:
                 points=np.asarray(self.reader.model_points(obj_id), np.float64),
                 diameter_m=info.diameter_m,
                 models_info=info.models_info,
-                mesh=_bop_mesh(self.reader.root / MESH_DIR / f"obj_{obj_id:06d}.ply"),
+                mesh=_bop_mesh(self.reader.root / self.mesh_dir / f"obj_{obj_id:06d}.ply"),
             )
         return out
 
@@ -162,7 +201,9 @@ def _bop_mesh(path: Path) -> Mesh | None:
 
 
 class Real275EvalSource:
-    """The Oryon Real275 pair list as an evaluation source (no meshes: VSD not computed)."""
+    """The Oryon Real275 pair list as an evaluation source; VSD renders the NOCS mesh
+    `obj_models/real_test/<name>.obj` (metres) where it exists (else AR is labelled as
+    computed without VSD)."""
 
     def __init__(self, reader: Real275Reader) -> None:
         self.reader = reader
@@ -170,20 +211,24 @@ class Real275EvalSource:
     def __len__(self) -> int:
         return len(self.reader)
 
+    def meta(self, index: int) -> PairMeta:
+        """The ids of pair `index`."""
+        pair = self.reader.pair(index)
+        return PairMeta(
+            scene_id=pair.query[0],
+            im_id=pair.query[1],
+            obj_id=self.reader.object_id(pair.model),
+            ref_scene_id=pair.ref[0],
+            ref_im_id=pair.ref[1],
+        )
+
     def __getitem__(self, index: int) -> EvalPair:
         pair = self.reader.pair(index)
         query_view = self.reader.view(*pair.query, pair.model, pair.class_id)
         ref_view = self.reader.view(*pair.ref, pair.model, pair.class_id)
         info = self.reader.object_info(pair.model)
         record = make_pair_record(ref_view, query_view, info, **self.reader.pair_kwargs)
-        meta = PairMeta(
-            scene_id=pair.query[0],
-            im_id=pair.query[1],
-            obj_id=info.obj_id,
-            ref_scene_id=pair.ref[0],
-            ref_im_id=pair.ref[1],
-        )
-        return EvalPair(meta, record, query_view)
+        return EvalPair(self.meta(index), record, query_view)
 
     def object_models(self) -> dict[int, ObjectModel]:
         out = {}
@@ -195,9 +240,19 @@ class Real275EvalSource:
                 points=np.asarray(self.reader.model_points(info.obj_id), np.float64),
                 diameter_m=info.diameter_m,
                 models_info=info.models_info,
+                mesh=_obj_mesh(self.reader.model_dir / f"{name}.obj"),
                 nocs_symmetry=nocs_symmetry(category),
             )
         return out
+
+
+def _obj_mesh(path: Path) -> Mesh | None:
+    """The OBJ mesh at `path` (metres) for VSD, or None when the file is missing (logged)."""
+    if not path.is_file():
+        log.warning("%s: no mesh; VSD not computed for this object (AR without VSD)", path)
+        return None
+    obj = read_obj(path)
+    return Mesh(vertices=obj.vertices, faces=obj.faces)
 
 
 def _find_pair_list(root: Path) -> Path:
@@ -236,11 +291,13 @@ def open_dataset_source(
     *,
     record_kwargs: Mapping[str, Any],
     all_targets: bool = False,
+    metrics_mode: str = "default",
 ):
     """(source, object models) of a dataset protocol under `data_root`.
 
     BOP layouts: when `<data_root>/test_targets_bop19.json` exists the queries are its targets
-    (the BOP challenge's test set), unless `all_targets` (every annotated instance).
+    (the BOP challenge's test set), unless `all_targets` (every annotated instance). VSD meshes
+    come from `models/`, in official mode from the protocol's `official_vsd_mesh_dir` if set.
     Raises FileNotFoundError / `DatasetLayoutError` (a ValueError) naming what is missing.
     """
     root = Path(data_root)
@@ -268,6 +325,12 @@ def open_dataset_source(
             reference_query=protocol.include_reference_query,
             tracking=protocol.tracking,
             targets=targets,
+            pair_list=pairing == "pair_list",
+            mesh_dir=(
+                protocol.official_vsd_mesh_dir
+                if metrics_mode == "official" and protocol.official_vsd_mesh_dir
+                else MESH_DIR
+            ),
         )
         if targets is not None:
             log.info(

@@ -42,6 +42,11 @@ class SyntheticEvalSource:
     def __len__(self) -> int:
         return len(self.generator)
 
+    def meta(self, index: int) -> PairMeta:
+        """The ids of pair `index` (nothing is rendered)."""
+        obj_id = self.generator.object_id_of(index)
+        return PairMeta(scene_id=0, im_id=index, obj_id=obj_id, ref_scene_id=0, ref_im_id=index)
+
     def __getitem__(self, index: int) -> EvalPair:
         """Pair `index` (raises SampleSkipped when the generator or the re-crop cannot make it)."""
         pair = self.generator.generate(index)

@@ -14,8 +14,11 @@ Pairing (EVALUATION 7):
   the instances of the same object in the same scene folder, fixed by `seed`.
 * "pair_list" (Oryon TYO-L `instance_list.txt`: `test, <scene_a> <img_a>, <scene_q> <img_q>,
   <obj_id>`).
-A frame with a broken annotation entry is left out of the index (counted in `skips`); a missing
-or corrupt image, or a depth / mask of the wrong size raises `SampleSkipped` at read time.
+A broken camera entry leaves its frame out of the index, a broken annotation only its instance
+(counted in `skips`; the instances whose ids are still readable are listed in `dropped`, and
+listed pairs that cannot be resolved in `dropped_pairs`, so an evaluation can count them as
+failed targets); a missing or corrupt image, or a depth / mask of the wrong size raises
+`SampleSkipped` at read time.
 """
 
 from __future__ import annotations
@@ -76,6 +79,29 @@ class BopInstance:
         return hash(self.key)
 
 
+@dataclass(frozen=True)
+class DroppedTarget:
+    """An annotated instance (or a listed pair's query) left out of the index, with its ids.
+
+    scene: the scene folder name; im_id, obj_id: the query image and object; reason: a
+    `o2a_jax.data.skips` constant; detail: which file and field.
+    """
+
+    scene: str
+    im_id: int
+    obj_id: int
+    reason: str
+    detail: str = ""
+
+
+def _object_id(gt: Any) -> int | None:
+    """The obj_id of a scene_gt.json entry, or None when it is unreadable."""
+    try:
+        return int(gt["obj_id"])
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
 def _floats(value: Any, n: int, what: str) -> np.ndarray:
     arr = np.asarray(value, dtype=np.float64).reshape(-1)
     if arr.size != n or not np.all(np.isfinite(arr)):
@@ -103,6 +129,16 @@ def _parse_instance(scene_dir, im_id, k, K, depth_scale, gt, info) -> BopInstanc
     if info is not None and "bbox_visib" in info:
         bbox = tuple(int(v) for v in info["bbox_visib"])
     return BopInstance(scene_dir, im_id, k, int(gt["obj_id"]), K, depth_scale, pose, bbox)
+
+
+def _listed_query(line: str) -> tuple[str, int, int] | None:
+    """(scene folder name, image id, object id) of a pair-list line's query, or None."""
+    try:
+        _, _, view_q, obj = (part.strip() for part in line.split(","))
+        scene, image = view_q.split()
+        return f"{int(scene):06d}", int(image), int(obj)
+    except ValueError:
+        return None
 
 
 class BopReader(PairReader):
@@ -152,14 +188,18 @@ class BopReader(PairReader):
         self.mask_dir = mask_dir
         self._models_info = self._load_models_info(models_info_path)
         self._points: dict[int, np.ndarray] = {}
+        self.dropped: list[DroppedTarget] = []
+        self.dropped_pairs: list[DroppedTarget] = []
         wanted = set(obj_ids)
         self.instances = [
             inst
             for inst in self._index(single_object_only)
             if (not wanted or inst.obj_id in wanted) and self._big_enough(inst, min_bbox_visib)
         ]
+        self.dropped = [d for d in self.dropped if not wanted or d.obj_id in wanted]
         self._check_objects()
         self._pairs = self._make_pairs(pairing, pair_list, seed)
+        self.dropped_pairs = [d for d in self.dropped_pairs if not wanted or d.obj_id in wanted]
         self._finish_index()
         log.info(
             "%s: %d instances, %d pairs; %s",
@@ -216,12 +256,12 @@ class BopReader(PairReader):
                 self.skips.add(err.reason, err.detail)
                 continue
             for im_key in sorted(set(gts) - set(cams), key=str):
-                self.skips.add(
-                    skips.ANNOTATION_INVALID,
+                detail = (
                     f"{scene_dir / 'scene_camera.json'}: no entry for image {im_key} "
-                    f"(annotated in scene_gt.json)",
-                    count=len(gts[im_key]) or 1,
+                    f"(annotated in scene_gt.json)"
                 )
+                self.skips.add(skips.ANNOTATION_INVALID, detail, count=len(gts[im_key]) or 1)
+                self._drop_frame(scene_dir, im_key, gts[im_key], detail)
             for im_key, cam in cams.items():
                 if im_key not in gts:
                     continue
@@ -230,6 +270,7 @@ class BopReader(PairReader):
                 except (KeyError, TypeError, ValueError) as err:
                     where = f"{scene_dir / 'scene_camera.json'} image {im_key}"
                     self.skips.add(skips.ANNOTATION_INVALID, f"{where}: {err}")
+                    self._drop_frame(scene_dir, im_key, gts[im_key], f"{where}: {err}")
                     continue
                 if single_object_only and len(gts[im_key]) != 1:
                     continue
@@ -241,9 +282,24 @@ class BopReader(PairReader):
                     except (KeyError, TypeError, ValueError) as err:
                         where = f"{scene_dir / 'scene_gt.json'} image {im_key} annotation {k}"
                         self.skips.add(skips.ANNOTATION_INVALID, f"{where}: {err}")
+                        self._drop_frame(scene_dir, im_key, [gt], f"{where}: {err}")
                         continue
                     instances.append(inst)
         return instances
+
+    def _drop_frame(self, scene_dir: Path, im_key: Any, gts: Any, detail: str) -> None:
+        """Record the instances of `gts` (annotations of image `im_key`) whose ids are readable
+        as dropped targets (`dropped`)."""
+        try:
+            im_id = int(im_key)
+        except (TypeError, ValueError):
+            return
+        for gt in gts if isinstance(gts, list) else []:
+            obj_id = _object_id(gt)
+            if obj_id is not None:
+                self.dropped.append(
+                    DroppedTarget(scene_dir.name, im_id, obj_id, skips.ANNOTATION_INVALID, detail)
+                )
 
     def _check_objects(self) -> None:
         """DatasetLayoutError naming models_info's path and the object ids it lacks (or whose
@@ -297,7 +353,13 @@ class BopReader(PairReader):
                 key_q = (f"{int(sq):06d}", int(iq), int(obj))
                 pairs.append((lookup[key_a], lookup[key_q]))
             except (KeyError, ValueError) as err:
-                self.skips.add(skips.ANNOTATION_INVALID, f"{path}: pair {line!r} ({err})")
+                detail = f"{path}: pair {line!r} ({err})"
+                self.skips.add(skips.ANNOTATION_INVALID, detail)
+                query = _listed_query(line)
+                if query is not None:
+                    self.dropped_pairs.append(
+                        DroppedTarget(*query, reason=skips.ANNOTATION_INVALID, detail=detail)
+                    )
         return pairs
 
     # -- records -----------------------------------------------------------------------------

@@ -160,6 +160,10 @@ class Real275Reader(PairReader):
                 return int(parts[0])
         raise SampleSkipped(skips.OBJECT_NOT_VISIBLE, f"{meta_path}: no instance {model}")
 
+    def object_id(self, model: str) -> int:
+        """The object id of instance `model` (no file is read)."""
+        return self._ids[model]
+
     def object_info(self, model: str) -> ObjectInfo:
         """Id, diameter (m) and models_info entry of instance `model`."""
         obj_id = self._ids[model]

@@ -148,13 +148,21 @@ class SyntheticPairSource:
         seq = np.random.SeedSequence([self.config.seed, PAIR_STREAM, SPLITS[self.split], index])
         return np.random.default_rng(seq)
 
+    def _draw_object_id(self, rng: np.random.Generator) -> int:
+        """The pair's object: the first draw of its generator."""
+        return self.object_ids[int(rng.integers(len(self.object_ids)))]
+
+    def object_id_of(self, index: int) -> int:
+        """The object id of pair `index`, without rendering it."""
+        return self._draw_object_id(self.pair_rng(self._check_index(index)))
+
     def generate(self, index: int) -> GeneratedPair:
         """Scene, views and record of pair `index` (deterministic)."""
         index = self._check_index(index)
         cfg = self.config
         rng = self.pair_rng(index)
         pool, backgrounds = self.clutter_assets()
-        obj = self.object(self.object_ids[int(rng.integers(len(self.object_ids)))])
+        obj = self.object(self._draw_object_id(rng))
         scene = sample_scene(rng, obj, cfg, pool)
         info = self.object_info(obj.obj_id)
         d = obj.diameter_m
