@@ -213,3 +213,31 @@ def test_upsample_bilinear_matches_separable_reference():
     got = upsample_bilinear(jnp.asarray(x))
     assert got.shape == (1, 6, 10, 2)
     np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("factor", [2, 3, 4])
+def test_upsample_bilinear_has_no_gather_and_its_gradient_no_scatter(factor):
+    """The decoder's bilinear x2 runs on TPU: a gather lowers to a loop there and its gradient
+    to a scatter-add, so the resize is static slices; values and the gradient (the transposed
+    interpolation, built here as a float64 matrix) against numpy."""
+    x = _x(2, 5, 7, 3)
+    up = jax.jit(lambda a: upsample_bilinear(a, factor))
+    text = jax.jit(jax.grad(lambda a: jnp.sum(upsample_bilinear(a, factor) ** 2))).lower(x)
+    text = text.as_text() + up.lower(x).as_text()
+    assert "gather" not in text and "scatter" not in text
+
+    def matrix(n):  # (factor n, n): torch's align_corners=False taps
+        src = np.clip((np.arange(factor * n) + 0.5) / factor - 0.5, 0, None)
+        i0 = np.minimum(np.floor(src).astype(int), n - 1)
+        i1 = np.minimum(i0 + 1, n - 1)
+        m = np.zeros((factor * n, n))
+        m[np.arange(factor * n), i0] += 1 - (src - i0)
+        m[np.arange(factor * n), i1] += src - i0
+        return m
+
+    mh, mw = matrix(5), matrix(7)
+    want = np.einsum("ph,qw,bhwc->bpqc", mh, mw, x.astype(np.float64))
+    np.testing.assert_allclose(up(x), want, rtol=1e-5, atol=1e-5)  # float32 weights (1/3)
+    grad = jax.grad(lambda a: jnp.sum(upsample_bilinear(a, factor) ** 2))(jnp.asarray(x))
+    want_grad = np.einsum("ph,qw,bpqc->bhwc", mh, mw, 2 * want)
+    np.testing.assert_allclose(grad, want_grad, rtol=1e-5, atol=1e-5)
