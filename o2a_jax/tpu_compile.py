@@ -158,52 +158,135 @@ def count_ops(lowered_text: str, op: str) -> int:
     return len(re.findall(rf"\bstablehlo\.{op}\b", lowered_text))
 
 
-_SHAPE = re.compile(r"\b(pred|s8|u8|s16|u16|bf16|f16|s32|u32|f32|s64|u64|f64)\[([0-9,]*)\]")
-_ITEM_BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "bf16": 2, "f16": 2}
-_NO_TRAFFIC = ("parameter", "constant", "tuple", "get-tuple-element", "bitcast", "after-all")
+_SHAPE = re.compile(
+    r"\b(pred|s4|u4|s8|u8|s16|u16|bf16|f16|s32|u32|f32|s64|u64|f64|f8e4m3fn|f8e5m2)"
+    r"\[([0-9,]*)\](\{[^}]*\})?"
+)
+_ITEM_BYTES = {"pred": 1, "s4": 0.5, "u4": 0.5, "s8": 1, "u8": 1, "f8e4m3fn": 1, "f8e5m2": 1,
+               "s16": 2, "u16": 2, "bf16": 2, "f16": 2}  # fmt: skip
+_MEMORY_SPACE = re.compile(r"S\((\d+)\)")
+_INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%([\w.\-]+) = (.*?) ([a-z][a-z0-9-]*)\((.*?)\)(?:, |$)")
+_COMPUTATION = re.compile(r"^(?:ENTRY )?%([\w.\-]+) ")
+_NO_TRAFFIC = (
+    "parameter", "constant", "tuple", "get-tuple-element", "bitcast", "after-all",
+    "partition-id", "replica-id", "copy-done", "slice-done", "collective-permute-done",
+    "all-gather-done", "all-reduce-done", "send-done", "recv-done",
+)  # fmt: skip
 
 
-def _shape_bytes(text: str) -> int:
-    total = 0
-    for dtype, dims in _SHAPE.findall(text):
+def _shapes(text: str) -> list[tuple[float, int]]:
+    """(bytes, memory space) of every array shape in `text`, in order (space 0 = HBM)."""
+    out = []
+    for dtype, dims, layout in _SHAPE.findall(text):
         n = 1
         for d in dims.split(","):
             n *= int(d) if d else 1
-        total += n * _ITEM_BYTES.get(dtype, 8 if dtype.endswith("64") else 4)
-    return total
+        space = _MEMORY_SPACE.search(layout or "")
+        item = _ITEM_BYTES.get(dtype, 8 if dtype.endswith("64") else 4)
+        out.append((n * item, int(space.group(1)) if space else 0))
+    return out
 
 
-def traffic_by_scope(hlo_text: str, depth: int = 3) -> dict[str, int]:
-    """Bytes read and written by each top-level instruction of the optimized HLO's entry
-    computation (operands + outputs, from the shapes in the text), summed by the first `depth`
-    parts of the model scope in its `op_name` metadata (e.g. "unet/input_blocks_1_1/..."), as a
-    breakdown of `cost_analysis()["bytes accessed"]` (an approximation: nested computations,
-    e.g. loop bodies, are counted where they are called)."""
-    out: dict[str, int] = {}
-    in_entry = False
+@dataclass(frozen=True)
+class HloTraffic:
+    """Bytes read and written per step by an optimized HLO module, split by memory space.
+
+    hbm_bytes: operands and outputs in the default memory space (device HBM); on_chip_bytes:
+    those in other spaces (on TPU the compiler's memory-space assignment puts prefetched
+    operands and small temporaries in on-chip memory, S(1) in the HLO text); by_scope: model
+    scope -> (hbm, on-chip) bytes.
+    """
+
+    hbm_bytes: float
+    on_chip_bytes: float
+    by_scope: dict[str, tuple[float, float]]
+
+
+def _instruction_traffic(shape: str, op: str, args: list[str], table: dict[str, str]):
+    """[(bytes, space)] one instruction reads and writes: its operands and outputs; an async
+    copy / slice / collective reads its source and writes its destination once."""
+    if op in _NO_TRAFFIC:
+        return []
+    outputs = _shapes(shape)
+    operands = [x for a in args if a in table for x in _shapes(table[a])]
+    if op == "copy-start":  # (destination, source alias, context)
+        return operands + outputs[:1]
+    if op == "slice-start":  # ((operand alias), result, context): the slice is read, then written
+        result = outputs[1:2]
+        return [(b, operands[0][1] if operands else 0) for b, _ in result] + result
+    if op.endswith("-start"):  # collective-permute-start: (operand alias, result, contexts)
+        return operands + outputs[1:2]
+    return operands + outputs
+
+
+def hlo_traffic(hlo_text: str, depth: int = 3) -> HloTraffic:
+    """Per-step traffic of an optimized HLO module (`compiled.as_text()` or a `--dump-hlo` file)
+    from the shapes in its text: every instruction of the entry computation reads its operands
+    and writes its outputs once (a fusion's internals stay on chip), a `while` loop adds its
+    body's traffic times its known trip count (1 when unknown), by the memory space each
+    shape's layout names. Summed by the first `depth` parts of the model scope of the
+    instruction's `op_name` metadata (e.g. "unet/input_blocks_1_1/..."). An estimate: the
+    compiler's cost analysis also counts windowed re-reads inside convolutions and does not
+    split memory spaces."""
+    computations: dict[str, list[str]] = {}
+    entry, current = None, None
     for line in hlo_text.splitlines():
-        if line.startswith("ENTRY "):
-            in_entry = True
-            continue
-        if not in_entry:
-            continue
         if line.startswith("}"):
-            break
-        if " = " not in line:
+            current = None
             continue
-        body = line.split(" = ", 1)[1]
-        head = body.split(", metadata=")[0]
-        opcode = re.search(r"\}?\s*([a-z][a-z0-9-]*)\(", head)
-        if opcode is None or opcode.group(1) in _NO_TRAFFIC:
+        head = _COMPUTATION.match(line)
+        if head and line.rstrip().endswith("{"):
+            current = head.group(1)
+            computations[current] = []
+            if line.startswith("ENTRY "):
+                entry = current
             continue
-        name = re.search(r'op_name="([^"]*)"', line)
-        scope = "(no scope)"
-        if name:
-            wrappers = ("jit(", "jvp(", "transpose(", "One2Any", "checkpoint", "remat", "rematted")
-            parts = [p for p in name.group(1).split("/") if not p.startswith(wrappers)]
-            scope = "/".join(parts[:depth]) or "(top)"
-        out[scope] = out.get(scope, 0) + _shape_bytes(head.split(", calls=")[0])
-    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
+        if current is not None:
+            computations[current].append(line)
+    if entry is None:
+        raise ValueError("hlo_text: no ENTRY computation (expected an optimized HLO module)")
+    wrappers = ("jit(", "jvp(", "transpose(", "One2Any", "checkpoint", "remat", "shard_map")
+    by_scope: dict[str, list[float]] = {}
+
+    def visit(name: str, times: float, seen: tuple[str, ...]) -> None:
+        lines = computations.get(name, [])
+        table = {}
+        for line in lines:
+            m = _INSTRUCTION.match(line)
+            if m:
+                table[m.group(1)] = m.group(2)
+        for line in lines:
+            m = _INSTRUCTION.match(line)
+            if m is None:
+                continue
+            _, shape, op, args = m.groups()
+            if op == "while":
+                body = re.search(r"body=%([\w.\-]+)", line)
+                trips = re.search(r'"known_trip_count":\{"n":"(\d+)"\}', line)
+                if body and body.group(1) not in seen:
+                    n = int(trips.group(1)) if trips else 1
+                    visit(body.group(1), times * n, (*seen, body.group(1)))
+                continue
+            scope_match = re.search(r'op_name="([^"]*)"', line)
+            scope = "(no scope)"
+            if scope_match:
+                parts = [q for q in scope_match.group(1).split("/") if not q.startswith(wrappers)]
+                scope = "/".join(parts[:depth]) or "(top)"
+            entry_bytes = by_scope.setdefault(scope, [0.0, 0.0])
+            for size, space in _instruction_traffic(
+                shape, op, re.findall(r"%([\w.\-]+)", args), table
+            ):
+                entry_bytes[0 if space == 0 else 1] += size * times
+
+    visit(entry, 1.0, (entry,))
+    ordered = dict(
+        sorted(((k, (v[0], v[1])) for k, v in by_scope.items()), key=lambda kv: -sum(kv[1]))
+    )
+    return HloTraffic(
+        hbm_bytes=sum(v[0] for v in ordered.values()),
+        on_chip_bytes=sum(v[1] for v in ordered.values()),
+        by_scope=ordered,
+    )
 
 
 def memory_figures(compiled) -> dict[str, int]:

@@ -112,3 +112,53 @@ def test_train_step_compiles_for_v5e_fits_and_keeps_the_declared_state_shardings
         if s.spec != jax.sharding.PartitionSpec()
     ]
     assert moments, "ZeRO-2: some AdamW moments must be split over the chips"
+
+
+HAND_WRITTEN_HLO = """HloModule step, entry_computation_layout={()->()}
+
+%fused (p0: f32[8,128]) -> f32[8,128] {
+  %p0 = f32[8,128]{1,0:T(8,128)} parameter(0)
+  ROOT %m = f32[8,128]{1,0:T(8,128)} multiply(%p0, %p0)
+}
+
+%body (p: (s32[], f32[8,128])) -> (s32[], f32[8,128]) {
+  %p = (s32[]{:T(128)}, f32[8,128]{1,0:T(8,128)}) parameter(0)
+  %i = s32[]{:T(128)} get-tuple-element(%p), index=0
+  %x = f32[8,128]{1,0:T(8,128)} get-tuple-element(%p), index=1
+  %y = f32[8,128]{1,0:T(8,128)} fusion(%x), kind=kLoop, calls=%fused, metadata={op_name="jit(step)/shard_map/jvp(One2Any)/unet/block/mul"}
+  ROOT %t = (s32[]{:T(128)}, f32[8,128]{1,0:T(8,128)}) tuple(%i, %y)
+}
+
+%cond (q: (s32[], f32[8,128])) -> pred[] {
+  %q = (s32[]{:T(128)}, f32[8,128]{1,0:T(8,128)}) parameter(0)
+  ROOT %c = pred[]{:T(128)} constant(true)
+}
+
+ENTRY %main (a: f32[8,128], w: f32[128,128]) -> (s32[], f32[8,128]) {
+  %a = f32[8,128]{1,0:T(8,128)} parameter(0)
+  %w = f32[128,128]{1,0:T(8,128)} parameter(1)
+  %cs = (f32[128,128]{1,0:T(8,128)S(1)}, f32[128,128]{1,0:T(8,128)}, u32[]{:S(2)}) copy-start(%w)
+  %cd = f32[128,128]{1,0:T(8,128)S(1)} copy-done(%cs)
+  %d = f32[8,128]{1,0:T(8,128)} convolution(%a, %cd), dim_labels=bf_io->bf, metadata={op_name="jit(step)/shard_map/unet/conv/dot_general"}
+  %zero = s32[]{:T(128)} constant(0)
+  %init = (s32[]{:T(128)}, f32[8,128]{1,0:T(8,128)}) tuple(%zero, %d)
+  ROOT %loop = (s32[]{:T(128)}, f32[8,128]{1,0:T(8,128)}) while(%init), condition=%cond, body=%body, backend_config={"known_trip_count":{"n":"3"}}
+}
+"""  # noqa: E501 (HLO lines as the compiler prints them)
+
+
+def test_hlo_traffic_counts_operands_outputs_loops_and_memory_spaces():
+    """Hand-derived: the prefetch reads w (128 x 128 f32 = 65536 B) from HBM and writes it on
+    chip (S(1)); the convolution reads a (4096 B, HBM) and the on-chip w, writes 4096 B; the
+    loop body's fusion reads and writes 4096 B, 3 trips; copy-done, tuples and parameters move
+    nothing."""
+    traffic = tpu_compile.hlo_traffic(HAND_WRITTEN_HLO, depth=2)
+    assert traffic.hbm_bytes == 65536 + 4096 + 4096 + 3 * 8192
+    assert traffic.on_chip_bytes == 65536 + 65536
+    assert traffic.by_scope == {
+        "(no scope)": (65536, 65536),
+        "unet/conv": (8192, 65536),
+        "unet/block": (3 * 8192, 0),
+    }
+    with pytest.raises(ValueError, match="no ENTRY"):
+        tpu_compile.hlo_traffic("HloModule empty\n")
