@@ -4,8 +4,8 @@
     python eval.py --checkpoint workdir/tiny --dataset linemod --data-root /data/lm \
         --workdir eval_out/lm --metrics-mode official --batch-size 8 --max-pairs 500
 
-Datasets: synthetic, linemod, lmo, ycbv, ycbv_tracking, real275, tyol (an unknown name lists
-them). Reports (results.json, report.md, results_bop.csv, recall_*.png, hist_*.png, overlays/)
+Datasets: synthetic, linemod, lmo, ycbv, ycbv_tracking, tless, real275, tyol (an unknown name
+lists them). Reports (results.json, report.md, results_bop.csv, recall_*.png, hist_*.png, overlays/)
 go to --workdir.
 """
 

@@ -71,8 +71,9 @@ class Protocol:
     paper_table: key into `paper_numbers.PAPER_TABLES`, or None when the paper has no table.
     pair_mean: the paper's mean is over its pairs (Real275, TYO-L): the table gets a "pooled"
       row (every pair at once) and the paper layout quotes it.
-    official_vsd_mesh_dir: the BOP folder whose meshes the official evaluator renders for VSD
-      in official mode (TYO-L: "models_eval"); None = `models/` in both modes.
+    vsd_mesh_dir: the BOP folder whose meshes VSD renders ("models"; T-LESS: "models_cad").
+    official_vsd_mesh_dir: the folder the official evaluator renders for VSD in official mode
+      (TYO-L: "models_eval"); None = `vsd_mesh_dir` in both modes.
     split: the dataset split folder the readers use.
     notes: protocol facts a reader of the report should know.
     """
@@ -92,6 +93,7 @@ class Protocol:
     groups: dict[str, tuple[int, ...]] = field(default_factory=dict)
     paper_table: str | None = None
     pair_mean: bool = False
+    vsd_mesh_dir: str = "models"
     official_vsd_mesh_dir: str | None = None
     split: str = "test"
     notes: tuple[str, ...] = ()
@@ -180,6 +182,24 @@ PROTOCOLS: dict[str, Protocol] = {
             notes=(
                 _OFFICIAL_LOADER_NOTE,
                 "reference encoded once per sequence; every frame estimated independently",
+            ),
+        ),
+        Protocol(
+            name="tless",
+            title="T-LESS (BOP test_primesense), first view as reference",
+            reference_rule="first_view",
+            metrics=("ar", "add_01d"),
+            depth_outlier_m=0.1,
+            query_intrinsics="query",
+            split="test_primesense",
+            vsd_mesh_dir="models_cad",
+            notes=(
+                "no official T-LESS loader or table: the LINEMOD rule (first view of each "
+                "object per scene is the reference, also a query) and the LM/YCB-V test "
+                "preprocessing are assumed",
+                "BOP AR: VSD on models_cad/, MSSD / MSPD on models_eval/ with each query's own "
+                "K (the Primesense K varies per image); objects 1-4 carry a continuous and a "
+                "discrete symmetry (126 transforms at the official step 0.05)",
             ),
         ),
         Protocol(

@@ -30,8 +30,9 @@ from .runner import EvalPair, PairMeta
 from .scoring import ObjectModel
 
 MESH_DIR = "models"
-"""BOP folder with the meshes rendered for VSD (models_eval holds the resampled points); the
-official evaluator renders `Protocol.official_vsd_mesh_dir` instead in official mode."""
+"""Default BOP folder with the meshes rendered for VSD (`Protocol.vsd_mesh_dir`; models_eval
+holds the resampled points); the official evaluator renders `Protocol.official_vsd_mesh_dir`
+instead in official mode."""
 
 log = logging.getLogger(__name__)
 
@@ -329,7 +330,7 @@ def open_dataset_source(
             mesh_dir=(
                 protocol.official_vsd_mesh_dir
                 if metrics_mode == "official" and protocol.official_vsd_mesh_dir
-                else MESH_DIR
+                else protocol.vsd_mesh_dir
             ),
         )
         if targets is not None:
