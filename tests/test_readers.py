@@ -438,6 +438,20 @@ def test_foundationpose_broken_frame_json_counted(tmp_path):
         FoundationPoseReader(tmp_path)
 
 
+def test_foundationpose_object_missing_from_the_segmentation_mapping_is_a_named_skip(tmp_path):
+    # no guessed empty mask: the view names the mapping file and the object
+    root, _, ob = _write_fp(tmp_path / "fp")
+    reader = FoundationPoseReader(root, pair_kwargs=PAIR_KW)
+    frame = reader._pairs[1].frame_dir
+    product = "RenderProduct_Replicator"
+    seg_dir = frame / product / "instance_segmentation"
+    seg_map = seg_dir / "instance_segmentation_mapping_000000.json"
+    mapping = json.loads(seg_map.read_text())
+    seg_map.write_text(json.dumps({k: v for k, v in mapping.items() if "gso_mug" not in v}))
+    with pytest.raises(SampleSkipped, match=r"instance_segmentation_mapping_000000\.json.*'mug'"):
+        reader.view(frame, product, "mug", ob)
+
+
 # --------------------------------------------------------------------------------- Real275
 def _write_real275(root):
     img_dir = root / "split" / "real_test"

@@ -204,7 +204,11 @@ class FoundationPoseReader(PairReader):
         seg_path = _file(product, "instance_segmentation", "png")
         ids = check_shape(instance_ids(read_raw(seg_path)), rgb.shape[:2], seg_path)
         mapping_path = _mapping_file(product)
-        wanted = _object_ids(load_json(mapping_path)).get(name, [])
+        wanted = _object_ids(load_json(mapping_path)).get(name)
+        if not wanted:
+            raise SampleSkipped(
+                skips.ANNOTATION_INVALID, f"{mapping_path}: no instance id for object {name!r}"
+            )
         params_path = _file(product, "camera_params", "json")
         K, world_in_cam = camera_from_params(load_json(params_path), str(params_path))
         return View(

@@ -109,6 +109,12 @@ class Real275Reader(PairReader):
         self._ids = {n: i + 1 for i, n in enumerate(self.object_names)}
         info_path = self.model_dir / "models_info.json"
         self._info_file = load_json(info_path) if info_path.is_file() else {}
+        if not info_path.is_file():
+            log.warning(
+                "%s: missing; diameters from the 6 extreme vertices (Oryon's rule) and no "
+                "symmetries, so the BOP errors treat bottle / bowl / can as asymmetric",
+                info_path,
+            )
         self._points: dict[int, np.ndarray] = {}
         self._annots_path = list_path.parent / "annots.pkl"
         self._annots: dict | None = None
