@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from o2a_jax.data.record import PAIR_FIELDS
+from o2a_jax.geometry.pose import random_rotation
 
 
 class FakeOne2Any(nn.Module):
@@ -39,22 +40,9 @@ class FakeOne2Any(nn.Module):
         return {"pred_nocs": nn.sigmoid(out)}
 
 
-def _rotation(rng: np.random.Generator) -> np.ndarray:
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 def _pose(rng: np.random.Generator, dist: float = 0.8) -> np.ndarray:
     T = np.eye(4)
-    T[:3, :3] = _rotation(rng)
+    T[:3, :3] = random_rotation(rng)
     T[:3, 3] = rng.normal(scale=0.05, size=3) + np.array([0.0, 0.0, dist])
     return T
 

@@ -36,6 +36,7 @@ from o2a_jax.eval.predictors import oracle_predictor
 from o2a_jax.eval.protocols import YCBV_GROUPS, get_protocol
 from o2a_jax.eval.runner import run_pairs
 from o2a_jax.eval.sources import open_dataset_source, pair_kwargs
+from o2a_jax.geometry.pose import random_rotation, rotation_matrix
 from o2a_jax.models.one2any import One2Any
 from tests.eval_helpers import (
     add_ref,
@@ -118,18 +119,9 @@ def first_frame_pairs(split: Path) -> list[tuple[int, int, int, int]]:
     return out
 
 
-def _random_rotation(rng: np.random.Generator) -> np.ndarray:
-    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
-    return q * np.sign(np.linalg.det(q))
-
-
 def _small_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
-    """Rotation by a uniform angle in [0, max_deg] about a random axis (Rodrigues)."""
-    axis = rng.normal(size=3)
-    axis /= np.linalg.norm(axis)
-    angle = np.radians(rng.uniform(0.0, max_deg))
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * k @ k
+    """Rotation by a uniform angle in [0, max_deg] about a random axis."""
+    return rotation_matrix(rng.normal(size=3), np.radians(rng.uniform(0.0, max_deg)))
 
 
 def write_real275(heldout: SyntheticPairSource, root: Path) -> list[str]:
@@ -151,7 +143,7 @@ def write_real275(heldout: SyntheticPairSource, root: Path) -> list[str]:
         )
         _write_obj(root / "obj_models/real_test" / f"{name}.obj", heldout.object_model(obj_id))
     rng = np.random.default_rng(7)
-    base = {o: _random_rotation(rng) for o in order}
+    base = {o: random_rotation(rng) for o in order}
     meshes = [heldout.object_model(o) for o in order]
     for scene in (1, 2):
         folder = root / "split/real_test" / f"scene_{scene}"

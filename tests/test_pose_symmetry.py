@@ -11,18 +11,8 @@ from o2a_jax.geometry import pose, symmetry
 
 
 def _random_pose(rng, scale=1.0):
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    rot = np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
     T = np.eye(4)
-    T[:3, :3] = scale * rot
+    T[:3, :3] = scale * pose.random_rotation(rng)
     T[:3, 3] = rng.uniform(-0.3, 0.3, size=3) + [0, 0, 0.8]
     return T
 

@@ -9,21 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from o2a_jax.geometry.pose import random_rotation
 from o2a_jax.geometry.umeyama import umeyama
 
 PAD = 64
-
-
-def _random_rotation(rng):
-    q = rng.normal(size=4)
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def _horn_reference(source, target, weights, with_scale):
@@ -88,7 +77,7 @@ def test_recovers_rigid_and_similarity_transforms_like_float64_reference(
     rng = np.random.default_rng(seed)
     source = rng.normal(size=(n, 3)) * [0.08, 0.05, 0.03] + [0.0, 0.0, 0.7]
     scale = rng.uniform(0.5, 2.0) if with_scale else 1.0
-    rot = _random_rotation(rng)
+    rot = random_rotation(rng)
     trans = rng.uniform(-0.5, 0.5, size=3)
     target = scale * source @ rot.T + trans + noise * rng.normal(size=(n, 3)) * 0.01
     weights = rng.uniform(0.1, 2.0, size=n) if weighted else np.ones(n)
@@ -142,7 +131,7 @@ def test_collinear_and_coincident_points_are_invalid_but_planar_points_are_valid
         assert not bool(fit.valid)
         assert np.isfinite(np.asarray(fit.pose)).all() and np.isfinite(float(fit.scale))
     plane = np.random.default_rng(2).normal(size=(10, 3)).astype(np.float32) * [1, 1, 0]
-    rot = _random_rotation(np.random.default_rng(3))
+    rot = random_rotation(np.random.default_rng(3))
     fit = _fit(plane, (plane @ rot.T).astype(np.float32), ones)
     assert bool(fit.valid)
     np.testing.assert_allclose(np.asarray(fit.pose)[:3, :3], rot, atol=1e-5)
@@ -151,7 +140,7 @@ def test_collinear_and_coincident_points_are_invalid_but_planar_points_are_valid
 def test_vmap_matches_individual_fits_and_weights_none_means_uniform():
     rng = np.random.default_rng(4)
     source = rng.normal(size=(5, 20, 3)).astype(np.float32)
-    rots = np.stack([_random_rotation(rng) for _ in range(5)])
+    rots = np.stack([random_rotation(rng) for _ in range(5)])
     target = np.einsum("bij,bnj->bni", rots, source).astype(np.float32)
     weights = (rng.uniform(size=(5, 20)) < 0.7).astype(np.float32)
     batched = jax.jit(jax.vmap(umeyama))(source, target, weights)

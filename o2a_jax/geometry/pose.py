@@ -8,6 +8,8 @@ jax and in their own precision.
 
 from __future__ import annotations
 
+import numpy as np
+
 from ._array import finish, prepare
 
 
@@ -157,3 +159,17 @@ def rotation_matrix(axis, angle):
     eye = xp.eye(3, dtype=cross.dtype)
     out = eye + sin * cross + (1.0 - cos) * xp.matmul(cross, cross)
     return finish(xp, out, dtype)
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A rotation drawn uniformly (Haar measure) from SO(3): the unit quaternion (w, x, y, z)
+    of four standard normals of `rng` (a `numpy.random.Generator`), as a (3, 3) float64
+    matrix. Host-side (numpy), for test data and synthetic batches."""
+    w, x, y, z = (q := rng.standard_normal(4)) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from o2a_jax.geometry.pose import random_rotation
 from o2a_jax.geometry.symmetry import symmetry_transforms
 from o2a_jax.parity.torch_train import SYMMETRY_STEP
 
@@ -98,18 +99,6 @@ def to_pair_batch(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     }
 
 
-def _rotation(rng: np.random.Generator) -> np.ndarray:
-    q = rng.standard_normal(4)
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 def example_batch(size: int = 64, seed: int = 0) -> dict[str, np.ndarray]:
     """Two consistent pairs in the official layout: a cylinder-like object (radius 4 cm,
     height 10 cm, metres) with a discrete symmetry (180 deg about z) in pair 0 and a continuous
@@ -123,7 +112,7 @@ def example_batch(size: int = 64, seed: int = 0) -> dict[str, np.ndarray]:
         poses = []
         for _ in range(2):
             pose = np.eye(4)
-            pose[:3, :3] = _rotation(rng)
+            pose[:3, :3] = random_rotation(rng)
             pose[:3, 3] = rng.uniform(-0.05, 0.05, 3) + [0.0, 0.0, 0.6]
             poses.append(pose)
         ref_pose, query_pose = poses

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from o2a_jax.data.pairs import View
+from o2a_jax.geometry.pose import random_rotation
 from o2a_jax.render.base import Light, Renderer, RenderOutput
 from o2a_jax.render.mesh import Mesh
 
@@ -114,18 +115,8 @@ def background_bank(config: SyntheticConfig) -> list[np.ndarray]:
 
 
 def _placed(mesh: Mesh, rng, size: float, position: np.ndarray) -> Placed:
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    rot = np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
     T = np.eye(4)
-    T[:3, :3] = size * rot
+    T[:3, :3] = size * random_rotation(rng)
     T[:3, 3] = position
     return Placed(mesh, T)
 
