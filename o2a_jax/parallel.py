@@ -184,19 +184,6 @@ def host_to_global(batch: dict[str, np.ndarray], mesh: Mesh) -> dict[str, jax.Ar
     return out
 
 
-def global_batch_struct(
-    batch: dict[str, np.ndarray], mesh: Mesh, process_count: int
-) -> dict[str, jax.ShapeDtypeStruct]:
-    """ShapeDtypeStructs (with shardings) of the global batch built from a host-local batch."""
-    sharding = batch_sharding(mesh)
-    return {
-        k: jax.ShapeDtypeStruct(
-            (v.shape[0] * process_count,) + v.shape[1:], v.dtype, sharding=sharding
-        )
-        for k, v in batch.items()
-    }
-
-
 def data_parallel(
     fn: Callable[..., Any], mesh: Mesh, out_specs: Any = None, state_specs: Any = None
 ) -> Callable[..., Any]:

@@ -13,7 +13,6 @@ parameter with both shapes (then every other one). Nothing is ever re-initialise
 from __future__ import annotations
 
 import functools
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -213,14 +212,6 @@ def load_model(path: str | Path, model_config: ModelConfig | None = None) -> Loa
             f"{TRAIN_CONFIG})"
         )
     return _load_workdir(ckpt_dir, model_config)
-
-
-def experiment_from_workdir(path: str | Path) -> ExperimentConfig | None:
-    """The `config.json` of a train.py work directory, or None when there is none."""
-    file = Path(path) / TRAIN_CONFIG
-    if not file.is_file():
-        return None
-    return from_dict(ExperimentConfig, json.loads(file.read_text()))
 
 
 def load_experiment_config(spec: str | Path) -> ExperimentConfig:
