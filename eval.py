@@ -17,10 +17,10 @@ import sys
 
 from o2a_jax import host_memory
 from o2a_jax.eval.failures import UNSCORABLE_POLICIES
-from o2a_jax.eval.loading import load_experiment_config
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
 from o2a_jax.eval.protocols import get_protocol, known_protocols
-from o2a_jax.eval.solver import SolverSettings
+from o2a_jax.inference.loading import load_experiment_config
+from o2a_jax.inference.solver import SolverSettings
 from o2a_jax.metrics.mode import MODES
 
 

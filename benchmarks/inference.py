@@ -32,10 +32,10 @@ import numpy as np
 from o2a_jax import host_memory
 from o2a_jax.data.synthetic.config import SyntheticConfig
 from o2a_jax.data.synthetic.generator import SyntheticPairSource
-from o2a_jax.estimator import Frame, PoseEstimator
-from o2a_jax.eval.loading import random_variables
-from o2a_jax.eval.predictors import model_predictor
-from o2a_jax.eval.solver import make_solver
+from o2a_jax.inference.estimator import Frame, PoseEstimator
+from o2a_jax.inference.loading import random_variables
+from o2a_jax.inference.predictors import model_predictor
+from o2a_jax.inference.solver import make_solver
 from o2a_jax.models.config import preset
 from o2a_jax.models.one2any import One2Any
 

@@ -12,7 +12,7 @@ compiled forward alone (no host->device transfer, no tracing). FLOPs per image: 
 (torch FlopCounterMode, convolutions and matmuls only; torch_baseline.md). bfloat16 rows compute
 in bfloat16 (float32 accumulation, as `One2Any` documents) and, unless --f32-weights, also store
 the weights in bfloat16 (`param_dtype`), so no per-call weight cast. Weights are in the
-out-major inference layout that eval.py and PoseEstimator use (o2a_jax.models.inference_layout,
+out-major inference layout that eval.py and PoseEstimator use (o2a_jax.inference.layout,
 transposed once at load, inside "host init + transfer"); `--kernel-layout params` times the
 training ("params", Flax) layout instead, and with --torch `--kernel-layout both` times both
 layouts side by side with torch.
@@ -52,8 +52,8 @@ import jax
 import numpy as np
 
 from o2a_jax import host_memory
+from o2a_jax.inference.layout import to_inference_layout
 from o2a_jax.models.config import sd15
-from o2a_jax.models.inference_layout import to_inference_layout
 from o2a_jax.models.one2any import One2Any
 from o2a_jax.models.structure import host_init
 

@@ -32,9 +32,9 @@ from jax.sharding import PartitionSpec as P
 
 from o2a_jax import parallel, train_lib
 from o2a_jax.data.record import PAIR_FIELDS, field_shape
-from o2a_jax.eval.predictors import model_predictor
-from o2a_jax.eval.runner import make_pose_step
-from o2a_jax.eval.solver import make_solver
+from o2a_jax.inference.pose_step import make_pose_step
+from o2a_jax.inference.predictors import model_predictor
+from o2a_jax.inference.solver import make_solver
 from o2a_jax.models.one2any import One2Any
 from o2a_jax.models.structure import model_structure
 from o2a_jax.nn.conv import Conv2d, ConvTranspose2d

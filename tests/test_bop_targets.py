@@ -20,9 +20,9 @@ from test_readers import _box_mask, _write_bop
 
 from o2a_jax.eval import reports
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
-from o2a_jax.eval.predictors import oracle_predictor
 from o2a_jax.eval.protocols import get_protocol
 from o2a_jax.eval.sources import MISSING_TARGET, open_dataset_source, read_bop_targets
+from o2a_jax.inference.predictors import oracle_predictor
 
 KW = {"crop_size": 16, "max_symmetries": 128, "roc_rule": "clip", "min_query_pixels": 1}
 

@@ -20,15 +20,15 @@ from o2a_jax.data.skips import SampleSkipped
 from o2a_jax.data.synthetic.bop_export import write_bop_dataset
 from o2a_jax.data.synthetic.generator import SyntheticPairSource
 from o2a_jax.eval import reports, scoring
-from o2a_jax.eval.loading import load_model, random_variables
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
-from o2a_jax.eval.predictors import oracle_predictor
 from o2a_jax.eval.progress import ProgressBar
 from o2a_jax.eval.protocols import get_protocol, known_protocols
 from o2a_jax.eval.runner import EvalPair
-from o2a_jax.eval.solver import SolverSettings
 from o2a_jax.eval.synthetic_source import MODEL_POINTS, open_synthetic_source
 from o2a_jax.eval.vsd import vsd_from_depths
+from o2a_jax.inference.loading import load_model, random_variables
+from o2a_jax.inference.predictors import oracle_predictor
+from o2a_jax.inference.solver import SolverSettings
 from o2a_jax.models.config import tiny
 from tests.eval_helpers import (
     add_ref,

@@ -32,11 +32,11 @@ from o2a_jax.data.synthetic.bop_export import write_bop_dataset
 from o2a_jax.data.synthetic.generator import SyntheticPairSource
 from o2a_jax.eval import reports
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
-from o2a_jax.eval.predictors import oracle_predictor
 from o2a_jax.eval.protocols import YCBV_GROUPS, get_protocol
 from o2a_jax.eval.runner import run_pairs
 from o2a_jax.eval.sources import open_dataset_source, pair_kwargs
 from o2a_jax.geometry.pose import random_rotation, rotation_matrix
+from o2a_jax.inference.predictors import oracle_predictor
 from o2a_jax.models.one2any import One2Any
 from tests.eval_helpers import (
     add_ref,

@@ -1,4 +1,4 @@
-"""Out-major inference kernels (o2a_jax.models.inference_layout and the OHWI paths of nn.conv).
+"""Out-major inference kernels (o2a_jax.inference.layout and the OHWI paths of nn.conv).
 
 Protects: every conv algorithm (Winograd F(2)/F(4), im2col, strided im2col, 1 x 1 matmul, XLA)
 computes the same correlation from an (O, kh, kw, Cin) kernel as from the (kh, kw, Cin, O) one,
@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 from jax import lax
 
-from o2a_jax.estimator import PoseEstimator
-from o2a_jax.models.config import tiny
-from o2a_jax.models.inference_layout import (
+from o2a_jax.inference.estimator import PoseEstimator
+from o2a_jax.inference.layout import (
     from_inference_layout,
     out_major_modules,
     to_inference_layout,
 )
+from o2a_jax.models.config import tiny
 from o2a_jax.models.one2any import One2Any
 from o2a_jax.models.structure import host_init, model_structure
 from o2a_jax.nn import conv as conv_module

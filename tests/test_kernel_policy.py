@@ -20,8 +20,8 @@ from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
 from o2a_jax.config import ConfigError
+from o2a_jax.inference.layout import inference_variables
 from o2a_jax.models.config import tiny
-from o2a_jax.models.inference_layout import inference_variables
 from o2a_jax.models.structure import host_init
 from o2a_jax.nn import conv as conv_module
 from o2a_jax.nn.conv import INFERENCE_KERNELS, Conv2d

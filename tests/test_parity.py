@@ -22,8 +22,8 @@ from o2a_jax.convert.torch_layout import (
     flax_to_torch_state_dict,
     torch_state_dict_to_flax,
 )
+from o2a_jax.inference.layout import to_inference_layout
 from o2a_jax.models.config import ModelConfig, parity_tiny_a
-from o2a_jax.models.inference_layout import to_inference_layout
 
 FIXTURE = f"{FIXTURE_DIR}/"
 
@@ -92,7 +92,7 @@ def test_float32_intermediate_matches_torch(name, f32_outputs, reference):
 
 
 def test_inference_layout_matches_torch_at_every_intermediate(config, variables, inputs, reference):
-    """The out-major kernels eval.py uses (models.inference_layout) within the float32 bounds."""
+    """The out-major kernels eval.py uses (inference.layout) within the float32 bounds."""
     out = compare.run_model(config, to_inference_layout(variables, config), *inputs, "float32")
     errors = {k: float(np.abs(out[k] - reference[k]).max()) for k in F32_BOUNDS}
     assert all(errors[k] < F32_BOUNDS[k] for k in F32_BOUNDS), errors

@@ -1,4 +1,4 @@
-"""Inference API and `python -m o2a_jax.predict`: CLI = API on files, tracking = per-frame
+"""Inference API and `python -m o2a_jax.inference.predict`: CLI = API on files, tracking = per-frame
 estimation with the reference encoded once, oracle-exact poses, and bad input."""
 
 from __future__ import annotations
@@ -13,10 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from o2a_jax import predict
 from o2a_jax.data.synthetic.generator import SyntheticPairSource
-from o2a_jax.estimator import Frame, PoseEstimator
-from o2a_jax.eval.predictors import oracle_predictor
+from o2a_jax.inference import predict
+from o2a_jax.inference.estimator import Frame, PoseEstimator
+from o2a_jax.inference.predictors import oracle_predictor
 from tests.eval_helpers import rotation_deg_ref, small_experiment, write_random_checkpoint
 
 DEPTH_SCALE = 0.1  # mm per PNG unit, as YCB-V

@@ -24,10 +24,10 @@ from o2a_jax.data.synthetic.bop_export import write_bop_dataset
 from o2a_jax.data.synthetic.generator import SyntheticPairSource
 from o2a_jax.eval import reports
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
-from o2a_jax.eval.predictors import oracle_predictor
 from o2a_jax.eval.protocols import get_protocol
 from o2a_jax.eval.sources import open_dataset_source, pair_kwargs
 from o2a_jax.geometry.symmetry import symmetry_transforms
+from o2a_jax.inference.predictors import oracle_predictor
 from tests.eval_helpers import add_ref, adds_ref, small_experiment
 
 OBJECT = 4  # a lathe (solid of revolution) whose axis is off the model origin

@@ -12,22 +12,23 @@ from pathlib import Path
 from typing import Any
 
 from ..data.skips import SkipCounter
-from ..metrics.mode import check_mode
-from ..models.inference_layout import inference_variables
-from ..render.rasterizer import NumpyRasterizer
-from ..train_config import ExperimentConfig
-from . import reports, scoring
-from .failures import FailedTarget, check_policy, default_policy
-from .loading import load_model
-from .predictors import (
+from ..inference.layout import inference_variables
+from ..inference.loading import load_model
+from ..inference.pose_step import make_pose_step
+from ..inference.predictors import (
     Predictor,
     model_predictor,
     model_tokens_predictor,
     sequence_reference_tokens,
 )
+from ..inference.solver import SolverSettings, make_solver
+from ..metrics.mode import check_mode
+from ..render.rasterizer import NumpyRasterizer
+from ..train_config import ExperimentConfig
+from . import reports, scoring
+from .failures import FailedTarget, check_policy, default_policy
 from .protocols import Protocol, get_protocol
-from .runner import make_pose_step, run_pairs
-from .solver import SolverSettings, make_solver
+from .runner import run_pairs
 from .sources import open_dataset_source, pair_kwargs
 from .synthetic_source import open_synthetic_source
 
@@ -126,7 +127,7 @@ def evaluate(
         if request.checkpoint is None:
             raise ValueError("checkpoint: required unless a predictor is injected")
         loaded = load_model(request.checkpoint, None if config is None else config.model)
-        # Out-major kernels where the CPU-tuned convs run (models.inference_layout).
+        # Out-major kernels where the CPU-tuned convs run (inference.layout).
         variables = inference_variables(loaded.variables, loaded.model_config)
         if protocol.tracking:  # the reference is encoded once per sequence
             predictor = model_tokens_predictor(loaded.model)

@@ -22,9 +22,9 @@ from typing import Any
 
 import numpy as np
 
+from ..inference import drawing
 from ..metrics import curves
 from ..metrics.tables import MetricsTable
-from . import drawing
 from .paper_numbers import paper_value
 from .protocols import Protocol
 from .runner import PairOutcome

@@ -20,7 +20,7 @@ benchmarks/README.md has the measurements behind each rule.
 
 Inference layout (CPU only): where a Conv2d / Linear finds a "kernel" in the INFERENCE_KERNELS
 collection it uses that one, out-major: Conv2d (O, kh, kw, Cin) ("OHWI"), Linear (out, in), so
-every matmul contracts the kernel's minor axis (o2a_jax.models.inference_layout).
+every matmul contracts the kernel's minor axis (o2a_jax.inference.layout).
 
 Precision policy: inputs and kernels are cast to `dtype` (the compute dtype, e.g. bfloat16),
 products accumulate in float32, the bias is added in float32, and the output takes the dtype of
@@ -44,7 +44,7 @@ from o2a_jax.nn.winograd import winograd_conv3x3
 
 Padding = int | tuple[tuple[int, int], tuple[int, int]]
 _DIMS = ("NHWC", "HWIO", "NHWC")
-# Variable collection of out-major kernels for inference (o2a_jax.models.inference_layout):
+# Variable collection of out-major kernels for inference (o2a_jax.inference.layout):
 # where a Conv2d / Linear finds its "kernel" there, it reads it as (O, kh, kw, Cin) / (out, in)
 # instead of its "params" kernel, so every matmul contracts the kernel's minor axis.
 INFERENCE_KERNELS = "inference_kernels"

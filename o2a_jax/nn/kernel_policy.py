@@ -13,7 +13,7 @@ passed to every `Conv2d`:
   (`ModelConfig.for_devices`, `resolve_conv_impl(impl, platform_of(devices))`); a policy still
   "auto" at trace time is resolved from the abstract mesh of the trace (set inside
   `jax.shard_map` and under `jax.set_mesh`), else from `jax.default_backend()`.
-The out-major inference kernel layout (`o2a_jax.models.inference_layout`) is a CPU measure of
+The out-major inference kernel layout (`o2a_jax.inference.layout`) is a CPU measure of
 the same kind: `uses_cpu_kernels` says where it applies.
 """
 

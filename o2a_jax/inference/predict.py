@@ -1,6 +1,6 @@
-"""`python -m o2a_jax.predict`: the pose of an object in a query image from one reference image.
+"""`python -m o2a_jax.inference.predict`: an object's pose in a query image from one reference.
 
-    python -m o2a_jax.predict --checkpoint workdir/tiny \
+    python -m o2a_jax.inference.predict --checkpoint workdir/tiny \
         --ref-rgb ref.png --ref-depth ref_depth.png --ref-mask ref_mask.png \
         --query-rgb q.png --query-depth q_depth.npy --query-mask q_mask.png \
         --K K.json [--query-K Kq.json] [--depth-scale 1.0] [--ref-pose T_ref.json] \
@@ -26,8 +26,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from . import drawing
 from .estimator import Frame, PoseEstimator, PoseResult, object_box_points
-from .eval import drawing
 
 DEFAULT_CHECKPOINT = "workdir/tiny"
 
@@ -131,7 +131,7 @@ def picture(query: Frame, result: PoseResult, corners, ref_pose, query_pose) -> 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m o2a_jax.predict",
+        prog="python -m o2a_jax.inference.predict",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -8,7 +8,7 @@
 Views are full images (`Frame`: RGB uint8, depth in metres, object mask, K). Each is cropped as
 in training (`o2a_jax.data.pairs.make_pair_record`: back-projection, reference ROC, square
 crop, nearest resize), the jitted model predicts the query ROC map and the jitted solver
-(`o2a_jax.eval.solver`) fits the pose; queries run in fixed-size batches (padded to a power of
+(`o2a_jax.inference.solver`) fits the pose; queries run in fixed-size batches (padded to a power of
 two up to `batch_size`, so each size compiles once).
 
 Result per query (`PoseResult`): `rel_pose` (4, 4) maps reference-camera coordinates to query-
@@ -25,22 +25,22 @@ from dataclasses import dataclass
 import jax
 import numpy as np
 
-from .data.pairs import ObjectInfo, View, make_pair_record
-from .data.skips import SampleSkipped
-from .eval.loading import load_model
-from .eval.predictors import (
+from ..data.pairs import ObjectInfo, View, make_pair_record
+from ..data.skips import SampleSkipped
+from ..geometry.camera import backproject_depth, validate_intrinsics
+from ..geometry.pose import invert_rigid, transform_points
+from ..models.one2any import One2Any
+from .layout import inference_variables
+from .loading import load_model
+from .pose_step import make_pose_step
+from .predictors import (
     Predictor,
     model_predictor,
     model_tokens_predictor,
     reference_condition,
     reference_encoder,
 )
-from .eval.runner import make_pose_step
-from .eval.solver import SolverSettings, make_solver
-from .geometry.camera import backproject_depth, validate_intrinsics
-from .geometry.pose import invert_rigid, transform_points
-from .models.inference_layout import inference_variables
-from .models.one2any import One2Any
+from .solver import SolverSettings, make_solver
 
 MIN_OBJECT_PIXELS = 50
 """Default minimum object pixels (mask & valid depth) of a view (the training loader's rule)."""
@@ -123,7 +123,7 @@ class PoseEstimator:
     Args:
       model, variables: a One2Any module and its {"params", "batch_stats"}; `self.variables`
         holds them on the device, in the out-major inference layout where the model runs its
-        CPU-tuned kernels (`models.inference_layout.inference_variables`).
+        CPU-tuned kernels (`inference.layout.inference_variables`).
       crop_size: model input side (a multiple of 64). crop_ratio, crop_mode: crop settings
         (training: 1.2, "train"; official test loaders: 1.5, "test").
       depth_outlier_filter: metres or None (official LM / YCB-V: 0.1).
@@ -157,7 +157,7 @@ class PoseEstimator:
             raise ValueError(f"min_pixels: expected >= solver.min_points={solver.min_points}")
         self.model = model
         if isinstance(model, One2Any) and variables is not None:
-            # Out-major kernels where the CPU-tuned convs run (models.inference_layout).
+            # Out-major kernels where the CPU-tuned convs run (inference.layout).
             self.variables = inference_variables(variables, model.config)
         else:
             self.variables = jax.device_put(variables)
