@@ -4,6 +4,7 @@ official file -> Flax -> orbax -> Flax -> official file is bit-exact; Stable-Dif
 
 import numpy as np
 import pytest
+from flax import traverse_util
 from reference_paths import FIXTURE_DIR
 
 from o2a_jax.convert import __main__ as cli
@@ -32,24 +33,11 @@ def fixture_variables(fixture_sd, cfg):
 
 
 def _nest(flat):
-    out = {}
-    for path, value in flat.items():
-        node = out
-        *parents, leaf = path.split("/")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = value
-    return out
+    return traverse_util.unflatten_dict(dict(flat), sep="/")
 
 
-def _flat(tree, prefix=""):
-    out = {}
-    for k, v in tree.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}/"))
-        else:
-            out[prefix + k] = np.asarray(v)
-    return out
+def _flat(tree):
+    return {k: np.asarray(v) for k, v in traverse_util.flatten_dict(tree, sep="/").items()}
 
 
 @pytest.fixture(scope="module")

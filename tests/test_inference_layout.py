@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import traverse_util
 from jax import lax
 
 from o2a_jax.inference.estimator import PoseEstimator
@@ -104,10 +105,7 @@ def tiny_variables():
 
 
 def _flat(tree):
-    return {
-        "/".join(str(p.key) for p in path): leaf
-        for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]
-    }
+    return traverse_util.flatten_dict(tree, sep="/")
 
 
 def test_to_inference_layout_moves_exactly_the_conv_and_linear_kernels(tiny_variables):

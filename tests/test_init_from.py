@@ -16,6 +16,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from flax import traverse_util
 from reference_paths import FIXTURE_DIR
 
 from o2a_jax.checkpoint import Checkpointer
@@ -46,8 +47,7 @@ def official():
 
 
 def _flat(tree):
-    flat, _ = jax.tree_util.tree_flatten_with_path(tree)
-    return {"/".join(str(p.key) for p in path): np.asarray(v) for path, v in flat}
+    return {k: np.asarray(v) for k, v in traverse_util.flatten_dict(tree, sep="/").items()}
 
 
 def _assert_same_tree(a, b):

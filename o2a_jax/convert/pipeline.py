@@ -20,8 +20,8 @@ import os
 from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
-import jax
 import numpy as np
+from flax import traverse_util
 
 from o2a_jax.convert import formats, keys, sd_layouts
 from o2a_jax.convert.torch_layout import flax_to_torch_state_dict, torch_state_dict_to_flax
@@ -153,11 +153,6 @@ def sd_partial_variables(
     }
 
 
-def _flat(tree: Mapping[str, Any]) -> dict[str, Any]:
-    flat, _ = jax.tree_util.tree_flatten_with_path(dict(tree))
-    return {"/".join(str(p.key) for p in path): leaf for path, leaf in flat}
-
-
 def merge_pretrained(
     fresh_variables: Mapping[str, Any],
     partial_variables: Mapping[str, Any],
@@ -200,7 +195,8 @@ def merge_pretrained(
             if name not in fresh_variables[collection]:
                 problems.append(f"{collection}/{name}: not a subtree of the model")
                 continue
-            new, old = _flat(tree[name]), _flat(fresh_variables[collection][name])
+            new = traverse_util.flatten_dict(dict(tree[name]), sep="/")
+            old = traverse_util.flatten_dict(dict(fresh_variables[collection][name]), sep="/")
             where = f"{collection}/{name}/"
             problems += [f"{where}{p}: not in the model" for p in sorted(set(new) - set(old))]
             problems += [f"{where}{p}: missing" for p in sorted(set(old) - set(new))]

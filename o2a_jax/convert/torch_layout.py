@@ -29,6 +29,7 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
+from flax import traverse_util
 
 from o2a_jax.convert import keys
 from o2a_jax.models.config import ModelConfig
@@ -85,28 +86,6 @@ def _constant_tolerance(key: str, config: ModelConfig) -> np.ndarray:
     if key == "text_adapter.pos_embed.pe":
         return position_table_tolerance(config.roe_pos_max_len, config.roe_text_dim)[None]
     raise KeyError(key)
-
-
-def _nest(flat: Mapping[str, np.ndarray]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for path, value in flat.items():
-        node = out
-        *parents, leaf = path.split(keys.SEP)
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = value
-    return out
-
-
-def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in tree.items():
-        path = f"{prefix}{keys.SEP}{k}" if prefix else str(k)
-        if isinstance(v, Mapping):
-            out.update(_flatten(v, path))
-        else:
-            out[path] = v
-    return out
 
 
 def torch_state_dict_to_flax(
@@ -181,7 +160,7 @@ def torch_state_dict_to_flax(
     lines += [f"{k} ({len(v)}): " + "; ".join(v) for k, v in problems.items() if v]
     if lines:
         raise ConversionError("state dict does not match the model:\n  " + "\n  ".join(lines))
-    nested = _nest(filled)
+    nested = traverse_util.unflatten_dict(dict(filled), sep=keys.SEP)
     return {"params": nested.get("params", {}), "batch_stats": nested.get("batch_stats", {})}
 
 
@@ -203,7 +182,7 @@ def flax_to_torch_state_dict(
     leaves, types = model_structure(config)
     flat = {
         path: v
-        for path, v in _flatten(dict(variables)).items()
+        for path, v in traverse_util.flatten_dict(dict(variables), sep=keys.SEP).items()
         if path.split(keys.SEP)[0] in ("params", "batch_stats")
     }
     missing = sorted(set(leaves) - set(flat))
