@@ -42,13 +42,13 @@ import json
 import math
 import multiprocessing
 import os
-import platform
 import pstats
 import statistics
 import tempfile
 import time
 from pathlib import Path
 
+import common
 import numpy as np
 
 from o2a_jax.data import shards
@@ -223,11 +223,9 @@ def _cpu_s() -> float:
 def _machine_busy_s() -> float | None:
     """CPU seconds all processes have used since boot (Linux /proc/stat), else None."""
     try:
-        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:8]
+        return common.machine_busy_s()
     except OSError:
         return None
-    user, nice, system, _idle, _iowait, irq, softirq = map(int, fields)
-    return (user + nice + system + irq + softirq) / os.sysconf("SC_CLK_TCK")
 
 
 def _time_loader(data_cfg: DataConfig, batch: int, workers: int, batches: int) -> dict:
@@ -442,15 +440,12 @@ def main() -> None:
     )  # fmt: skip
     loaded = others is not None and others > 0.25
     lines, enough = conclusion(loader_rows, demand, gil, loaded)
-    machine = {
-        "platform": platform.platform(),
-        "cpus": os.cpu_count(),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "load_average_1min_at_start": load0,
-        "other_processes_cpus_busy": others,
-        "loaded": loaded,
-    }
+    machine = common.machine(
+        with_jax=False,
+        load_average_1min_at_start=load0,
+        other_processes_cpus_busy=others,
+        loaded=loaded,
+    )
 
     print(f"{'format':<28}{'KiB/rec':>10}{'write ms':>10}{'fetch us':>10}{'decode ms':>11}")
     for name, size, write_ms, fetch_us, dec_ms in rows:

@@ -25,13 +25,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import time
 
+import common
 import jax
 import jax.numpy as jnp
 import numpy as np
+from common import machine_busy_s
 from jax import lax
 
 from o2a_jax import host_memory
@@ -71,20 +72,6 @@ ALGORITHMS = {
 }
 
 
-def _machine_busy_s() -> float:
-    with open("/proc/stat") as f:
-        fields = [int(v) for v in f.readline().split()[1:]]
-    return (sum(fields[:8]) - fields[3] - fields[4]) / os.sysconf("SC_CLK_TCK")
-
-
-def _cpu_model() -> str:
-    with open("/proc/cpuinfo") as f:
-        for line in f:
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown"
-
-
 def _own_cpu_s() -> float:
     t = os.times()
     return t.user + t.system
@@ -95,12 +82,12 @@ def time_algorithm(fn, x, k, repeats: int) -> tuple[dict, jax.Array]:
     out = compiled(x, k).block_until_ready()
     walls, others = [], []
     for _ in range(repeats):
-        b0, c0, t0 = _machine_busy_s(), _own_cpu_s(), time.perf_counter()
+        b0, c0, t0 = machine_busy_s(), _own_cpu_s(), time.perf_counter()
         compiled(x, k).block_until_ready()
         wall = time.perf_counter() - t0
         own = _own_cpu_s() - c0
         walls.append(wall)
-        others.append(max(_machine_busy_s() - b0 - own, 0.0) / wall)
+        others.append(max(machine_busy_s() - b0 - own, 0.0) / wall)
     return {
         "min_ms": round(1e3 * min(walls), 2),
         "median_ms": round(1e3 * statistics.median(walls), 2),
@@ -160,16 +147,9 @@ def main() -> None:
             f"| {r['gflops_per_s']:.0f} | {r['rel_l2_vs_first']:.1e} "
             f"| {r['others_cores_median']:.2f} |"
         )
-    machine = {
-        "platform": platform.platform(),
-        "cpu_model": _cpu_model(),
-        "cpu_count": os.cpu_count(),
-        "jax": jax.__version__,
-        "device": str(jax.devices()[0]),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "host_memory": host_memory.describe(),
-        "load_avg": [round(v, 2) for v in os.getloadavg()],
-    }
+    machine = common.machine(
+        xla_flags=os.environ.get("XLA_FLAGS", ""), host_memory=host_memory.describe()
+    )
     print()
     for key, val in machine.items():
         print(f"{key}: {val}")

@@ -21,9 +21,9 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import platform  # noqa: E402
 import time  # noqa: E402
 
+import common  # noqa: E402
 import numpy as np  # noqa: E402
 
 from o2a_jax.data.pairs import make_pair_record  # noqa: E402
@@ -158,17 +158,8 @@ def main() -> None:
         f"numpy rasteriser, {sphere['triangles']}-triangle sphere at 640x480: "
         f"{sphere['cull_ms']:.1f} ms (back-face culling), {sphere['no_cull_ms']:.1f} ms (none)"
     )
-    import jax
 
-    machine = {
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "cpu_count": os.cpu_count(),
-        "cores_used": 1,
-        "jax": jax.__version__,
-        "device": str(jax.devices()[0]),
-        "numpy": np.__version__,
-    }
+    machine = common.machine(cores_used=1)
     print("machine:", ", ".join(f"{k}={v}" for k, v in machine.items()))
     print(json.dumps({"benchmark": "data_pipeline", "machine": machine, "pairs": rows,
                       "sphere_640x480": sphere}))  # fmt: skip

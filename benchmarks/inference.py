@@ -22,10 +22,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import time
 
+import common
 import jax
 import numpy as np
 
@@ -196,14 +196,7 @@ def main() -> None:
         f"(torch batch-16 has no baseline: compared with its batch-4 per-sample time; "
         f"torch pose solver alone {TORCH_SOLVER_MS} ms per solve)"
     )
-    machine = {
-        "platform": platform.platform(),
-        "host_memory": host_memory.describe(),
-        "cpu_count": os.cpu_count(),
-        "jax": jax.__version__,
-        "device": str(jax.devices()[0]),
-        "load_average": os.getloadavg(),
-    }
+    machine = common.machine(host_memory=host_memory.describe())
     print(f"machine: {machine}")
     print(
         json.dumps(

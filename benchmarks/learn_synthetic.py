@@ -45,7 +45,6 @@ import dataclasses
 import json
 import logging
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -57,6 +56,8 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+import common  # noqa: E402
 
 from o2a_jax import host_memory, train_lib  # noqa: E402
 from o2a_jax.config import add_override_flag, apply_overrides  # noqa: E402
@@ -267,13 +268,7 @@ def main() -> int:
             f"{name:20s} {r['adds_0.1d']:11.3f} {r['5deg5cm']:8.3f} {r['mean_rot_deg']:11.1f} "
             f"{r['mean_trans_cm']:8.2f} {loss}"
         )
-    machine = {
-        "platform": platform.platform(),
-        "host_memory": host_memory.describe(),
-        "cpus": os.cpu_count(),
-        "jax": jax.__version__,
-        "device": str(jax.devices()[0]),
-    }
+    machine = common.machine(host_memory=host_memory.describe())
     print("machine:", machine)
     print(
         json.dumps(

@@ -41,15 +41,16 @@ import argparse
 import functools
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
 import sys
 import time
 
+import common
 import jax
 import numpy as np
+from common import machine_busy_s
 
 from o2a_jax import host_memory
 from o2a_jax.inference.layout import to_inference_layout
@@ -69,19 +70,11 @@ def _own_cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def _machine_busy_s() -> float:
-    """Busy CPU seconds of the whole machine since boot (/proc/stat, all cores)."""
-    with open("/proc/stat") as f:
-        fields = [int(v) for v in f.readline().split()[1:]]
-    idle = fields[3] + fields[4]  # idle + iowait
-    return (sum(fields[:8]) - idle) / os.sysconf("SC_CLK_TCK")
-
-
 def _others_cores(seconds: float) -> float:
     """Mean number of cores other processes keep busy over `seconds` of sleeping."""
-    b0 = _machine_busy_s()
+    b0 = machine_busy_s()
     time.sleep(seconds)
-    return (_machine_busy_s() - b0) / seconds
+    return (machine_busy_s() - b0) / seconds
 
 
 def wait_for_quiet(max_wait_s: float) -> tuple[float, bool]:
@@ -106,10 +99,10 @@ def device_variables(host: dict, cfg, layout: str) -> dict:
 
 def timed_call(compiled, *args) -> dict:
     """One call: wall s, own CPU s, and cores used by other processes during it."""
-    b0, c0, t0 = _machine_busy_s(), _own_cpu_s(), time.perf_counter()
+    b0, c0, t0 = machine_busy_s(), _own_cpu_s(), time.perf_counter()
     compiled(*args).block_until_ready()
     wall, own = time.perf_counter() - t0, _own_cpu_s() - c0
-    others = max(_machine_busy_s() - b0 - own, 0.0)
+    others = max(machine_busy_s() - b0 - own, 0.0)
     return {"wall_s": wall, "cpu_s": own, "others_cores": others / wall}
 
 
@@ -155,17 +148,6 @@ def bench(
     return row
 
 
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def cpu_isa() -> list[str]:
     """The AVX-512 / AMX feature flags of /proc/cpuinfo (what XLA:CPU can use)."""
     try:
@@ -181,16 +163,11 @@ def cpu_isa() -> list[str]:
 
 
 def machine_info() -> dict:
-    return {
-        "platform": platform.platform(),
-        "cpu_model": cpu_model(),
-        "cpu_isa": cpu_isa(),
-        "cpu_count": os.cpu_count(),
-        "jax": jax.__version__,
-        "device": str(jax.devices()[0]),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "host_memory": host_memory.describe(),
-    }
+    return common.machine(
+        cpu_isa=cpu_isa(),
+        xla_flags=os.environ.get("XLA_FLAGS", ""),
+        host_memory=host_memory.describe(),
+    )
 
 
 def print_table(rows: list[dict]) -> None:

@@ -24,12 +24,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+import common
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -61,13 +62,20 @@ def worker(spec: dict) -> dict:
     lower_s = time.perf_counter() - start
     text = lowered.as_text()
     compiled, out = tc.compile_and_analyse(lowered, chip, spec["batch"])
+    optimized = compiled.as_text()
+    traffic = tc.hlo_traffic(optimized)
+    out.update(
+        hbm_bytes_hlo=traffic.hbm_bytes,
+        on_chip_bytes_hlo=traffic.on_chip_bytes,
+        hbm_memory_seconds=traffic.hbm_bytes / chip.hbm_bytes_per_s,
+    )
     if spec.get("dump_hlo"):
         name = "_".join(
             str(spec[k]) for k in ("topology", "config", "program", "conv_impl", "batch")
         ).replace(":", "-")
         folder = Path(spec["dump_hlo"])
         folder.mkdir(parents=True, exist_ok=True)
-        (folder / f"{name}.hlo.txt").write_text(compiled.as_text())
+        (folder / f"{name}.hlo.txt").write_text(optimized)
     out.update(
         lower_seconds=lower_s,
         convolutions=tc.count_ops(text, "convolution"),
@@ -93,8 +101,6 @@ def _run(spec: dict, timeout: int) -> dict:
 
 
 def _machine() -> dict:
-    import jax
-
     try:
         from importlib.metadata import version
 
@@ -103,15 +109,7 @@ def _machine() -> dict:
         libtpu_version = version("libtpu")
     except ImportError:
         libtpu_version = None
-    return {
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpus": os.cpu_count(),
-        "python": platform.python_version(),
-        "jax": jax.__version__,
-        "libtpu": libtpu_version,
-        "device": "none (TPU compile only)",
-    }
+    return common.machine(device="none (TPU compile only)", libtpu=libtpu_version)
 
 
 def _table(rows: list[dict]) -> None:
@@ -121,7 +119,7 @@ def _table(rows: list[dict]) -> None:
         f"{'topology':10s} {'config':6s} {'program':7s} {'conv':9s} {'b/chip':>6s} "
         f"{'args':>6s} {'temp':>6s} {'peak':>6s} {'HBM':>4s} {'fits':>4s} {'TFLOP':>7s} "
         f"{'GB acc':>7s} {'flop ms':>8s} {'mem ms':>8s} {'mem/flop':>8s} {'pairs/s':>8s} "
-        f"{'convs':>9s} {'compile s':>9s}"
+        f"{'HBM GB':>7s} {'hbm/flop':>8s} {'convs':>9s} {'compile s':>9s}"
     )
     for r in rows:
         head = (
@@ -138,10 +136,15 @@ def _table(rows: list[dict]) -> None:
             f"{r['flops'] / 1e12:7.3f} {r['bytes_accessed'] / 1e9:7.2f} "
             f"{1e3 * r['flop_seconds']:8.2f} {1e3 * r['memory_seconds']:8.2f} "
             f"{r['memory_seconds'] / max(r['flop_seconds'], 1e-30):8.1f} "
-            f"{r['pairs_per_s']:8.1f} {r['convolutions']:4d}/{r['model_convolutions']:<4d} "
-            f"{r['compile_seconds']:9.1f}"
+            f"{r['pairs_per_s']:8.1f} {r['hbm_bytes_hlo'] / 1e9:7.2f} "
+            f"{r['hbm_memory_seconds'] / max(r['flop_seconds'], 1e-30):8.1f} "
+            f"{r['convolutions']:4d}/{r['model_convolutions']:<4d} {r['compile_seconds']:9.1f}"
         )
     print("GiB per chip; FLOPs and bytes per chip per step (TPU compiler's cost analysis);")
+    print(
+        "HBM GB: the optimized HLO's operands and outputs in HBM only (o2a_jax.tpu_compile."
+        "hlo_traffic, an estimate);\n  'GB acc' also counts on-chip (VMEM) accesses"
+    )
     print("roofline = max(FLOPs / peak bf16 FLOP/s, bytes / HBM bandwidth), per chip:")
     for chip in CHIPS.values():
         print(
@@ -206,8 +209,9 @@ def main() -> int:
     keep = (
         "topology", "config", "program", "conv_impl", "batch", "peak_gib", "hbm_gib", "fits",
         "argument_bytes", "temp_bytes", "flops", "bytes_accessed", "flop_seconds",
-        "memory_seconds", "roofline_seconds", "pairs_per_s", "convolutions",
-        "model_convolutions", "compile_seconds", "error",
+        "memory_seconds", "roofline_seconds", "pairs_per_s", "hbm_bytes_hlo",
+        "on_chip_bytes_hlo", "hbm_memory_seconds", "convolutions", "model_convolutions",
+        "compile_seconds", "error",
     )  # fmt: skip
     summary = [{k: r[k] for k in keep if k in r} for r in rows]
     print(

@@ -23,12 +23,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+import common
 
 from o2a_jax import host_memory
 
@@ -194,8 +195,6 @@ def main() -> int:
         print(json.dumps(fn(spec)))
         return 0
 
-    import jax
-
     parts = args.parts or ("throughput,data" if args.quick else "throughput,data,sd15")
     parts = parts.split(",")
     steps = args.steps or (3 if args.quick else 20)
@@ -251,12 +250,7 @@ def main() -> int:
             f"{r['temp_bytes'] / GIB:.2f}) fits 16 GB: "
             f"{r['peak_bytes'] < 16e9}"
         )
-    machine = {
-        "platform": platform.platform(),
-        "cpus": os.cpu_count(),
-        "jax": jax.__version__,
-        "device": "cpu (simulated devices per row)",
-    }
+    machine = common.machine(device="cpu (simulated devices per row)")
     print("machine:", machine)
     print(json.dumps({"benchmark": "train_step", "machine": machine, "steps": steps, **results}))
     return 0

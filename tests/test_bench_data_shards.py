@@ -1,14 +1,17 @@
 """benchmarks/bench_data_shards.py's TPU-demand arithmetic, against hand-derived numbers.
 
-The benchmark is a script, not package code, so it is loaded from its file path.
+The benchmark is a script, not package code, so it is loaded from its file path (with its
+folder on sys.path, as when it runs, for its `common` module).
 """
 
 import importlib.util
+import sys
 from pathlib import Path
 
 import pytest
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_data_shards.py"
+sys.path.insert(0, str(_PATH.parent))
 _spec = importlib.util.spec_from_file_location("bench_data_shards", _PATH)
 bench = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(bench)
