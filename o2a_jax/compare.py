@@ -151,6 +151,11 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if ok else EXIT_FAIL
 
 
-if __name__ == "__main__":
+def entry_point() -> None:
+    """`o2a-compare` / `python -m o2a_jax.compare`: huge pages on the CPU backend, then main."""
     host_memory.reexec_with_huge_pages()  # once, before any XLA buffer exists
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry_point()

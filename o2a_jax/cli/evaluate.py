@@ -96,6 +96,12 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
+def entry_point() -> None:
+    """The `o2a-eval` / `python eval.py` entry point: huge pages on the CPU backend, then
+    `main()` as the exit status."""
     host_memory.reexec_with_huge_pages()  # once, before any XLA buffer exists
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry_point()

@@ -1,6 +1,6 @@
 """Train One2Any: flags -> config -> o2a_jax.train_lib.train.
 
-Usage:
+Usage (`python train.py` or `o2a-train`):
   python train.py [--config configs/<name>] [--set key=value ...] [--workdir DIR] [--resume [PATH]]
                   [--init-from CKPT] [--profile STEPS]
                   [--coordinator HOST:PORT --num-processes N --process-id I]
@@ -154,6 +154,12 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
+def entry_point() -> None:
+    """The `o2a-train` / `python train.py` entry point: huge pages on the CPU backend, then
+    `main()` as the exit status."""
     host_memory.reexec_with_huge_pages()  # once, before any XLA buffer exists
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry_point()

@@ -130,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
+def entry_point() -> None:
+    """`o2a-convert` / `python -m o2a_jax.convert`: logging, then main; bad input exits 2."""
     # force: importing orbax/absl may already have put a handler on the root logger.
     logging.basicConfig(
         level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", force=True
@@ -141,3 +142,7 @@ if __name__ == "__main__":
     except (ValueError, FileNotFoundError, ImportError) as err:  # bad input: message, no trace
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
+
+
+if __name__ == "__main__":
+    entry_point()

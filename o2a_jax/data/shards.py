@@ -447,5 +447,10 @@ def _write(source, args: argparse.Namespace, cfg, prefix: str) -> dict:
     )
 
 
-if __name__ == "__main__":
+def entry_point() -> None:
+    """`o2a-shards` / `python -m o2a_jax.data.shards`."""
     sys.exit(_main())
+
+
+if __name__ == "__main__":
+    entry_point()

@@ -221,5 +221,10 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-if __name__ == "__main__":
+def entry_point() -> None:
+    """`o2a-predict` / `python -m o2a_jax.inference.predict`."""
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry_point()
