@@ -22,26 +22,10 @@ READERS: dict[str, type[PairReader]] = {
 
 
 def open_reader(cfg: DataConfig) -> PairReader:
-    """The reader named by `cfg.source`, on `cfg.root` / `cfg.split`, with cfg's record settings."""
-    common = {"pair_kwargs": cfg.pair_kwargs(), "max_pairs": cfg.max_pairs}
-    if cfg.source == "bop":
-        return BopReader(
-            cfg.root,
-            cfg.split,
-            pairing=cfg.pairing,
-            pair_list=cfg.pair_list or None,
-            models_dir=cfg.models_dir,
-            obj_ids=cfg.obj_ids,
-            single_object_only=cfg.single_object_only,
-            min_bbox_visib=cfg.min_bbox_visib,
-            seed=cfg.seed,
-            **common,
-        )
-    if cfg.source == "foundationpose":
-        return FoundationPoseReader(cfg.root, **common)
-    if cfg.source == "real275":
-        return Real275Reader(cfg.root, cfg.split, pair_list=cfg.pair_list or None, **common)
-    raise ValueError(f"source: {cfg.source!r} is not a reader; expected one of {READER_NAMES}")
+    """The reader named by `cfg.source` (`READERS`), built from cfg by its `from_config`."""
+    if cfg.source not in READERS:
+        raise ValueError(f"source: {cfg.source!r} is not a reader; expected one of {READER_NAMES}")
+    return READERS[cfg.source].from_config(cfg)
 
 
 __all__ = [

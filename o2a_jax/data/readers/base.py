@@ -31,6 +31,16 @@ class PairReader(ABC):
         self.skips = SkipCounter()
         self._pairs: list = []
 
+    @classmethod
+    @abstractmethod
+    def from_config(cls, cfg: Any) -> PairReader:
+        """The reader of a `DataConfig` (its root, split and reader fields, record settings)."""
+
+    @staticmethod
+    def _common(cfg: Any) -> dict[str, Any]:
+        """The keyword arguments every reader takes from a `DataConfig`."""
+        return {"pair_kwargs": cfg.pair_kwargs(), "max_pairs": cfg.max_pairs}
+
     def _finish_index(self) -> None:
         if self.max_pairs:
             self._pairs = self._pairs[: self.max_pairs]

@@ -209,6 +209,21 @@ class BopReader(PairReader):
             self.skips.summary("frames"),
         )
 
+    @classmethod
+    def from_config(cls, cfg) -> BopReader:
+        return cls(
+            cfg.root,
+            cfg.split,
+            pairing=cfg.pairing,
+            pair_list=cfg.pair_list or None,
+            models_dir=cfg.models_dir,
+            obj_ids=cfg.obj_ids,
+            single_object_only=cfg.single_object_only,
+            min_bbox_visib=cfg.min_bbox_visib,
+            seed=cfg.seed,
+            **cls._common(cfg),
+        )
+
     # -- index -------------------------------------------------------------------------------
     def _load_models_info(self, explicit) -> dict[int, dict]:
         candidates = (

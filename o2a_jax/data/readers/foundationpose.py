@@ -129,6 +129,10 @@ class FoundationPoseReader(PairReader):
 
     name = "foundationpose"
 
+    @classmethod
+    def from_config(cls, cfg) -> FoundationPoseReader:
+        return cls(cfg.root, **cls._common(cfg))
+
     def __init__(
         self,
         root: str | Path,

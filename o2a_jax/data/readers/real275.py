@@ -82,6 +82,10 @@ class Real275Reader(PairReader):
 
     name = "real275"
 
+    @classmethod
+    def from_config(cls, cfg) -> Real275Reader:
+        return cls(cfg.root, cfg.split, pair_list=cfg.pair_list or None, **cls._common(cfg))
+
     def __init__(
         self,
         root: str | Path,
