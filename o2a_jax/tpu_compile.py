@@ -202,11 +202,15 @@ class HloTraffic:
     by_scope: dict[str, tuple[float, float]]
 
 
-def _instruction_traffic(shape: str, op: str, args: list[str], table: dict[str, str]):
+def _instruction_traffic(
+    shape: str, op: str, args: list[str], table: dict[str, str], line: str = ""
+):
     """[(bytes, space)] one instruction reads and writes: its operands and outputs; an async
     copy / slice / collective reads its source and writes its destination once."""
     if op in _NO_TRAFFIC:
         return []
+    if op == "custom-call" and 'custom_call_target="ConcatBitcast"' in line:
+        return []  # TPU: joins the slices it aliases in place (a prefetch in pieces), no copy
     outputs = _shapes(shape)
     operands = [x for a in args if a in table for x in _shapes(table[a])]
     if op == "copy-start":  # (destination, source alias, context)
@@ -273,9 +277,8 @@ def hlo_traffic(hlo_text: str, depth: int = 3) -> HloTraffic:
                 parts = [q for q in scope_match.group(1).split("/") if not q.startswith(wrappers)]
                 scope = "/".join(parts[:depth]) or "(top)"
             entry_bytes = by_scope.setdefault(scope, [0.0, 0.0])
-            for size, space in _instruction_traffic(
-                shape, op, re.findall(r"%([\w.\-]+)", args), table
-            ):
+            operands = re.findall(r"%([\w.\-]+)", args)
+            for size, space in _instruction_traffic(shape, op, operands, table, line):
                 entry_bytes[0 if space == 0 else 1] += size * times
 
     visit(entry, 1.0, (entry,))

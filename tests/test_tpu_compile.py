@@ -140,6 +140,7 @@ ENTRY %main (a: f32[8,128], w: f32[128,128]) -> (s32[], f32[8,128]) {
   %cs = (f32[128,128]{1,0:T(8,128)S(1)}, f32[128,128]{1,0:T(8,128)}, u32[]{:S(2)}) copy-start(%w)
   %cd = f32[128,128]{1,0:T(8,128)S(1)} copy-done(%cs)
   %d = f32[8,128]{1,0:T(8,128)} convolution(%a, %cd), dim_labels=bf_io->bf, metadata={op_name="jit(step)/shard_map/unet/conv/dot_general"}
+  %joined = f32[128,128]{1,0:T(8,128)S(1)} custom-call(%cd), custom_call_target="ConcatBitcast"
   %zero = s32[]{:T(128)} constant(0)
   %init = (s32[]{:T(128)}, f32[8,128]{1,0:T(8,128)}) tuple(%zero, %d)
   ROOT %loop = (s32[]{:T(128)}, f32[8,128]{1,0:T(8,128)}) while(%init), condition=%cond, body=%body, backend_config={"known_trip_count":{"n":"3"}}
@@ -150,8 +151,8 @@ ENTRY %main (a: f32[8,128], w: f32[128,128]) -> (s32[], f32[8,128]) {
 def test_hlo_traffic_counts_operands_outputs_loops_and_memory_spaces():
     """Hand-derived: the prefetch reads w (128 x 128 f32 = 65536 B) from HBM and writes it on
     chip (S(1)); the convolution reads a (4096 B, HBM) and the on-chip w, writes 4096 B; the
-    loop body's fusion reads and writes 4096 B, 3 trips; copy-done, tuples and parameters move
-    nothing."""
+    loop body's fusion reads and writes 4096 B, 3 trips; copy-done, tuples, parameters and the
+    TPU's in-place ConcatBitcast move nothing."""
     traffic = tpu_compile.hlo_traffic(HAND_WRITTEN_HLO, depth=2)
     assert traffic.hbm_bytes == 65536 + 4096 + 4096 + 3 * 8192
     assert traffic.on_chip_bytes == 65536 + 65536
