@@ -624,3 +624,30 @@ def test_tyol_same_scene_pair_list_with_vsd_in_the_ar_recomputed(experiment, hel
         for o, model in models.items():
             want = read_ply(root / folder / f"obj_{o:06d}.ply").vertices / 1000.0
             np.testing.assert_allclose(model.mesh.vertices, want, rtol=1e-6, err_msg=mode)
+
+
+def test_an_ar_without_vsd_is_labelled_in_the_table_the_paper_layout_and_the_summary():
+    """Real275 / TYO-L rows whose VSD could not be computed (no mesh): the table carries the
+    note, the paper-layout header says "AR without VSD", the summary flags it; with VSD none."""
+    from o2a_jax.eval import scoring
+
+    protocol = get_protocol("real275")
+    base = {"obj_id": 1, "scored": True, "valid": True, "time_s": 0.1, "failure": None}
+    rows = [
+        dict(base, add_01d_correct=1, ar=0.5, ar_mssd=0.6, ar_mspd=0.4, ar_vsd=None,
+             **{k: 1 for k in ("5deg5cm", "10deg5cm", "15deg5cm", "10deg10cm")}),
+        dict(base, add_01d_correct=0, ar=0.3, ar_mssd=0.2, ar_mspd=0.4, ar_vsd=None,
+             **{k: 0 for k in ("5deg5cm", "10deg5cm", "15deg5cm", "10deg10cm")}),
+    ]  # fmt: skip
+    table = scoring.summary_table(rows, protocol, "default")
+    assert scoring.AR_WITHOUT_VSD_NOTE in table.notes
+    assert scoring.AR_WITHOUT_VSD_NOTE in table.to_markdown()
+    layout = reports.paper_layout_markdown(table, protocol)
+    assert "| method | AR without VSD | ADD-0.1d |" in layout
+    assert table.row("pooled").values[0] == pytest.approx(0.4)  # AR over the two pairs
+    summary = scoring.summarize(rows, protocol, "default", unscorable="failure")
+    assert summary["ar_without_vsd"] is True
+    with_vsd = [dict(r, ar_vsd=0.5) for r in rows]
+    table = scoring.summary_table(with_vsd, protocol, "default")
+    assert scoring.AR_WITHOUT_VSD_NOTE not in table.notes
+    assert "| method | AR | ADD-0.1d |" in reports.paper_layout_markdown(table, protocol)

@@ -191,12 +191,15 @@ class BopEvalSource:
 
 
 def _bop_mesh(path: Path) -> Mesh | None:
-    """The mesh at `path` (mm -> m) for VSD, or None when missing or without faces."""
+    """The mesh at `path` (mm -> m) for VSD, or None when missing or without faces (logged;
+    the report then labels its AR as computed without VSD)."""
     if not path.is_file():
+        log.warning("%s: no mesh; VSD not computed for this object (AR without VSD)", path)
         return None
     ply = read_ply(path)
     faces = getattr(ply, "faces", None)
     if faces is None or len(faces) == 0:
+        log.warning("%s: no faces; VSD not computed for this object (AR without VSD)", path)
         return None
     return Mesh(vertices=np.asarray(ply.vertices, np.float64) / 1000.0, faces=faces)
 
