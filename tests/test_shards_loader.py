@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from test_readers import _write_bop
 
-from o2a_jax.data import shards
+from o2a_jax.data import shards, shards_cli
 from o2a_jax.data.augment import Augmenter
 from o2a_jax.data.config import AugmentConfig
 from o2a_jax.data.loader import PairLoader
@@ -150,13 +150,13 @@ def test_shards_cli_writes_a_bop_reader(tmp_path):
     argv = ["write", "--source", "bop", "--root", str(root), "--split", "test"]
     argv += ["--out", str(out), "--num-shards", "2", "--max-pairs", "5"]
     argv += [a for s in sets for a in ("--set", s)]
-    assert shards._main(argv) == 0
+    assert shards_cli._main(argv) == 0
     source = ShardedPairSource(out)
     assert len(source) == 5 and source.crop_size == 16
     manifest = json.loads((out / "bop-lm.manifest.json").read_text())
     assert manifest["metadata"]["data_config"]["source"] == "bop"
     assert source.counts == {"bop-lm": 5}
-    assert shards._main(argv) == 2  # the same prefix again: refused, nothing overwritten
+    assert shards_cli._main(argv) == 2  # the same prefix again: refused, nothing overwritten
 
 
 # ------------------------------------------------------------------------------ loader

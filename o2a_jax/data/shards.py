@@ -24,17 +24,16 @@ Reading a shard of another format version raises `ShardFormatError` naming the p
 versions. File names carry a source prefix (`shard_name`), so shards of several sources
 (OO3D-9D, GSO, Objaverse) live in one folder and read as one set; `ShardedPairSource.counts`
 gives the records per prefix.
-CLI: `python -m o2a_jax.data.shards write --source NAME --out DIR --num-shards N ...`.
+CLI (`o2a_jax.data.shards_cli`): `python -m o2a_jax.data.shards_cli write --source NAME --out DIR
+--num-shards N ...` (or `o2a-shards write ...`).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import mmap
 import struct
-import sys
 import time
 import zlib
 from collections.abc import Sequence
@@ -236,7 +235,7 @@ class ShardReader:
         if version != FORMAT_VERSION:
             raise ShardFormatError(
                 f"{self.path}: shard format version {version}, this code reads version "
-                f"{FORMAT_VERSION}; rewrite the shards with `python -m o2a_jax.data.shards write`"
+                f"{FORMAT_VERSION}; rewrite them with `python -m o2a_jax.data.shards_cli write`"
             )
         self.header = json.loads(bytes(mm[16 : 16 + header_len]))
         if mm[-8:] != INDEX_MAGIC:
@@ -379,78 +378,3 @@ def write_shards(
     (out_dir / f"{prefix}.manifest.json").write_text(json.dumps(manifest, indent=2))
     log.info(skipped.summary("pairs"))
     return manifest
-
-
-def _main(argv: Sequence[str] | None = None) -> int:
-    from o2a_jax.config import ConfigError, apply_overrides
-
-    from .config import DataConfig
-    from .loader import open_source
-    from .readers import DatasetLayoutError
-    from .shards import ShardFormatError as ShardError  # the package's class, also under -m
-
-    parser = argparse.ArgumentParser(prog="python -m o2a_jax.data.shards")
-    sub = parser.add_subparsers(dest="command", required=True)
-    w = sub.add_parser("write", help="write pair records of a source into shard files")
-    w.add_argument("--source", required=True, help="synthetic or a reader name")
-    w.add_argument("--root", default="", help="dataset folder (readers)")
-    w.add_argument("--split", default=None, help="split (default: DataConfig default)")
-    w.add_argument("--out", required=True, help="output folder")
-    w.add_argument("--num-shards", type=int, required=True)
-    w.add_argument("--max-pairs", type=int, default=0, help="0 = all pairs")
-    w.add_argument("--rgb-codec", choices=RGB_CODECS, default="png")
-    w.add_argument("--jpeg-quality", type=int, default=95)
-    w.add_argument("--set", action="append", default=[], help="DataConfig override key=value")
-    w.add_argument(
-        "--prefix",
-        default=None,
-        help="shard file prefix (default: SOURCE-ROOTNAME), so sources can share --out",
-    )
-    args = parser.parse_args(argv)
-    prefix = args.prefix or "-".join(p for p in (args.source, Path(args.root).name) if p)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    overrides = [f"root={args.root}", f"source={args.source}", *args.set]
-    if args.split:
-        overrides.append(f"split={args.split}")
-    try:
-        cfg = apply_overrides(DataConfig(), overrides)
-        source = open_source(cfg)
-    except (ConfigError, DatasetLayoutError, ShardError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    try:
-        manifest = _write(source, args, cfg, prefix)
-    except ShardError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    print(f"{'shard':<40}{'records':>10}{'MiB':>10}")
-    for f in manifest["shards"]:
-        print(f"{f['file']:<40}{f['records']:>10}{f['bytes'] / 2**20:>10.2f}")
-    print(f"{manifest['records']} records in {manifest['seconds']} s; skipped {manifest['skips']}")
-    return 0
-
-
-def _write(source, args: argparse.Namespace, cfg, prefix: str) -> dict:
-    from o2a_jax.config import to_dict
-
-    return write_shards(
-        source,
-        args.out,
-        args.num_shards,
-        crop_size=cfg.crop_size,
-        max_symmetries=cfg.max_symmetries,
-        max_pairs=args.max_pairs,
-        rgb_codec=args.rgb_codec,
-        jpeg_quality=args.jpeg_quality,
-        metadata={"data_config": to_dict(cfg)},
-        prefix=prefix,
-    )
-
-
-def entry_point() -> None:
-    """`o2a-shards` / `python -m o2a_jax.data.shards`."""
-    sys.exit(_main())
-
-
-if __name__ == "__main__":
-    entry_point()
