@@ -1,4 +1,4 @@
-"""Symmetry-aware masked smooth-L1 loss on the query ROC map (EVALUATION 8.5), in metres.
+"""Symmetry-aware masked smooth-L1 loss on the query ROC map (docs/evaluation.md §8.5), in metres.
 
 For each sample the target is chosen, without gradient, among 1 + S candidates:
 

@@ -1,4 +1,4 @@
-"""Crops (EVALUATION 8.3) and pair records (8.1 - 8.2) against independent computations."""
+"""Crops (docs/evaluation.md §8.3) and pair records (8.1 - 8.2) against independent computations."""
 
 import cv2
 import numpy as np
@@ -113,7 +113,7 @@ def _view(rng, depth, mask, K, pose):
 
 
 def _expected_query_roc(ref: View, query: View) -> tuple[np.ndarray, np.ndarray]:
-    """EVALUATION 8.1 - 8.2 in float64 numpy: (full-res query ROC, kept mask), rule 'drop'."""
+    """evaluation.md §8.1-8.2 in float64 numpy: (full-res query ROC, kept mask), rule 'drop'."""
 
     def backproject(view):
         h, w = view.depth.shape
@@ -238,7 +238,7 @@ def _full_frame_crop(window, image):
 def _full_frame_record(ref, query, obj, *, crop_size, crop_ratio=1.2, crop_mode="train",
                        roc_rule="drop", max_symmetries=8, outlier=None, ref_jitter=None,
                        query_jitter=None):  # fmt: skip
-    """EVALUATION 8.1 - 8.3 on whole frames: every map back-projected, S from the full-frame
+    """docs/evaluation.md §8.1-8.3 on whole frames: every map back-projected, S from the full-frame
     masked cloud, ROC on every pixel, crops of full-frame maps, symmetries recomputed."""
 
     def points_of(view):

@@ -7,7 +7,7 @@ library behind eval.py) twice: with the GT-ROC oracle (exact poses) and with `ro
 reference / pair selection, recomputed from the dataset files alone; the oracle's near-zero
 errors; the report files; and every summary number of results.json / report.md recomputed in
 float64 numpy from the per-pair JSON (VOCap AUC by its step-curve definition, AR from the
-per-pair MSSD / MSPD / VSD errors; EVALUATION 3 and 6). YCB-V tracking also runs a random-weight
+per-pair MSSD / MSPD / VSD errors; evaluation.md §3 and 6). YCB-V tracking also runs a random-weight
 tiny model and counts the reference encodings (one per video).
 """
 
@@ -63,7 +63,7 @@ def experiment():
     """configs/tiny with held-out objects 16 and 21 (no symmetries) and 4 held-out scenes.
 
     Reference and query views differ by 2-10 degrees and nothing occludes the object: the test
-    loaders clip the query ROC to the reference's box (EVALUATION 8.2), so the GT-ROC oracle is
+    loaders clip the query ROC to the reference's box (evaluation.md §8.2), so the GT-ROC oracle is
     exact only where the query sees no surface the reference missed.
     """
     cfg = small_experiment(num_heldout_pairs=4)
@@ -125,7 +125,7 @@ def _small_rotation(rng: np.random.Generator, max_deg: float) -> np.ndarray:
 
 
 def write_real275(heldout: SyntheticPairSource, root: Path) -> list[str]:
-    """A 2-scene Real275 (NOCS real_test) folder in the reader's layout (EVALUATION 10.4, 10.5)
+    """A 2-scene Real275 (NOCS real_test) folder in the reader's layout (evaluation.md §10.4, 10.5)
     with both objects in every image, and its cross-scene pair list; returns the list lines.
 
     Each object's rotation varies by at most 8 degrees between images (see `experiment`).
@@ -197,7 +197,7 @@ def renumber_images(scene_dir: Path, new_ids: dict[int, int]) -> None:
 
 def tyol_pairs(split: Path) -> list[tuple[int, int, int, int]]:
     """(scene, reference frame, query frame, obj) of the Oryon TYO-L sampler's rule: same
-    scene and object, query id >= reference id + 10 (EVALUATION 7.4)."""
+    scene and object, query id >= reference id + 10 (docs/evaluation.md §7.4)."""
     out = []
     for scene_dir in sorted(split.iterdir()):
         gts = json.loads((scene_dir / "scene_gt.json").read_text())

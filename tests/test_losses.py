@@ -1,4 +1,4 @@
-"""Symmetry-aware masked smooth-L1 ROC loss (EVALUATION 8.5) against float64 numpy by hand."""
+"""Symmetry-aware masked smooth-L1 ROC loss (evaluation.md §8.5) against float64 numpy by hand."""
 
 import jax
 import jax.numpy as jnp
@@ -15,7 +15,7 @@ def _np_smooth_l1(x, beta=0.1):
 
 
 def _np_candidate_roc(b, k):
-    """float64 ROC of symmetry k for sample b, written from the definition in EVALUATION 8.5."""
+    """float64 ROC of symmetry k for sample b, written from the definition in evaluation.md §8.5."""
     f = {n: np.asarray(v, np.float64) for n, v in b.items()}
     out = []
     for i in range(f["query_points"].shape[0]):

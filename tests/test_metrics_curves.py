@@ -14,7 +14,7 @@ from o2a_jax.metrics.curves import (
 
 
 def _vocap_loop(errors, tau=0.1):
-    """PoseCNN's VOCap written out (errors >= tau dropped, EVALUATION 3.1's strict m)."""
+    """PoseCNN's VOCap written out (errors >= tau dropped, docs/evaluation.md §3.1's strict m)."""
     rec = np.sort(np.asarray(errors, float))
     n = len(rec)
     prec = np.arange(1, n + 1) / n

@@ -193,7 +193,7 @@ def _write_bop(root, broken_frame=True):
 
 
 def _assert_gt_roc_independent(record, ref_view=None):
-    """GT ROC of a reader's record vs float64 numpy of EVALUATION 8.2 written here: ref ROC =
+    """GT ROC of a reader's record vs float64 numpy of evaluation.md §8.2 written here: ref ROC =
     S x + 0.5, query ROC = clip(S inv(T_rel) x_q + 0.5) on the masks (clip rule), S = [[sI, -sc],
     [0, 1]] with c, s from the full-resolution reference cloud when the view is given."""
     S = record["roc_scale"].astype(np.float64)

@@ -114,7 +114,7 @@ class DataConfig(SourceSelection):
     split: the reader's split folder ("test", "train", "real_test"...) or the synthetic split
       ("train" / "heldout").
     crop_*, roc_rule, max_symmetries, max_sym_disc_step, min_*_pixels, depth_outlier_filter:
-      o2a_jax.data.pairs.make_pair_record arguments (EVALUATION 8).
+      o2a_jax.data.pairs.make_pair_record arguments (docs/evaluation.md §8).
     pairing: BOP reader reference rule: "first_view" (LM / YCB-V: first image per (scene,
       object) is the reference, every view a query), "random_in_scene" (OO3D-9D: a reference
       drawn per query from the same scene folder, fixed by `seed`), "pair_list" (Oryon

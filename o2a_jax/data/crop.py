@@ -1,4 +1,4 @@
-"""Object-centred square crops resized to `out_size` with nearest neighbour (EVALUATION 8.3).
+"""Object-centred square crops resized to `out_size` with nearest neighbour (evaluation.md §8.3).
 
 Box: the mask's bounding box x1 = first column with mask, x2 = last + 1 (rows alike),
 `w = x2 - x1`, `h = y2 - y1`, centre `c = (x1 + w/2, y1 + h/2)`, side

@@ -1,6 +1,6 @@
 """Build one pair record (o2a_jax.data.record) from a reference view and a query view.
 
-The preprocessing of EVALUATION 8.1 - 8.3, shared by every source (synthetic generator, dataset
+The preprocessing of evaluation.md §8.1-8.3, shared by every source (synthetic generator, dataset
 readers):
 
 1. Back-project both depth maps at full resolution with their own K; object pixels =
@@ -155,7 +155,7 @@ def _outlier_filter(depth: np.ndarray, mask: np.ndarray, threshold: float) -> np
 
 
 def _object_pixels(view: View, name: str, depth_outlier_filter: float | None) -> _ObjectPixels:
-    """Back-project the object pixels of `view` (EVALUATION 8.1) inside its mask's box.
+    """Back-project the object pixels of `view` (docs/evaluation.md §8.1) inside its mask's box.
 
     The whole depth map and K are validated (ValueError names `name`); only the box of
     `view.mask` is back-projected, with K shifted to the box origin.
@@ -211,7 +211,7 @@ def make_pair_record(
         test loaders). crop_mode: "train" (clipped window resized) or "test" (zero-padded
         square canvas).
       roc_rule: "drop" (training) or "clip" (test) for query ROC outside [0, 1].
-      max_symmetries, max_sym_disc_step: symmetry padding and discretisation (EVALUATION 5).
+      max_symmetries, max_sym_disc_step: symmetry padding and discretisation (evaluation.md §5).
       depth_outlier_filter: metres, or None for no filter (official LM / YCB-V: 0.1).
       min_ref_pixels, min_query_pixels: minimum object pixels (full resolution, after filtering
         and the ROC rule) below which the pair is skipped.

@@ -1,5 +1,7 @@
 """Evaluation of One2Any: the paper's protocols, batched runs, metrics and reports.
 
+The rules it implements are in docs/evaluation.md (cited as "evaluation.md §N").
+
 The model, predictors, solver and pose step come from `o2a_jax.inference`. Modules:
   protocols       per-protocol settings (LINEMOD, LM-O, YCB-V, YCB-V tracking, T-LESS, Real275,
                   TYO-L, synthetic held-out objects); official test preprocessing as defaults

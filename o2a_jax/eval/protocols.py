@@ -1,6 +1,6 @@
 """Evaluation protocols: which pairs are scored, how they are preprocessed, which metrics count.
 
-One frozen `Protocol` per benchmark of the paper (EVALUATION 7) plus the embedded synthetic
+One frozen `Protocol` per benchmark of the paper (docs/evaluation.md §7) plus the embedded synthetic
 held-out set. Preprocessing settings that differ between the training loader and the official
 test loaders (crop enlargement 1.2 vs 1.5, zero padding, ROC out-of-range rule, depth outlier
 filter, which intrinsics back-project the query) are fields whose defaults are the official test
@@ -42,7 +42,7 @@ YCBV_GROUPS: dict[str, tuple[int, ...]] = {
     "blocks": (16, 21),
     "others": (10, 13, 14, 15, 17, 18, 19, 20),
 }
-"""Inferred YCB-V category grouping (EVALUATION 7.2; the paper does not list it: an assumption)."""
+"""Inferred YCB-V category grouping (evaluation.md §7.2: not in the paper, an assumption)."""
 
 
 @dataclass(frozen=True)
@@ -165,7 +165,7 @@ PROTOCOLS: dict[str, Protocol] = {
             paper_table="ycbv",
             notes=(
                 _OFFICIAL_LOADER_NOTE,
-                "category grouping inferred (EVALUATION 7.2), the paper's mean row taken as "
+                "category grouping inferred (evaluation.md §7.2), the paper's mean row taken as "
                 "the AUC pooled over all samples",
             ),
         ),

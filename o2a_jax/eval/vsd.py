@@ -1,4 +1,4 @@
-"""Visible Surface Discrepancy (VSD, BOP'19 visibility, EVALUATION 6) with the project renderer.
+"""Visible Surface Discrepancy (VSD, BOP'19 visibility, evaluation.md §6) with the project renderer.
 
     dist(u, v) = z(u, v) * sqrt(1 + ((u - c_x) / f_x)^2 + ((v - c_y) / f_y)^2)
     V   = [dist_gt > 0] & ([dist_gt - dist_t <= delta] | [dist_t = 0])

@@ -2,7 +2,7 @@
 
 Pixel `(u, v)` = (column, row). A pixel's integer index is its coordinate: back-projection of
 pixel (u, v) with depth z (metres, distance to the image plane) is `x = z K^-1 [u, v, 1]^T` in the
-camera frame (EVALUATION 8.1). `K` is 3x3 in pixels, `[[fx, skew, cx], [0, fy, cy], [0, 0, 1]]`.
+camera frame (evaluation.md §8.1). `K` is 3x3 in pixels, `[[fx, skew, cx], [0, fy, cy], [0, 0, 1]]`.
 
 `backproject_depth` and `project_points` accept numpy (host pipeline; float64 math, numpy out) or
 jax arrays (jit-able; jax out). Validation of values (finite, positive, invertible) happens on
@@ -46,7 +46,7 @@ def validate_depth(depth, name: str = "depth", *, allow_inf_as_missing: bool = T
     """Check a concrete (H, W) depth map in metres and return it with missing depth as 0.
 
     0 means "no depth". With `allow_inf_as_missing` (default) +-inf are also "no depth" and map
-    to 0, as the synthetic FoundationPose renders use inf for background (EVALUATION 8.1);
+    to 0, as the synthetic FoundationPose renders use inf for background (docs/evaluation.md §8.1);
     otherwise inf is an error. NaN and negative values are always errors, as are non-floating
     dtypes (an integer depth PNG must be converted to metres first) and non-2-D shapes.
 
@@ -148,7 +148,7 @@ def project_points(points, K):
 def crop_intrinsics(K, x0: float, y0: float, crop_w: int, crop_h: int, out_size: int) -> np.ndarray:
     """Intrinsics of the window [x0, x0 + crop_w) x [y0, y0 + crop_h) resized to out_size^2.
 
-    Derivation. The nearest-neighbour resize (OpenCV INTER_NEAREST, EVALUATION 8.3) fills
+    Derivation. The nearest-neighbour resize (OpenCV INTER_NEAREST, docs/evaluation.md §8.3) fills
     destination column j from source column `x0 + floor(j * s_x)`, `s_x = crop_w / out_size`
     (rows alike with `s_y = crop_h / out_size`). Approximating the sampled source column by
     `u = x0 + j * s_x` and substituting the projection `u = fx X/Z + skew Y/Z + cx` gives

@@ -84,7 +84,7 @@ def relative_pose(T_ref, T_query):
     """Relative pose `T_query inv(T_ref)` (..., 4, 4): reference camera -> query camera.
 
     Uses a general matrix inverse, so a scale (or any invertible linear part) baked into both
-    object poses cancels, as it does in the synthetic training data (EVALUATION 1.1).
+    object poses cancels, as it does in the synthetic training data (docs/evaluation.md §1.1).
     """
     xp, dtype, (T_ref, T_query) = prepare(T_ref, T_query)
     _check_trailing(T_ref, (4, 4), "T_ref")

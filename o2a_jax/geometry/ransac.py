@@ -1,7 +1,7 @@
 """Robust rigid / similarity fitting: RANSAC over Umeyama hypotheses, fully jitted and vmap-able.
 
 `ransac_umeyama` is the solver the port uses; `official_estimate_rigid` reproduces the official
-One2Any solver (EVALUATION 8.6), defects included, as a parity option. Both take static-shape
+One2Any solver (evaluation.md §8.6), defects included, as a parity option. Both take static-shape
 (padded) correspondences with a validity mask, and draw hypotheses from valid points only.
 
 Speed: all hypotheses are scored at once. With per-point features
@@ -485,7 +485,7 @@ def _official_impl(key, source, target, valid, *, num_iterations):
 def official_estimate_rigid(
     key, source, target, valid, *, num_iterations: int = OFFICIAL_ITERATIONS
 ) -> RansacFit:
-    """The official One2Any solver (EVALUATION 8.6), reproduced in JAX for parity studies.
+    """The official One2Any solver (docs/evaluation.md §8.6), reproduced in JAX for parity studies.
 
     Semantics kept on purpose: `num_iterations` hypotheses of 5 correspondences drawn WITH
     replacement from the valid points; each scored by the L2 norm of all residual vectors

@@ -1,4 +1,4 @@
-"""Reference Object Coordinates (ROC, EVALUATION 8.2): the reference cloud's normalised frame.
+"""Reference Object Coordinates (ROC, evaluation.md §8.2): the reference cloud's normalised frame.
 
 From the reference partial cloud P_A (reference camera frame, metres):
 

@@ -2,7 +2,7 @@
 
 A symmetry (R_s, t_s) maps the model onto itself, `x -> R_s x + t_s` (model frame); applied to a
 pose (R, t) it gives the equivalent pose (R R_s, R t_s + t). Host-side (numpy) only: the result is
-data for the record's `sym_transforms` / `sym_count` fields (EVALUATION 5).
+data for the record's `sym_transforms` / `sym_count` fields (docs/evaluation.md §5).
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ Per batch (one `jax.jit` call, fixed shapes):
 
     roc  = clip(predictor(variables, batch), 0, 1)                      (B, H, W, 3)
     P^   = S^-1 (roc - 0.5)  at the query mask pixels                   reference camera frame
-    T^_rel, inlier_ratio, solved = solver(P^ -> query_points)           (EVALUATION 1.2, 8.6)
+    T^_rel, inlier_ratio, solved = solver(P^ -> query_points)           (evaluation.md §1.2, 8.6)
     T^_q = T^_rel T_ref                                                 absolute query pose (1.3)
 
 A query with fewer than `min_points` mask pixels, or whose solve fails, is *invalid*: its
@@ -31,7 +31,7 @@ from .predictors import Predictor
 Solver = Callable[[Any, Any, Any, Any, Any], tuple[Any, Any, Any]]
 
 MIN_SOLVER_POINTS = 5
-"""Official rule (EVALUATION 8.6): fewer correspondences than this cannot be solved."""
+"""Official rule (docs/evaluation.md §8.6): fewer correspondences than this cannot be solved."""
 
 
 def make_pose_step(predictor: Predictor, solver: Solver, *, min_points: int = MIN_SOLVER_POINTS):

@@ -7,7 +7,7 @@ Returns (pose (B, 4, 4) source -> target = T_rel, inlier_ratio (B,), solved (B,)
 
 Default: `batched_ransac_umeyama` (correct hypothesis scoring, inliers within
 `inlier_threshold` x object size, refit on the inliers). `official=True`: the official solver
-with its defects (`official_estimate_rigid`, EVALUATION 8.6), for parity with published numbers.
+with its defects (`official_estimate_rigid`, evaluation.md §8.6), for parity with published numbers.
 """
 
 from __future__ import annotations

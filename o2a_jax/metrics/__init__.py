@@ -1,4 +1,4 @@
-"""Pose metrics of One2Any (EVALUATION.md sections 1-6, 9).
+"""Pose metrics of One2Any (docs/evaluation.md §1-6, §9).
 
 Modules (each function takes absolute object-to-camera poses (..., 4, 4) in metres):
   mode       `MetricsMode` = "default" ([DEF] published definitions) | "official" ([O2A]

@@ -1,4 +1,4 @@
-"""ADD, ADD-S (both nearest-neighbour directions) and ADD(S) (EVALUATION 2), in metres.
+"""ADD, ADD-S (both nearest-neighbour directions) and ADD(S) (docs/evaluation.md §2), in metres.
 
 Inputs: absolute object-to-camera poses (..., 4, 4) in metres for the estimate and the GT (equal
 batch shapes), and one object's model points (N, 3) in metres, model frame, shared by the whole

@@ -1,6 +1,6 @@
 """BOP pose errors MSSD (mm) and MSPD (px), their correctness thresholds, and Average Recall.
 
-Units (EVALUATION 1.4, 6): poses (..., 4, 4) object-to-camera in **metres**, model points (N, 3)
+Units (evaluation.md §1.4, 6): poses (..., 4, 4) object-to-camera in **metres**, model points (N, 3)
 and symmetry transforms (S, 4, 4) in **metres** (model frame, identity first, padded + count as
 produced by `o2a_jax.geometry.symmetry.symmetry_transforms`); diameters in **metres**. Both are
 converted to millimetres internally: MSSD is returned in **mm**, MSPD in **pixels**.
@@ -13,7 +13,7 @@ Correctness is strict (`e < threshold`, as BOP): MSSD thresholds `theta * d`, th
 `e_VSD(tau) < theta`, tau, theta in 0.05..0.50. A recall array holds the fraction of targets
 correct per threshold (over all pairs); AR_X is its mean and AR the mean of the available AR_X.
 
-"official" mode (EVALUATION 6, [O2A] deviations): poses rounded to float16 and translations
+"official" mode (docs/evaluation.md §6, [O2A] deviations): poses rounded to float16 and translations
 multiplied by 1000 in float16; only the first three rows of `points` (file order) enter the max;
 MSPD thresholds not rescaled by w / 640. The official evaluator also used the reference image's
 K and a 0.05 symmetry step; pass those in (`mode.max_sym_disc_step`).

@@ -3,13 +3,13 @@
 Errors are 1-D arrays of non-negative per-pair errors in metres (`inf` allowed, e.g. for a
 failed estimate; NaN is an error). Results are fractions in [0, 1] (tables report x 100).
 
-* `vocap_auc` (EVALUATION 3.1, PoseCNN "VOCap", used per object by One2Any's YCB-V tables):
+* `vocap_auc` (docs/evaluation.md §3.1, PoseCNN "VOCap", used per object by One2Any's YCB-V tables):
   exact integral of the step curve that takes the value k/n on (e_(k-1), e_(k)], up to
   `max_threshold` (0.1 m), normalised by it. Closed form, with m = #{e < max_threshold}:
   `mean_i max(0, 1 - e_i / tau) + e_(m) / (n tau)` (0 if m = 0).
 * `foundationpose_auc`: A(tau) = fraction with e <= tau at tau = 0, 1, ..., 100 mm, trapezoid
   rule, divided by the range.
-* `add_01d_correct` / `add_01d_recall` (EVALUATION 3.2): e <= 0.1 d (inclusive), d the BOP
+* `add_01d_correct` / `add_01d_recall` (docs/evaluation.md §3.2): e <= 0.1 d (inclusive), d the BOP
   diameter in metres.
 * `recall_at_thresholds`: fraction of errors below (strict) or at most (inclusive) each threshold.
 """

@@ -1,4 +1,4 @@
-"""n°m-cm accuracy (EVALUATION 4) with NOCS symmetry handling.
+"""n°m-cm accuracy (docs/evaluation.md §4) with NOCS symmetry handling.
 
 Poses (..., 4, 4) object-to-camera in metres; a scale in the 3x3 block (NOCS `sR`) is removed by
 dividing by `cbrt(det)`. Rotation error in degrees, translation error `100 ||t_est - t_gt||` in

@@ -1,7 +1,7 @@
 """The metric mode switch ([DEF] published definitions vs [O2A] official evaluator) and precision.
 
-`mode="default"` computes every metric as published (EVALUATION.md, [DEF]); `mode="official"`
-reproduces the official One2Any evaluator where it departs from the definition (EVALUATION 9):
+`mode="default"` computes every metric as published (docs/evaluation.md, [DEF]); `mode="official"`
+reproduces the official One2Any evaluator where it departs from the definition (evaluation.md §9):
 
 * MSSD / MSPD over only the first three model vertices (`official_vertex_count`);
 * absolute poses cast to float16 before MSSD / MSPD (translation then x 1000 in float16), and the

@@ -8,7 +8,7 @@ mode it was computed in, and `to_markdown` states it.
 
 Rows: one per object (sorted by key), then optional group rows (mean of the member objects'
 entries), "mean" (mean over objects of the per-object entries) and optional "pooled" (the
-reducer over all pairs at once; for VOCap AUC this is the sample-weighted AUC, EVALUATION 7.2).
+reducer over all pairs at once; for VOCap AUC this is the sample-weighted AUC, evaluation.md §7.2).
 """
 
 from __future__ import annotations

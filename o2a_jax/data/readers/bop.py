@@ -1,12 +1,12 @@
 """BOP scene-wise datasets (LM, LM-O, YCB-V, T-LESS, TYO-L, OO3D-9D) -> pair records.
 
-Layout (EVALUATION 10.1): `<root>/<split>/<scene>/scene_camera.json, scene_gt.json,
+Layout (docs/evaluation.md §10.1): `<root>/<split>/<scene>/scene_camera.json, scene_gt.json,
 [scene_gt_info.json], rgb/<im:06d>.png|jpg, depth/<im:06d>.png, mask_visib/<im:06d>_<k:06d>.png`
 (scene folders may sit one level deeper, as in OO3D-9D `test/<category>/<scene>`), models in
 `<root>/<models_dir>/obj_<id:06d>.ply` + `models_info.json` (mm). Poses: `cam_R_m2c`,
 `cam_t_m2c / 1000` (m); depth m = png x depth_scale / 1000.
 
-Pairing (EVALUATION 7):
+Pairing (docs/evaluation.md §7):
 * "first_view" (LM / LM-O / YCB-V): per (scene, object) the first instance in `scene_camera`
   key order is the reference; every instance of that object in the scene, the reference
   included, is a query.
@@ -148,7 +148,7 @@ class BopReader(PairReader):
       root: dataset folder (holding `<split>/` and `<models_dir>/`).
       split: split folder name ("test", "train", "test_primesense"...).
       pairing: one of PAIRINGS. pair_list: path of the Oryon pair list (pairing "pair_list").
-      models_dir: "models_eval" (metrics, EVALUATION 1.5) or "models".
+      models_dir: "models_eval" (metrics, docs/evaluation.md §1.5) or "models".
       models_info_path: explicit models_info JSON (OO3D: models_info_with_symmetry.json);
         default: `<models_dir>/models_info.json`, else `<root>/models_info_with_symmetry.json`,
         else `<root>/models_info.json`.

@@ -1,6 +1,6 @@
 """FoundationPose / Isaac-Replicator synthetic renders (GSO, Objaverse) -> pair records.
 
-Layout (EVALUATION 10.2): `<root>/<set>/<scene>/<sub_scene>/states.json` and per frame
+Layout (docs/evaluation.md §10.2): `<root>/<set>/<scene>/<sub_scene>/states.json` and per frame
 `<sub_scene>/<frame>/RenderProduct_Replicator[_01]/{rgb, distance_to_image_plane,
 instance_segmentation, camera_params, bounding_box_2d_loose}/<name>_000000.<ext>`. The `_01`
 product is the reference view, the plain product the query (same object placement, two cameras).

@@ -1,6 +1,6 @@
 """Real275 (NOCS `real_test`) with the Oryon fixed pair lists -> pair records.
 
-Layout (EVALUATION 10.4, 10.5), under `root`:
+Layout (docs/evaluation.md §10.4, 10.5), under `root`:
     split/real_test/scene_<s>/<img:04d>_color.png, _depth.png (uint16 mm), _mask.png
         (instance ids, 255 = background), _meta.txt ("<inst_id> <class_id> <model_name>")
     gts/real_test/results_real_test_scene_<s>_<img:04d>.pkl ("gt_RTs" (N, 4, 4) sR|t in m,

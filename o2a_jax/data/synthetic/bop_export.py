@@ -1,4 +1,4 @@
-"""Write synthetic scenes in the BOP scene-wise format (EVALUATION 10.1).
+"""Write synthetic scenes in the BOP scene-wise format (docs/evaluation.md §10.1).
 
 Layout under `out_dir`:
 
