@@ -7,7 +7,7 @@ compile, or for exactly `--steps` steps (no time limit: use it to compare settin
 whose speed varies). Evaluation: held-out synthetic objects (split "heldout", disjoint from the
 training objects); the predicted query ROC is turned back into reference-camera points
 (`roc_to_points`) and matched to the query point map with RANSAC-Umeyama
-(o2a_jax.geometry.ransac); the scored pose is `T_rel_hat T_ref` (EVALUATION 1.3). Metrics:
+(o2a_jax.geometry.ransac); the scored pose is `T_rel_hat T_ref` (docs/evaluation.md §1.3). Metrics:
 ADD(S)-0.1d recall, 5 deg 5 cm accuracy, mean rotation and translation error, and the held-out
 symmetry-aware ROC loss (o2a_jax.losses.roc_loss), for three rows: the model; the model given
 another pair's reference ("shuffled ref": each pair's reference RGB/ROC/mask is the next pair's
