@@ -15,7 +15,7 @@ import argparse
 import logging
 import sys
 
-from o2a_jax import host_memory
+from o2a_jax.cli import run_main
 from o2a_jax.eval.failures import UNSCORABLE_POLICIES
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
 from o2a_jax.eval.protocols import get_protocol, known_protocols
@@ -97,10 +97,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def entry_point() -> None:
-    """The `o2a-eval` / `python eval.py` entry point: huge pages on the CPU backend, then
-    `main()` as the exit status."""
-    host_memory.reexec_with_huge_pages()  # once, before any XLA buffer exists
-    sys.exit(main())
+    """The `o2a-eval` / `python eval.py` entry point (`cli.run_main`)."""
+    run_main(main)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from o2a_jax import host_memory
+from o2a_jax.cli import run_main
 from o2a_jax.config import ConfigError, add_override_flag, apply_overrides
 from o2a_jax.train_config import load_experiment
 
@@ -155,10 +156,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def entry_point() -> None:
-    """The `o2a-train` / `python train.py` entry point: huge pages on the CPU backend, then
-    `main()` as the exit status."""
-    host_memory.reexec_with_huge_pages()  # once, before any XLA buffer exists
-    sys.exit(main())
+    """The `o2a-train` / `python train.py` entry point (`cli.run_main`)."""
+    run_main(main)
 
 
 if __name__ == "__main__":
