@@ -26,7 +26,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from jax.experimental import multihost_utils
-from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 from tensorboardX import SummaryWriter
 
@@ -344,7 +343,6 @@ def apply_gradients(
     optimizer: optax.GradientTransformation,
     mesh: jax.sharding.Mesh,
     shard_optimizer_state: bool,
-    gradient_specs: Any | None = None,
 ) -> tuple[TrainState, dict]:
     """The optax update from `device_gradients` outputs (global view, GSPMD).
 
@@ -355,33 +353,21 @@ def apply_gradients(
     parameters to their own layout. A non-finite loss or gradient norm skips the whole update
     (params, batch_stats and opt_state unchanged, selected with `jnp.where`) and counts it. The
     new state has the layout of `state_shardings(state, mesh, shard_optimizer_state)`.
-    `gradient_specs` (the gradients' specs, given under ZeRO / FSDP): the update, the skip
-    guard and the parameter / update norms run on those blocks of the parameters, so each
-    device touches 1 / N of the tree before the new parameters are all-gathered (left to the
-    partitioner, it reduced and selected over the gathered, replicated trees).
 
     Returns:
       (new state, metrics): replicated float32 scalars loss, grad_norm, param_norm,
       update_norm, valid_pixels, sym_selected (fraction of samples whose target is a symmetry
       candidate), skipped (0/1), consecutive_skips.
     """
-
-    def blocks(tree):
-        if gradient_specs is None:
-            return tree
-        shardings = jax.tree.map(lambda spec: NamedSharding(mesh, spec), gradient_specs)
-        return jax.lax.with_sharding_constraint(tree, shardings)
-
     grad_norm = optax.tree.norm(grads)
-    params = blocks(state.params)  # a local slice of the stored parameters: no communication
-    updates, opt_state = optimizer.update(grads, state.opt_state, params)
-    updates = blocks(updates)
+    updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+    new_params = optax.apply_updates(state.params, updates)
+
     ok = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
     keep = functools.partial(jax.tree.map, lambda new, old: jnp.where(ok, new, old))
-    new_params = blocks(keep(optax.apply_updates(params, updates), params))
     new_state = TrainState(
         step=state.step + 1,
-        params=new_params,
+        params=keep(new_params, state.params),
         batch_stats=keep(batch_stats, state.batch_stats),
         opt_state=keep(opt_state, state.opt_state),
         skipped=state.skipped + (~ok).astype(jnp.int32),
@@ -393,7 +379,7 @@ def apply_gradients(
     metrics = {
         "loss": loss,
         "grad_norm": grad_norm,
-        "param_norm": optax.tree.norm(new_params),
+        "param_norm": optax.tree.norm(new_state.params),
         "update_norm": jnp.where(ok, optax.tree.norm(updates), 0.0),
         "skipped": (~ok).astype(jnp.float32),
         "consecutive_skips": new_state.consecutive_skips.astype(jnp.float32),
@@ -481,7 +467,6 @@ def make_train_step(
             optimizer=optimizer,
             mesh=mesh,
             shard_optimizer_state=train_cfg.shard_optimizer_state,
-            gradient_specs=grad_specs if zero or fsdp else None,
         )
 
     return jax.jit(train_step, donate_argnums=(0,) if donate else ())
