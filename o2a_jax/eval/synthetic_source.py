@@ -54,8 +54,7 @@ class SyntheticEvalSource:
         record = make_pair_record(
             pair.ref.view, pair.query.view, self.generator.object_info(obj_id), **self.record_kwargs
         )
-        meta = PairMeta(scene_id=0, im_id=index, obj_id=obj_id, ref_scene_id=0, ref_im_id=index)
-        return EvalPair(meta, record, pair.query.view)
+        return EvalPair(self.meta(index), record, pair.query.view)
 
     def object_models(self) -> dict[int, ObjectModel]:
         out = {}
