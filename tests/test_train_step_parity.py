@@ -70,6 +70,14 @@ def test_three_steps_agree_with_the_official_step_within_the_bounds(runs):
     assert np.abs(ours_state[key] - ref_state[key]).max() < 0.1 * moved
 
 
+def test_the_jax_step_and_the_choice_compile_once_for_all_steps(runs):
+    """The initial state is placed as the step returns it, so steps 2 and 3 reuse step 1's
+    program (a new input placement would compile the whole train step again)."""
+    config = compare.load_config(CONFIG)
+    _, _, step, choices = ts._jax_step_fns(config, runs["cfg"])
+    assert step._cache_size() == 1 and choices._cache_size() == 1
+
+
 def test_losses_and_lrs_are_the_official_values(runs):
     for i, (a, b) in enumerate(zip(runs["ours"], runs["ref"], strict=True)):
         want = 1e-4 - (1e-4 - 1e-6) * ((i + 1) / DECAY) ** 0.9  # the counter starts at 1

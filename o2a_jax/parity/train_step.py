@@ -39,6 +39,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
 from o2a_jax import parallel
 from o2a_jax.convert.torch_layout import flax_to_torch_state_dict, torch_state_dict_to_flax
@@ -131,14 +132,20 @@ def run_jax_steps(
     gradients and the state after the update as official-key torch-layout arrays."""
     variables = torch_state_dict_to_flax(state_dict, config)
     optimizer, mesh, step, choices = _jax_step_fns(config, train_cfg)
-    params = jax.device_put(variables["params"])
-    state = TrainState(
-        step=jnp.int32(0),
-        params=params,
-        batch_stats=jax.device_put(variables["batch_stats"]),
-        opt_state=optimizer.init(params),
-        skipped=jnp.int32(0),
-        consecutive_skips=jnp.int32(0),
+    # Replicated on the step's one-device mesh, as the step returns it: with the default
+    # single-device placement the second call would see new input shardings and compile again.
+    replicated = NamedSharding(mesh, PartitionSpec())
+    params = jax.device_put(variables["params"], replicated)
+    state = jax.device_put(
+        TrainState(
+            step=jnp.int32(0),
+            params=params,
+            batch_stats=variables["batch_stats"],
+            opt_state=optimizer.init(params),
+            skipped=jnp.int32(0),
+            consecutive_skips=jnp.int32(0),
+        ),
+        replicated,
     )
     batch = parallel.host_to_global(pair_batch, mesh)
     records = []
