@@ -122,9 +122,17 @@ def test_bfloat16_stays_near_float32(config, variables, inputs, f32_outputs, ref
         rel_round = np.max(np.abs(weights_only[name] - reference[name])) / scale
         assert rel_bf16 <= max(2.0 * rel_round, 1e-2), (name, rel_bf16, rel_round)
     assert np.max(np.abs(bf16["pred_nocs"] - f32_outputs["pred_nocs"])) <= 0.1
-    # The final ROC map is within 1e-2 relative in the L2 sense (measured 0.94e-2).
-    diff = bf16["pred_nocs"].astype(np.float64) - reference["pred_nocs"]
-    assert np.linalg.norm(diff) / np.linalg.norm(reference["pred_nocs"]) <= 1e-2
+
+    # The final ROC map in the L2 sense: about 1e-2 relative, within 2x of what rounding the
+    # weights alone does (~0.8e-2; the activations' rounding at each operand adds about as much
+    # again, so a flat 1e-2 is met or missed by the host's summation order: 0.94e-2 and
+    # 1.04e-2 measured on two CPU hosts).
+    def rel_l2(out):
+        diff = out["pred_nocs"].astype(np.float64) - reference["pred_nocs"]
+        return np.linalg.norm(diff) / np.linalg.norm(reference["pred_nocs"])
+
+    bf16_l2, rounding_l2 = rel_l2(bf16), rel_l2(weights_only)
+    assert bf16_l2 <= min(2.0 * rounding_l2, 2e-2), (bf16_l2, rounding_l2)
 
 
 def _map(tree, fn):
