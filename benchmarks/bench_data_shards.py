@@ -55,7 +55,7 @@ from o2a_jax.data import shards
 from o2a_jax.data.config import DataConfig
 from o2a_jax.data.loader import loader_from_config, open_source
 from o2a_jax.data.record import PAIR_FIELDS
-from o2a_jax.train_config import load_experiment
+from o2a_jax.experiment import load_experiment
 
 GROUP_SIZE_NOTE = (
     "a random read of a 120 KB record takes 76 us with group_size:1 and 181 ms with "

@@ -9,7 +9,7 @@ training objects); the predicted query ROC is turned back into reference-camera 
 (`roc_to_points`) and matched to the query point map with RANSAC-Umeyama
 (o2a_jax.geometry.ransac); the scored pose is `T_rel_hat T_ref` (docs/evaluation.md §1.3). Metrics:
 ADD(S)-0.1d recall, 5 deg 5 cm accuracy, mean rotation and translation error, and the held-out
-symmetry-aware ROC loss (o2a_jax.losses.roc_loss), for three rows: the model; the model given
+symmetry-aware ROC loss (o2a_jax.train.losses.roc_loss), for three rows: the model; the model given
 another pair's reference ("shuffled ref": each pair's reference RGB/ROC/mask is the next pair's
 in its evaluation batch, everything else stays the pair's own), which shows whether the model
 uses the reference at all; and the trivial baseline (identity relative rotation + centroid
@@ -59,16 +59,19 @@ sys.path.insert(0, str(REPO))
 
 import common  # noqa: E402
 
-from o2a_jax import host_memory, train_lib  # noqa: E402
+from o2a_jax import host_memory  # noqa: E402
 from o2a_jax.config import add_override_flag, apply_overrides  # noqa: E402
 from o2a_jax.data.loader import open_source  # noqa: E402
 from o2a_jax.data.record import stack_records  # noqa: E402
+from o2a_jax.experiment import load_experiment  # noqa: E402
 from o2a_jax.geometry.ransac import batched_ransac_umeyama  # noqa: E402
 from o2a_jax.geometry.roc import roc_to_points  # noqa: E402
-from o2a_jax.losses import roc_loss  # noqa: E402
 from o2a_jax.metrics.add import add_or_adds_error, symmetric_from_count  # noqa: E402
 from o2a_jax.metrics.degree_cm import rotation_translation_errors  # noqa: E402
-from o2a_jax.train_config import load_experiment  # noqa: E402
+from o2a_jax.models.inputs import model_inputs  # noqa: E402
+from o2a_jax.train.loop import train  # noqa: E402
+from o2a_jax.train.losses import roc_loss  # noqa: E402
+from o2a_jax.train.state import build_model  # noqa: E402
 
 MODEL_POINTS = 500
 REFERENCE_INPUTS = ("ref_rgb", "ref_roc", "ref_mask")
@@ -105,7 +108,7 @@ def predict_relative(
     the batch's symmetry-aware smooth-L1 ROC loss of the clipped prediction).
     """
     jb = {k: jnp.asarray(v) for k, v in batch.items()}
-    inputs = train_lib.model_inputs(
+    inputs = model_inputs(
         jb if model_batch is None else {k: jnp.asarray(v) for k, v in model_batch.items()}
     )
     out = _forward(model)(variables, *inputs)
@@ -220,13 +223,13 @@ def main() -> int:
     )
     workdir = args.workdir or tempfile.mkdtemp(prefix="o2a_learn_")
     t0 = time.perf_counter()
-    summary = train_lib.train(cfg, workdir)
+    summary = train(cfg, workdir)
     train_s = time.perf_counter() - t0
     state = summary["state"]
 
     heldout = open_source(dataclasses.replace(cfg.data, split="heldout"))
     results = evaluate(
-        train_lib.build_model(cfg),
+        build_model(cfg),
         {"params": state.params, "batch_stats": state.batch_stats},
         heldout,
         eval_pairs,

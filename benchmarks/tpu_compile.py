@@ -44,7 +44,7 @@ def worker(spec: dict) -> dict:
 
     from o2a_jax import tpu_compile as tc
     from o2a_jax.config import apply_overrides
-    from o2a_jax.train_config import load_experiment
+    from o2a_jax.experiment import load_experiment
 
     jax.config.update("jax_compilation_cache_dir", spec["cache_dir"])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)

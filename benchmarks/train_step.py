@@ -45,34 +45,30 @@ MEMORY_SCHEDULER = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 def _config(name: str, overrides: list[str]):
     sys.path.insert(0, str(REPO))
     from o2a_jax.config import apply_overrides
-    from o2a_jax.train_config import load_experiment
+    from o2a_jax.experiment import load_experiment
 
     return apply_overrides(load_experiment(name)[1], overrides)
 
 
 def _setup(cfg):
+    """(jax, mesh, init_fn, step, abstract state, state shardings) of `cfg` on every device:
+    the TrainSetup train.py builds (o2a_jax.train.setup)."""
     import jax
 
-    from o2a_jax import parallel, train_lib
-    from o2a_jax.optim import make_optimizer
+    from o2a_jax.train import sharding
+    from o2a_jax.train.setup import setup
 
-    mesh = parallel.make_mesh(shape=cfg.parallel.resolve(jax.device_count()))
+    mesh = sharding.make_mesh(shape=cfg.parallel.resolve(jax.device_count()))
     cfg.train.check_devices(mesh.size)
-    model = train_lib.build_model(cfg, mesh.devices.flat)
-    optimizer = make_optimizer(cfg.train, train_lib.abstract_params(model, cfg.data.crop_size))
-    init = train_lib.make_init_fn(model, optimizer, cfg.data.crop_size)
-    step = train_lib.make_train_step(
-        model=model, optimizer=optimizer, train_cfg=cfg.train, mesh=mesh
-    )
-    state, shardings = train_lib.abstract_state(init, mesh, cfg.train.shard_optimizer_state)
-    return jax, mesh, init, step, state, shardings
+    built = setup(cfg, mesh)
+    return jax, mesh, built.init_fn, built.step, built.abstract, built.shardings
 
 
 def _structs(jax, mesh, state, batch):
     """(state, batch, rng) ShapeDtypeStructs to lower the step on; `batch`: global structs."""
-    from o2a_jax import parallel
+    from o2a_jax.train import sharding
 
-    rng = jax.ShapeDtypeStruct((2,), "uint32", sharding=parallel.replicated(mesh))
+    rng = jax.ShapeDtypeStruct((2,), "uint32", sharding=sharding.replicated(mesh))
     return state, batch, rng
 
 
@@ -80,9 +76,11 @@ def worker_throughput(spec: dict) -> dict:
     """Compiled-step throughput on one fixed batch, then with the loader (data-wait share)."""
     cfg = _config(spec["config"], spec.get("overrides", []))
     jax, mesh, init, step, abstract, shardings = _setup(cfg)
-    from o2a_jax import parallel, train_lib
     from o2a_jax.data.loader import open_source
     from o2a_jax.data.shards import ShardedPairSource, write_shards
+    from o2a_jax.train import sharding
+    from o2a_jax.train.loop import make_loader
+    from o2a_jax.train.step import compile_step
 
     source = open_source(cfg.data)
     if spec.get("source") == "shards":
@@ -97,15 +95,15 @@ def worker_throughput(spec: dict) -> dict:
             max_pairs=n,
         )
         source = ShardedPairSource(folder)
-    loader = train_lib.make_loader(cfg, source)
+    loader = make_loader(cfg, source)
     state = jax.jit(init, out_shardings=shardings)(jax.random.PRNGKey(0))
-    rng = jax.device_put(jax.random.PRNGKey(0), parallel.replicated(mesh))
-    first = parallel.host_to_global(next(loader), mesh)
+    rng = jax.device_put(jax.random.PRNGKey(0), sharding.replicated(mesh))
+    first = sharding.host_to_global(next(loader), mesh)
     batch_structs = {
         k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=v.sharding) for k, v in first.items()
     }
     structs = _structs(jax, mesh, abstract, batch_structs)
-    compiled, compile_s = train_lib.compile_step(step, *structs)
+    compiled, compile_s = compile_step(step, *structs)
     state, m = compiled(state, first, rng)
     jax.block_until_ready(m)
     out = {
@@ -124,7 +122,7 @@ def worker_throughput(spec: dict) -> dict:
     wait, t0 = 0.0, time.perf_counter()
     for _ in range(spec["steps"]):
         t = time.perf_counter()
-        batch = parallel.host_to_global(next(loader), mesh)
+        batch = sharding.host_to_global(next(loader), mesh)
         wait += time.perf_counter() - t
         state, m = compiled(state, batch, rng)
         jax.block_until_ready(m)
@@ -140,10 +138,10 @@ def worker_memory(spec: dict) -> dict:
     overrides = [f"train.global_batch_size={12 * spec['devices']}", *spec["overrides"]]
     cfg = _config("sd15", overrides)
     jax, mesh, init, step, abstract, shardings = _setup(cfg)
-    from o2a_jax import parallel
     from o2a_jax.tpu_compile import batch_structs, memory_figures
+    from o2a_jax.train import sharding
 
-    batch = batch_structs(cfg, cfg.train.global_batch_size, parallel.batch_sharding(mesh))
+    batch = batch_structs(cfg, cfg.train.global_batch_size, sharding.batch_sharding(mesh))
     t0 = time.perf_counter()
     compiled = step.lower(*_structs(jax, mesh, abstract, batch)).compile()
     out = memory_figures(compiled)

@@ -26,8 +26,8 @@ baseline's error.
 import dataclasses
 
 from configs.tiny import get_config as tiny_config
+from o2a_jax.experiment import ExperimentConfig
 from o2a_jax.models.config import tiny
-from o2a_jax.train_config import ExperimentConfig
 
 WIDTH = 64
 

@@ -6,8 +6,8 @@ COMMAND: python train.py --config configs/mid
 import dataclasses
 
 from configs.tiny import get_config as tiny_config
+from o2a_jax.experiment import ExperimentConfig
 from o2a_jax.models.config import parity_tiny_a
-from o2a_jax.train_config import ExperimentConfig
 
 
 def get_config() -> ExperimentConfig:

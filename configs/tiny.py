@@ -5,8 +5,9 @@ COMMAND: python train.py            (same as: python train.py --config configs/t
 
 from o2a_jax.data.config import DataConfig
 from o2a_jax.data.synthetic.config import SyntheticConfig
+from o2a_jax.experiment import ExperimentConfig
 from o2a_jax.models.config import tiny
-from o2a_jax.train_config import ExperimentConfig, TrainConfig
+from o2a_jax.train.config import TrainConfig
 
 CROP = 64
 MAX_SYMMETRIES = 64

@@ -1,22 +1,25 @@
 """Orbax checkpoints of a training run: state, data-iterator state and config.
 
-A checkpoint step folder holds three items:
+The one owner of the on-disk checkpoint layout. A run keeps them in `<workdir>/checkpoints/`
+(`experiment.CHECKPOINTS_DIR`), one folder per step, each holding three items:
 
-* `state`: one PyTree `{"train": TrainState, "rng": base key}` (params, batch_stats, opt_state,
-  step, skip counters; the base PRNG key as raw uint32 key data);
+* `state`: one PyTree `{"train": TrainState, "rng": base key}` (`run_tree`: params,
+  batch_stats, opt_state, step, skip counters; the base PRNG key as raw uint32 key data);
 * `data`: JSON `{"process_count": P, "processes": [state of process 0, ..., P-1]}`; each
   process's loader state is gathered to process 0, which writes the item;
 * `config`: the resolved experiment config as JSON.
 
 Saves are asynchronous (`wait()` before exit). Restores read into an abstract state (structs
 with the *current* mesh's shardings), so a run saved on 8 devices restores on 4. Failures raise;
-nothing here ever falls back to a fresh initialisation.
+nothing here ever falls back to a fresh initialisation. `restore_variables` reads only the
+model variables of a step (for evaluation and inference, on any device count).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,9 +28,17 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 
+from o2a_jax.experiment import CHECKPOINTS_DIR
+
 log = logging.getLogger(__name__)
 
 STATE, DATA, CONFIG = "state", "data", "config"
+TRAIN, RNG = "train", "rng"
+
+
+def run_tree(train_state: Any, rng: Any) -> dict[str, Any]:
+    """The `state` item's PyTree: `{"train": train_state, "rng": rng}` (arrays or structs)."""
+    return {TRAIN: train_state, RNG: rng}
 
 
 class CheckpointError(RuntimeError):
@@ -128,3 +139,76 @@ class Checkpointer:
     def close(self) -> None:
         self._manager.wait_until_finished()
         self._manager.close()
+
+
+@dataclass(frozen=True)
+class SavedVariables:
+    """The model variables of one saved step: numpy {"params", "batch_stats"}, the run's
+    resolved config as saved (a dict), the step and the step's folder."""
+
+    variables: dict[str, Any]
+    config: dict[str, Any]
+    step: int
+    directory: Path
+
+
+def checkpoints_dir(path: str | Path) -> Path | None:
+    """The checkpoint folder of `path`: a run's work directory or its `checkpoints/` folder;
+    None when `path` is neither."""
+    path = Path(path)
+    if (path / CHECKPOINTS_DIR).is_dir():
+        return path / CHECKPOINTS_DIR
+    if path.name == CHECKPOINTS_DIR and path.is_dir():
+        return path
+    return None
+
+
+def restore_variables(path: str | Path, step: int | None = None) -> SavedVariables:
+    """Params and batch_stats of `step` (default: the latest complete one) of the run at `path`
+    (`checkpoints_dir`), on this process's first device whatever mesh saved them.
+
+    A partial restore: the optimizer moments (twice the parameters, 7 GB for sd15) are never
+    read. Raises CheckpointError when `path` holds no checkpoint folder or no complete step.
+    """
+    folder = checkpoints_dir(path)
+    if folder is None:
+        raise CheckpointError(f"checkpoint: {path} holds no {CHECKPOINTS_DIR}/ folder")
+    manager = ocp.CheckpointManager(
+        folder.absolute(),
+        item_names=(STATE, CONFIG),
+        item_handlers={STATE: ocp.PyTreeCheckpointHandler(), CONFIG: ocp.JsonCheckpointHandler()},
+    )
+    try:
+        step = manager.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"checkpoint: no complete training step under {folder}")
+        saved = manager.item_metadata(step)[STATE]
+        saved = getattr(saved, "tree", saved)[TRAIN]
+        wanted = {TRAIN: {k: saved[k] for k in ("params", "batch_stats") if saved.get(k)}}
+        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        target = jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), wanted
+        )
+        out = manager.restore(
+            step,
+            args=ocp.args.Composite(
+                **{
+                    STATE: ocp.args.PyTreeRestore(
+                        item=target,
+                        restore_args=jax.tree.map(
+                            lambda _: ocp.ArrayRestoreArgs(sharding=device), target
+                        ),
+                        partial_restore=True,
+                    ),
+                    CONFIG: ocp.args.JsonRestore(),
+                }
+            ),
+        )
+    finally:
+        manager.close()
+    train_state = out[STATE][TRAIN]
+    variables = {
+        "params": jax.tree.map(np.asarray, train_state["params"]),
+        "batch_stats": jax.tree.map(np.asarray, train_state.get("batch_stats") or {}),
+    }
+    return SavedVariables(variables, dict(out[CONFIG]), int(step), folder / str(step))

@@ -24,7 +24,6 @@ import argparse
 import functools
 import json
 import sys
-from pathlib import Path
 from typing import Any
 
 import jax
@@ -34,21 +33,11 @@ import numpy as np
 from o2a_jax import host_memory
 from o2a_jax.convert.formats import load_state_dict
 from o2a_jax.convert.torch_layout import torch_state_dict_to_flax
-from o2a_jax.models.config import PRESETS, ModelConfig, preset
+from o2a_jax.models.config import ModelConfig, load_model_config
 from o2a_jax.models.one2any import One2Any
 
 JUDGED = "pred_nocs"
 EXIT_FAIL = 2
-
-
-def load_config(spec: str) -> ModelConfig:
-    """A preset name, or the path of an official-style config.json."""
-    if spec in PRESETS:
-        return preset(spec)
-    path = Path(spec)
-    if not path.is_file():
-        raise ValueError(f"--config: {spec!r} is neither a preset {sorted(PRESETS)} nor a file")
-    return ModelConfig.from_official(json.loads(path.read_text()))
 
 
 @functools.lru_cache(maxsize=4)
@@ -125,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
 
         return train_step.main([a for a in argv if a != "--train-step"])
     args = _parse(argv)
-    config = load_config(args.config)
+    config = load_model_config(args.config)
     variables = torch_state_dict_to_flax(load_state_dict(args.weights), config)
     conv = to_nhwc if args.layout == "nchw" else (lambda x: x)
     with np.load(args.inputs) as f:

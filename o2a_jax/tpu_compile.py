@@ -9,11 +9,11 @@ Set `JAX_PLATFORMS=cpu` on such a host; with two libtpu processes at once also
 negative); the roofline step time is `max(FLOPs / peak FLOP/s, bytes / HBM bandwidth)` with the
 chip's published figures (`CHIPS`).
 
-`train_step_program` lowers the real `train_lib` step (the config's dtype, remat, ZeRO-2 and
-frozen groups); `eval_program` lowers the jitted eval step (forward + pose solver) with its
-variables replicated and the batch split over the chips. The model's conv algorithms are
-resolved for the topology's platform (`ModelConfig.for_devices`): "auto" gives XLA's
-convolution on a TPU.
+`train_step_program` lowers the real train step (`o2a_jax.train.setup`: the config's dtype,
+remat, ZeRO-2 and frozen groups); `eval_program` lowers the jitted eval step (forward + pose
+solver) with its variables replicated and the batch split over the chips. The model's conv
+algorithms are resolved for the topology's platform (`ModelConfig.for_devices`): "auto" gives
+XLA's convolution on a TPU.
 """
 
 from __future__ import annotations
@@ -30,16 +30,16 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from o2a_jax import parallel, train_lib
 from o2a_jax.data.record import PAIR_FIELDS, field_shape
+from o2a_jax.experiment import ExperimentConfig
 from o2a_jax.inference.pose_step import make_pose_step
 from o2a_jax.inference.predictors import model_predictor
 from o2a_jax.inference.solver import make_solver
 from o2a_jax.models.one2any import One2Any
-from o2a_jax.models.structure import model_structure
+from o2a_jax.models.structure import abstract_variables, model_structure
 from o2a_jax.nn.conv import Conv2d, ConvTranspose2d
-from o2a_jax.optim import make_optimizer
-from o2a_jax.train_config import ExperimentConfig
+from o2a_jax.train import sharding
+from o2a_jax.train.setup import setup
 
 GIB = 1024**3
 
@@ -86,12 +86,12 @@ def tpu_devices(topology: str) -> list:
     return list(desc.devices)
 
 
-def batch_structs(cfg: ExperimentConfig, batch: int, sharding) -> dict[str, Any]:
+def batch_structs(cfg: ExperimentConfig, batch: int, placement) -> dict[str, Any]:
     """ShapeDtypeStructs of a pair batch (o2a_jax.data.record fields) of `batch` pairs."""
     crop, symmetries = cfg.data.crop_size, cfg.data.max_symmetries
     return {
         name: jax.ShapeDtypeStruct(
-            (batch, *field_shape(spec, crop, symmetries)), spec.dtype, sharding=sharding
+            (batch, *field_shape(spec, crop, symmetries)), spec.dtype, sharding=placement
         )
         for name, spec in PAIR_FIELDS.items()
     }
@@ -101,36 +101,25 @@ def train_step_program(cfg: ExperimentConfig, devices: list, per_chip_batch: int
     """(lowered train step, declared state shardings) for `cfg` on `devices` at
     `per_chip_batch` pairs per chip (global batch = per_chip_batch x chips), on the mesh of
     `cfg.parallel.mesh` (data x fsdp)."""
-    mesh = parallel.make_mesh(devices, cfg.parallel.resolve(len(devices)))
+    mesh = sharding.make_mesh(devices, cfg.parallel.resolve(len(devices)))
     global_batch = per_chip_batch * mesh.size
     tc = dataclasses.replace(cfg.train, global_batch_size=global_batch)
-    model = train_lib.build_model(cfg, devices)
-    optimizer = make_optimizer(tc, train_lib.abstract_params(model, cfg.data.crop_size))
-    init = train_lib.make_init_fn(model, optimizer, cfg.data.crop_size)
-    state, shardings = train_lib.abstract_state(init, mesh, tc.shard_optimizer_state)
-    step = train_lib.make_train_step(model=model, optimizer=optimizer, train_cfg=tc, mesh=mesh)
-    batch = batch_structs(cfg, global_batch, parallel.batch_sharding(mesh))
-    rng = jax.ShapeDtypeStruct((2,), jnp.uint32, sharding=parallel.replicated(mesh))
-    return step.lower(state, batch, rng), shardings
-
-
-def _abstract_variables(model: One2Any, size: int, sharding) -> Any:
-    """ShapeDtypeStructs of `model`'s variables at crop `size`, every leaf with `sharding`."""
-    shapes = jax.eval_shape(
-        lambda r: model.init(r, *train_lib.dummy_inputs(1, size), train=False),
-        jax.random.PRNGKey(0),
-    )
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), shapes)
+    built = setup(dataclasses.replace(cfg, train=tc), mesh)
+    batch = batch_structs(cfg, global_batch, sharding.batch_sharding(mesh))
+    rng = jax.ShapeDtypeStruct((2,), jnp.uint32, sharding=sharding.replicated(mesh))
+    return built.step.lower(built.abstract, batch, rng), built.shardings
 
 
 def eval_program(cfg: ExperimentConfig, devices: list, per_chip_batch: int):
     """The lowered eval step (model forward + default pose solver) for `cfg` on `devices`:
     variables replicated, `per_chip_batch` pairs per chip split over the chips."""
-    mesh = parallel.make_mesh(devices)
+    mesh = sharding.make_mesh(devices)
     model = One2Any(cfg.model.for_devices(devices))
-    variables = _abstract_variables(model, cfg.data.crop_size, parallel.replicated(mesh))
-    batch = batch_structs(cfg, per_chip_batch * mesh.size, parallel.batch_sharding(mesh))
-    key = jax.ShapeDtypeStruct((2,), jnp.uint32, sharding=parallel.replicated(mesh))
+    variables = sharding.structs(
+        abstract_variables(model, cfg.data.crop_size), sharding.replicated(mesh)
+    )
+    batch = batch_structs(cfg, per_chip_batch * mesh.size, sharding.batch_sharding(mesh))
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32, sharding=sharding.replicated(mesh))
     step = make_pose_step(model_predictor(model), make_solver())
     return step.lower(variables, batch, key)
 
@@ -138,11 +127,11 @@ def eval_program(cfg: ExperimentConfig, devices: list, per_chip_batch: int):
 def forward_program(cfg: ExperimentConfig, devices: list, batch: int):
     """The lowered model forward alone (inference mode) of `batch` pairs on `devices[0]`."""
     model = One2Any(cfg.model.for_devices(devices))
-    sharding = NamedSharding(jax.sharding.Mesh(np.asarray(devices[:1]), ("data",)), P())
+    placement = NamedSharding(jax.sharding.Mesh(np.asarray(devices[:1]), ("data",)), P())
     size = cfg.data.crop_size
-    variables = _abstract_variables(model, size, sharding)
-    query = jax.ShapeDtypeStruct((batch, size, size, 3), jnp.float32, sharding=sharding)
-    ref = jax.ShapeDtypeStruct((batch, size, size, 7), jnp.float32, sharding=sharding)
+    variables = sharding.structs(abstract_variables(model, size), placement)
+    query = jax.ShapeDtypeStruct((batch, size, size, 3), jnp.float32, sharding=placement)
+    ref = jax.ShapeDtypeStruct((batch, size, size, 7), jnp.float32, sharding=placement)
     forward = jax.jit(lambda v, q, r: model.apply(v, q, r, train=False)["pred_nocs"])
     return forward.lower(variables, query, ref)
 

@@ -12,8 +12,8 @@ import numpy as np
 from configs.tiny import get_config as tiny_config
 from o2a_jax.config import to_dict
 from o2a_jax.convert.checkpoint import save_converted
+from o2a_jax.experiment import ExperimentConfig
 from o2a_jax.inference.loading import random_variables
-from o2a_jax.train_config import ExperimentConfig
 
 
 def small_experiment(num_heldout_pairs: int = 6) -> ExperimentConfig:

@@ -1,4 +1,4 @@
-"""Subprocess driver: `train_lib.train` with the fake model on 64 x 64 synthetic pairs.
+"""Subprocess driver: `train` with the fake model on 64 x 64 synthetic pairs.
 
 Used by the multi-process and checkpoint tests (cheap to compile, same trainer code as
 train.py). Writes, into WORKDIR: the usual run files, `indices_<process>.json` (source indices
@@ -88,9 +88,10 @@ def main() -> int:
     from fake_model import FakeOne2Any
 
     from configs.tiny import get_config
-    from o2a_jax import parallel, train_lib
     from o2a_jax.config import apply_overrides
     from o2a_jax.data.loader import open_source
+    from o2a_jax.train import sharding
+    from o2a_jax.train.loop import train
 
     cfg = apply_overrides(
         get_config(),
@@ -105,9 +106,9 @@ def main() -> int:
         ],
     )
     cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, bn_stats=args.bn))
-    axis = parallel.DATA_AXIS if args.bn == "global" else None
+    axis = sharding.DATA_AXIS if args.bn == "global" else None
     source = RecordingSource(open_source(cfg.data))
-    summary = train_lib.train(
+    summary = train(
         cfg, args.workdir, resume=args.resume, source=source, model=FakeOne2Any(bn_axis_name=axis)
     )
     out = Path(args.workdir)

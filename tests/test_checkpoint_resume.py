@@ -15,11 +15,11 @@ import orbax.checkpoint as ocp
 import pytest
 from fake_model import FakeOne2Any
 
-from o2a_jax import parallel
 from o2a_jax.checkpoint import Checkpointer, CheckpointError
-from o2a_jax.optim import make_optimizer
-from o2a_jax.train_config import TrainConfig
-from o2a_jax.train_lib import make_init_fn
+from o2a_jax.train import sharding
+from o2a_jax.train.config import TrainConfig
+from o2a_jax.train.optim import make_optimizer
+from o2a_jax.train.state import make_init_fn
 
 REPO = Path(__file__).resolve().parents[1]
 TESTS = REPO / "tests"
@@ -147,28 +147,27 @@ def _fake_state(mesh):
     )["params"]
     opt = make_optimizer(TrainConfig(), params)
     init = make_init_fn(model, opt, 8)
-    state = jax.jit(init, out_shardings=parallel.replicated(mesh))(jax.random.PRNGKey(3))
+    state = jax.jit(init, out_shardings=sharding.replicated(mesh))(jax.random.PRNGKey(3))
     return init, state
 
 
 def _abstract(init, mesh):
     shapes = jax.eval_shape(init, jax.random.PRNGKey(0))
-    sharding = parallel.replicated(mesh)
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), shapes)
+    return sharding.structs(shapes, sharding.replicated(mesh))
 
 
 RESTORE_ON_4 = """
 import sys, jax, numpy as np
 sys.path.insert(0, {tests!r})
 from test_checkpoint_resume import _abstract, _fake_state
-from o2a_jax import parallel
+from o2a_jax.train import sharding
 from o2a_jax.checkpoint import Checkpointer
 assert jax.device_count() == 4
-mesh = parallel.make_mesh()
+mesh = sharding.make_mesh()
 init, _ = _fake_state(mesh)
 ck = Checkpointer({path!r}, max_to_keep=2, async_save=False)
 tree, data, cfg = ck.restore({{"train": _abstract(init, mesh), "rng": jax.ShapeDtypeStruct(
-    (2,), np.uint32, sharding=parallel.replicated(mesh))}})
+    (2,), np.uint32, sharding=sharding.replicated(mesh))}})
 leaf = tree["train"].params["decoder"]["kernel"]
 assert len(leaf.sharding.device_set) == 4
 np.save({out!r}, np.asarray(leaf))
@@ -177,7 +176,7 @@ print(data["position"], cfg["name"])
 
 
 def test_save_on_8_devices_restore_on_4(tmp_path):
-    mesh = parallel.make_mesh()
+    mesh = sharding.make_mesh()
     assert mesh.size == 8
     _, state = _fake_state(mesh)
     ck = Checkpointer(tmp_path / "ck", max_to_keep=2, async_save=True)
@@ -197,7 +196,7 @@ def test_save_on_8_devices_restore_on_4(tmp_path):
 
 
 def test_restore_failures_raise_and_never_reinitialise(tmp_path):
-    mesh = parallel.make_mesh()
+    mesh = sharding.make_mesh()
     init, state = _fake_state(mesh)
     empty = Checkpointer(tmp_path / "none", max_to_keep=2)
     with pytest.raises(CheckpointError, match="no complete checkpoint"):

@@ -3,9 +3,10 @@
 import jax
 import pytest
 
-from o2a_jax import train_lib
 from o2a_jax.config import from_dict, to_dict
-from o2a_jax.train_config import CONFIGS_DIR, ExperimentConfig, load_experiment
+from o2a_jax.experiment import CONFIGS_DIR, ExperimentConfig, load_experiment
+from o2a_jax.models.inputs import dummy_inputs
+from o2a_jax.train.state import build_model
 
 CONFIG_NAMES = sorted(p.stem for p in CONFIGS_DIR.glob("*.py") if p.stem != "__init__")
 
@@ -19,10 +20,10 @@ def test_config_loads_round_trips_and_builds_its_model(name):
     """sd15's own shape test is in test_model_shapes (parameter counts)."""
     _, cfg = load_experiment(name)
     assert from_dict(ExperimentConfig, to_dict(cfg)) == cfg
-    model = train_lib.build_model(cfg)
+    model = build_model(cfg)
     crop = cfg.data.crop_size
     out = jax.eval_shape(
-        lambda r: model.init_with_output(r, *train_lib.dummy_inputs(2, crop), train=False)[0],
+        lambda r: model.init_with_output(r, *dummy_inputs(2, crop), train=False)[0],
         jax.random.PRNGKey(0),
     )
     assert out["pred_nocs"].shape == (2, crop, crop, 3)

@@ -26,12 +26,13 @@ from o2a_jax.convert.init_from import DIFFUSERS_UNET, DIFFUSERS_VAE, load_init_w
 from o2a_jax.convert.keys import CONSTANT_BUFFERS
 from o2a_jax.convert.torch_layout import flax_to_torch_state_dict
 from o2a_jax.data.config import DataConfig
+from o2a_jax.experiment import ExperimentConfig
 from o2a_jax.models.config import ModelConfig, tiny
 from o2a_jax.models.structure import host_init
-from o2a_jax.optim import make_optimizer
-from o2a_jax.parallel import make_mesh
-from o2a_jax.train_config import ExperimentConfig, TrainConfig
-from o2a_jax.train_lib import abstract_params, build_model, initial_state
+from o2a_jax.train.config import TrainConfig
+from o2a_jax.train.optim import make_optimizer
+from o2a_jax.train.sharding import make_mesh
+from o2a_jax.train.state import abstract_params, build_model, initial_state
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE = FIXTURE_DIR

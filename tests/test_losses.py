@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from fake_model import random_batch
 
-from o2a_jax.losses import roc_loss, roc_loss_terms, smooth_l1, symmetric_roc_transforms
+from o2a_jax.train.losses import roc_loss, roc_loss_terms, smooth_l1, symmetric_roc_transforms
 
 
 def _np_smooth_l1(x, beta=0.1):

@@ -20,21 +20,17 @@ from jax.sharding import PartitionSpec as P
 from tree_asserts import assert_trees_close
 
 from configs.tiny import get_config
-from o2a_jax import parallel, train_config
 from o2a_jax.checkpoint import Checkpointer
 from o2a_jax.config import ConfigError, apply_overrides, from_dict, to_dict
-from o2a_jax.losses import roc_loss_terms
-from o2a_jax.optim import make_optimizer
-from o2a_jax.train_config import ExperimentConfig, ParallelConfig, TrainConfig
-from o2a_jax.train_lib import (
-    TrainState,
-    device_gradients,
-    make_init_fn,
-    make_train_step,
-    model_inputs,
-    state_shardings,
-    train,
-)
+from o2a_jax.experiment import ExperimentConfig
+from o2a_jax.models.inputs import model_inputs
+from o2a_jax.train import sharding
+from o2a_jax.train.config import MESH_AXES, ParallelConfig, TrainConfig
+from o2a_jax.train.loop import train
+from o2a_jax.train.losses import roc_loss_terms
+from o2a_jax.train.optim import make_optimizer
+from o2a_jax.train.state import TrainState, make_init_fn, state_shardings
+from o2a_jax.train.step import device_gradients, make_train_step
 
 SIZE, BATCH = 8, 8
 MODEL = FakeOne2Any()
@@ -51,12 +47,12 @@ def _fast_compiles():
 
 @pytest.fixture(scope="module")
 def mesh42():
-    return parallel.make_mesh(shape={"data": 4, "fsdp": 2})
+    return sharding.make_mesh(shape={"data": 4, "fsdp": 2})
 
 
 @pytest.fixture(scope="module")
 def mesh81():
-    return parallel.make_mesh()
+    return sharding.make_mesh()
 
 
 def _batch(seed, batch=BATCH):
@@ -108,8 +104,8 @@ def _trainable(tree):
 def _gradients(mesh, state, batch):
     """(loss, grads) from device_gradients under data_parallel, the parameters split as stored
     and the gradients reduce-scattered back to that layout when `fsdp` > 1."""
-    fsdp = mesh.shape[parallel.FSDP_AXIS] > 1
-    specs = parallel.param_specs(state.params, mesh)
+    fsdp = mesh.shape[sharding.FSDP_AXIS] > 1
+    specs = sharding.param_specs(state.params, mesh)
     fn = functools.partial(
         device_gradients,
         model=MODEL,
@@ -119,10 +115,10 @@ def _gradients(mesh, state, batch):
         gradient_specs=specs if fsdp else None,
     )
     state_specs = TrainState(P(), specs, P(), P(), P(), P())
-    wrapped = parallel.data_parallel(
+    wrapped = sharding.data_parallel(
         lambda s, b, r: fn(s, b, r)[:2], mesh, out_specs=(P(), specs), state_specs=state_specs
     )
-    gbatch = parallel.host_to_global(batch, mesh)
+    gbatch = sharding.host_to_global(batch, mesh)
     return jax.jit(wrapped)(state.replace(opt_state=None), gbatch, jax.random.PRNGKey(0))
 
 
@@ -151,7 +147,7 @@ def test_one_sgd_step_on_4x2_matches_the_reference_and_keeps_the_layout(mesh42, 
     want["vae"] = state.params["vae"]
     cfg = TrainConfig(accumulation_steps=accumulation_steps)
     step = make_train_step(model=MODEL, optimizer=sgd, train_cfg=cfg, mesh=mesh42, donate=False)
-    new, metrics = step(state, parallel.host_to_global(batch, mesh42), jax.random.PRNGKey(0))
+    new, metrics = step(state, sharding.host_to_global(batch, mesh42), jax.random.PRNGKey(0))
     assert float(metrics["loss"]) == pytest.approx(float(ref_loss), rel=1e-5)
     assert_trees_close(new.params, want, rtol=1e-5, atol=1e-6)
     if accumulation_steps == 1:  # (micro-batches update the running statistics in turn)
@@ -173,7 +169,7 @@ def adam_runs(mesh42, mesh81):
         state = _init(opt, mesh, zero=True)
         for i in range(2):
             state, metrics = step(
-                state, parallel.host_to_global(_batch(20 + i), mesh), jax.random.PRNGKey(i)
+                state, sharding.host_to_global(_batch(20 + i), mesh), jax.random.PRNGKey(i)
             )
         out[name] = (state, metrics)
     return opt, out
@@ -192,7 +188,7 @@ def test_zero2_adam_steps_on_4x2_equal_those_on_8x1(adam_runs):
     )
     split_over_8 = 0
     for leaf in jax.tree.leaves(fsdp.opt_state):  # moments over all 8 devices where possible
-        spec = parallel.sharded_spec(leaf.shape, 8)
+        spec = sharding.sharded_spec(leaf.shape, 8)
         if spec != P():
             axis = len(spec) - 1
             assert leaf.addressable_shards[0].data.shape[axis] * 8 == leaf.shape[axis]
@@ -208,7 +204,7 @@ def test_fsdp_2_halves_the_parameter_bytes_per_device(adam_runs):
     _, runs = adam_runs
     fsdp, dp = runs["4x2"][0].params, runs["8x1"][0].params
     for leaf in jax.tree.leaves(fsdp):
-        spec = parallel.sharded_spec(leaf.shape, 2)
+        spec = sharding.sharded_spec(leaf.shape, 2)
         shape = leaf.addressable_shards[0].data.shape
         if spec == P():
             assert shape == leaf.shape  # e.g. the decoder's (3,) bias
@@ -227,12 +223,12 @@ def test_checkpoint_from_4x2_restores_on_8x1_and_on_one_device(adam_runs, mesh81
     ck.close()
     want = jax.tree.map(np.asarray, state)
     shapes = jax.eval_shape(make_init_fn(MODEL, opt, SIZE), jax.random.PRNGKey(0))
-    for mesh in (mesh81, parallel.make_mesh(jax.devices()[:1])):
+    for mesh in (mesh81, sharding.make_mesh(jax.devices()[:1])):
         shardings = state_shardings(shapes, mesh, True)
         abstract = jax.tree.map(
             lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh), shapes, shardings
         )
-        rng = jax.ShapeDtypeStruct((2,), np.uint32, sharding=parallel.replicated(mesh))
+        rng = jax.ShapeDtypeStruct((2,), np.uint32, sharding=sharding.replicated(mesh))
         ck = Checkpointer(tmp_path / "ck", max_to_keep=2, async_save=False)
         tree, data_state, _ = ck.restore({"train": abstract, "rng": rng})
         ck.close()
@@ -261,7 +257,7 @@ def test_train_runs_on_the_configured_4x2_mesh(tmp_path):
     summary = train(cfg, tmp_path / "run", model=FakeOne2Any())
     assert summary["final_step"] == 2 and np.isfinite(summary["last_metrics"]["loss"])
     kernel = summary["state"].params["decoder"]["kernel"]
-    assert kernel.sharding.spec == parallel.param_spec(kernel.shape, kernel.sharding.mesh)
+    assert kernel.sharding.spec == sharding.param_spec(kernel.shape, kernel.sharding.mesh)
     assert dict(kernel.sharding.mesh.shape) == {"data": 4, "fsdp": 2}
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
     assert saved["parallel"] == {"mesh": {"data": 4, "fsdp": 2}}
@@ -270,21 +266,21 @@ def test_train_runs_on_the_configured_4x2_mesh(tmp_path):
 
 def test_fsdp_1_keeps_the_one_dimensional_data_parallel_layout(mesh81):
     assert dict(mesh81.shape) == {"data": 8, "fsdp": 1}
-    assert parallel.batch_axes(mesh81) == ("data",)
-    assert parallel.batch_sharding(mesh81).spec == P("data")
-    assert parallel.zero_spec((3, 3, 8, 16), mesh81) == P(None, None, None, "data")
-    assert parallel.param_spec((3, 3, 8, 16), mesh81) == P()
-    mesh42 = parallel.make_mesh(shape={"fsdp": 2, "data": 4})
-    assert parallel.batch_sharding(mesh42).spec == P(("data", "fsdp"))
-    assert parallel.zero_spec((3, 3, 8, 16), mesh42) == P(None, None, None, ("data", "fsdp"))
-    assert parallel.zero_spec((4,), mesh42) == P("fsdp")  # not divisible by 8: fsdp rule
-    assert parallel.param_spec((3, 3, 8, 3), mesh42) == P(None, None, "fsdp")
+    assert sharding.batch_axes(mesh81) == ("data",)
+    assert sharding.batch_sharding(mesh81).spec == P("data")
+    assert sharding.zero_spec((3, 3, 8, 16), mesh81) == P(None, None, None, "data")
+    assert sharding.param_spec((3, 3, 8, 16), mesh81) == P()
+    mesh42 = sharding.make_mesh(shape={"fsdp": 2, "data": 4})
+    assert sharding.batch_sharding(mesh42).spec == P(("data", "fsdp"))
+    assert sharding.zero_spec((3, 3, 8, 16), mesh42) == P(None, None, None, ("data", "fsdp"))
+    assert sharding.zero_spec((4,), mesh42) == P("fsdp")  # not divisible by 8: fsdp rule
+    assert sharding.param_spec((3, 3, 8, 3), mesh42) == P(None, None, "fsdp")
     with pytest.raises(ValueError, match="product 8"):
-        parallel.make_mesh(shape={"data": 2, "fsdp": 2})
+        sharding.make_mesh(shape={"data": 2, "fsdp": 2})
 
 
 def test_parallel_config_defaults_resolves_and_round_trips():
-    assert train_config.MESH_AXES == parallel.MESH_AXES
+    assert MESH_AXES == sharding.MESH_AXES
     default = ParallelConfig()
     assert default.mesh == {"data": -1, "fsdp": 1}
     assert default.resolve(8) == {"data": 8, "fsdp": 1}

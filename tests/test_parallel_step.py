@@ -18,21 +18,16 @@ from jax.sharding import PartitionSpec as P
 from tree_asserts import assert_trees_close
 
 from configs.tiny import get_config
-from o2a_jax import parallel
 from o2a_jax.config import apply_overrides
 from o2a_jax.data.loader import open_source
-from o2a_jax.losses import roc_loss_terms
-from o2a_jax.optim import make_optimizer
-from o2a_jax.train_config import TrainConfig
-from o2a_jax.train_lib import (
-    TrainingDiverged,
-    device_gradients,
-    make_init_fn,
-    make_train_step,
-    model_inputs,
-    state_shardings,
-    train,
-)
+from o2a_jax.models.inputs import model_inputs
+from o2a_jax.train import sharding
+from o2a_jax.train.config import TrainConfig
+from o2a_jax.train.loop import TrainingDiverged, train
+from o2a_jax.train.losses import roc_loss_terms
+from o2a_jax.train.optim import make_optimizer
+from o2a_jax.train.state import make_init_fn, state_shardings
+from o2a_jax.train.step import device_gradients, make_train_step
 
 SIZE, BATCH = 16, 8
 
@@ -40,7 +35,7 @@ SIZE, BATCH = 16, 8
 @pytest.fixture(scope="module")
 def mesh8():
     assert jax.device_count() == 8
-    return parallel.make_mesh()
+    return sharding.make_mesh()
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +46,7 @@ def batch():
 def _init(model, optimizer, seed=0, mesh=None, shard_optimizer_state=True):
     """Fresh TrainState on `mesh` (default all devices) in the step's layout (state_shardings)."""
     init = make_init_fn(model, optimizer, SIZE)
-    mesh = parallel.make_mesh() if mesh is None else mesh
+    mesh = sharding.make_mesh() if mesh is None else mesh
     shapes = jax.eval_shape(init, jax.random.PRNGKey(seed))
     out = jax.jit(init, out_shardings=state_shardings(shapes, mesh, shard_optimizer_state))
     return out(jax.random.PRNGKey(seed))
@@ -101,7 +96,7 @@ def _dp_gradients(model, mesh, state, batch, accumulation_steps=1, normalization
     wrapped = jax.shard_map(
         per_device, mesh=mesh, in_specs=(P(), P("data"), P()), out_specs=(P(), P())
     )
-    gbatch = parallel.host_to_global(batch, mesh)
+    gbatch = sharding.host_to_global(batch, mesh)
     return jax.jit(wrapped)(state, gbatch, jax.random.PRNGKey(0))
 
 
@@ -134,7 +129,7 @@ def test_official_loss_normalization_is_the_mean_of_per_device_means(mesh8, batc
 
 
 def test_dp_gradient_with_global_bn_equals_plain_full_batch_gradient(mesh8, batch):
-    model = FakeOne2Any(bn_axis_name=parallel.DATA_AXIS)
+    model = FakeOne2Any(bn_axis_name=sharding.DATA_AXIS)
     state = _init(FakeOne2Any(), optax.sgd(0.1))
     (loss, grads), stats = _dp_gradients(model, mesh8, state, batch)
     ref_loss, ref_grads, ref_stats = _reference(
@@ -146,7 +141,7 @@ def test_dp_gradient_with_global_bn_equals_plain_full_batch_gradient(mesh8, batc
 
 
 def test_accumulated_micro_batches_give_the_full_batch_gradient(batch):
-    mesh4 = parallel.make_mesh(jax.devices()[:4])  # 2 rows per device, 2 micro-batches of 1
+    mesh4 = sharding.make_mesh(jax.devices()[:4])  # 2 rows per device, 2 micro-batches of 1
     model = FakeOne2Any()
     state = _init(model, optax.sgd(0.1), mesh=mesh4)
     (loss, grads), _ = _dp_gradients(model, mesh4, state, batch, accumulation_steps=2)
@@ -165,7 +160,7 @@ def test_one_sgd_step_matches_and_running_stats_are_identical_on_every_replica(m
     step = make_train_step(
         model=model, optimizer=sgd, train_cfg=TrainConfig(), mesh=mesh8, donate=False
     )
-    new, metrics = step(state, parallel.host_to_global(batch, mesh8), jax.random.PRNGKey(0))
+    new, metrics = step(state, sharding.host_to_global(batch, mesh8), jax.random.PRNGKey(0))
     assert_trees_close(new.params, want, rtol=1e-5, atol=1e-6)
     for leaf in jax.tree.leaves(new.batch_stats):
         shards = [np.asarray(s.data) for s in leaf.addressable_shards]
@@ -212,13 +207,13 @@ def test_non_finite_update_is_skipped_counted_and_compiles_once(mesh8, adam_step
         )
     )
     key = jax.random.PRNGKey(1)
-    state, m = step(state, parallel.host_to_global(_variant(0), mesh8), key)
+    state, m = step(state, sharding.host_to_global(_variant(0), mesh8), key)
     assert float(m["skipped"]) == 0 and np.isfinite(float(m["loss"]))
     n_after_first = len(compiles)
 
     before = _host((state.params, state.opt_state, state.batch_stats))
     for i in range(2):
-        state, m = step(state, parallel.host_to_global(_variant(1 + i, nan=True), mesh8), key)
+        state, m = step(state, sharding.host_to_global(_variant(1 + i, nan=True), mesh8), key)
         assert not np.isfinite(float(m["loss"]))
         assert float(m["skipped"]) == 1 and float(m["consecutive_skips"]) == i + 1
     after = _host((state.params, state.opt_state, state.batch_stats))
@@ -226,7 +221,7 @@ def test_non_finite_update_is_skipped_counted_and_compiles_once(mesh8, adam_step
         np.testing.assert_array_equal(a, b)
     assert int(state.skipped) == 2 and int(state.step) == 3
 
-    state, m = step(state, parallel.host_to_global(_variant(4), mesh8), key)
+    state, m = step(state, sharding.host_to_global(_variant(4), mesh8), key)
     assert float(m["skipped"]) == 0 and float(m["consecutive_skips"]) == 0
     assert int(state.skipped) == 2
     moved = _host(state.params)
@@ -251,14 +246,14 @@ def test_sharded_optimizer_state_gives_the_replicated_step_and_one_nth_per_devic
         step = make_train_step(model=model, optimizer=opt, train_cfg=cfg, mesh=mesh8)
         state = _init(model, opt, shard_optimizer_state=zero)
         for i in range(3):
-            b = parallel.host_to_global(_variant(10 + i), mesh8)
+            b = sharding.host_to_global(_variant(10 + i), mesh8)
             state, _ = step(state, b, jax.random.PRNGKey(i))
         results[zero] = state
     sharded, replicated = results[True], results[False]
     moments = jax.tree.leaves(sharded.opt_state)
     split = 0
     for leaf in moments:
-        spec = parallel.sharded_spec(leaf.shape, 8)
+        spec = sharding.sharded_spec(leaf.shape, 8)
         shard_shape = leaf.addressable_shards[0].data.shape
         if spec == P():
             assert shard_shape == leaf.shape
@@ -281,7 +276,7 @@ def test_sharded_update_with_accumulation_matches_the_replicated_one():
     """Reduce-scattered gradients summed over 2 micro-batches per device (4 devices) give the
     replicated optimizer state's update (SGD with momentum: linear in the gradient, so float
     rounding stays small; Adam's sign-like steps amplify it where a gradient is ~0)."""
-    mesh4 = parallel.make_mesh(jax.devices()[:4])
+    mesh4 = sharding.make_mesh(jax.devices()[:4])
     model = FakeOne2Any()
     opt = optax.sgd(0.1, momentum=0.9)
     results = {}
@@ -291,7 +286,7 @@ def test_sharded_update_with_accumulation_matches_the_replicated_one():
         state = _init(model, opt, mesh=mesh4, shard_optimizer_state=zero)
         for i in range(2):
             state, _ = step(
-                state, parallel.host_to_global(_variant(20 + i), mesh4), jax.random.PRNGKey(i)
+                state, sharding.host_to_global(_variant(20 + i), mesh4), jax.random.PRNGKey(i)
             )
         results[zero] = jax.tree.map(np.asarray, (state.params, state.opt_state))
     # Float32 sums in another order (reduce-scatter vs all-reduce, and XLA:CPU's collectives add
@@ -305,12 +300,12 @@ def test_sharded_update_with_accumulation_matches_the_replicated_one():
 
 
 def test_sharded_spec_splits_the_largest_divisible_axis():
-    assert parallel.sharded_spec((3, 3, 320, 640), 8) == P(None, None, None, "data")
-    assert parallel.sharded_spec((3, 3, 320, 4), 8) == P(None, None, "data")
-    assert parallel.sharded_spec((4,), 8) == P()
-    assert parallel.sharded_spec((), 8) == P()
-    assert parallel.sharded_spec((64, 64), 8) == P("data")
-    assert parallel.sharded_spec((640,), 1) == P()
+    assert sharding.sharded_spec((3, 3, 320, 640), 8) == P(None, None, None, "data")
+    assert sharding.sharded_spec((3, 3, 320, 4), 8) == P(None, None, "data")
+    assert sharding.sharded_spec((4,), 8) == P()
+    assert sharding.sharded_spec((), 8) == P()
+    assert sharding.sharded_spec((64, 64), 8) == P("data")
+    assert sharding.sharded_spec((640,), 1) == P()
 
 
 class _NaNSource:

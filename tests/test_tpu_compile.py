@@ -19,10 +19,10 @@ import jax.numpy as jnp
 import pytest
 
 from o2a_jax import tpu_compile
+from o2a_jax.experiment import load_experiment
 from o2a_jax.nn import conv as conv_module
 from o2a_jax.nn.conv import Conv2d
 from o2a_jax.nn.kernel_policy import ConvPolicy
-from o2a_jax.train_config import load_experiment
 
 TOPOLOGY = "v5e:2x2"
 

@@ -22,6 +22,7 @@ from reference_paths import FIXTURE_DIR
 
 from o2a_jax import compare
 from o2a_jax.geometry.symmetry import symmetry_transforms
+from o2a_jax.models.config import load_model_config
 from o2a_jax.parity import train_step as ts
 from o2a_jax.parity.batch_file import example_batch, load_batch, to_pair_batch
 from o2a_jax.parity.torch_model import UNET
@@ -38,7 +39,7 @@ def runs(tmp_path_factory):
     batch_path = folder / "batch.npz"
     np.savez(batch_path, **example_batch(64, seed=0))
     official = load_batch(batch_path)
-    config = compare.load_config(CONFIG)
+    config = load_model_config(CONFIG)
     with np.load(WEIGHTS) as f:
         state_dict = {k: f[k] for k in f.files}
     train_cfg = ts.official_train_config(2, DECAY, STEPS)
@@ -73,7 +74,7 @@ def test_three_steps_agree_with_the_official_step_within_the_bounds(runs):
 def test_the_jax_step_and_the_choice_compile_once_for_all_steps(runs):
     """The initial state is placed as the step returns it, so steps 2 and 3 reuse step 1's
     program (a new input placement would compile the whole train step again)."""
-    config = compare.load_config(CONFIG)
+    config = load_model_config(CONFIG)
     _, _, step, choices = ts._jax_step_fns(config, runs["cfg"])
     assert step._cache_size() == 1 and choices._cache_size() == 1
 

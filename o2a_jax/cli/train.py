@@ -1,4 +1,4 @@
-"""Train One2Any: flags -> config -> o2a_jax.train_lib.train.
+"""Train One2Any: flags -> config -> o2a_jax.train.loop.train.
 
 Usage (`python train.py` or `o2a-train`):
   python train.py [--config configs/<name>] [--set key=value ...] [--workdir DIR] [--resume [PATH]]
@@ -19,7 +19,7 @@ from pathlib import Path
 from o2a_jax import host_memory
 from o2a_jax.cli import run_main
 from o2a_jax.config import ConfigError, add_override_flag, apply_overrides
-from o2a_jax.train_config import load_experiment
+from o2a_jax.experiment import load_experiment
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -110,7 +110,9 @@ def _env_int(name: str) -> int | None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(message)s")
+    logging.basicConfig(
+        level=args.log_level, format="%(asctime)s %(levelname)s %(message)s", force=True
+    )
     logging.getLogger("absl").setLevel(max(logging.WARNING, logging.getLevelName(args.log_level)))
     try:
         name, cfg = load_experiment(args.config)
@@ -136,11 +138,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"config error: {err}", file=sys.stderr)
         return 2
 
-    from o2a_jax import train_lib
+    from o2a_jax.train.loop import TrainingDiverged, train
 
     workdir = args.workdir or str(Path("workdir") / name)
     try:
-        summary = train_lib.train(
+        summary = train(
             cfg,
             workdir,
             resume=args.resume is not None,
@@ -148,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             init_from=args.init_from,
             profile_steps=args.profile,
         )
-    except train_lib.TrainingDiverged as err:
+    except TrainingDiverged as err:
         print(f"training stopped: {err}", file=sys.stderr)
         return 3
     logging.info("done: step %d (%s) in %s", summary["final_step"], summary["origin"], workdir)

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from ..data.skips import SkipCounter
+from ..experiment import ExperimentConfig
 from ..inference.layout import inference_variables
 from ..inference.loading import load_model
 from ..inference.pose_step import make_pose_step
@@ -24,7 +25,6 @@ from ..inference.predictors import (
 from ..inference.solver import SolverSettings, make_solver
 from ..metrics.mode import check_mode
 from ..render.rasterizer import NumpyRasterizer
-from ..train_config import ExperimentConfig
 from . import reports, scoring
 from .failures import FailedTarget, check_policy, default_policy
 from .protocols import Protocol, get_protocol

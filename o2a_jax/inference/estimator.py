@@ -29,6 +29,7 @@ from ..data.pairs import ObjectInfo, View, make_pair_record
 from ..data.skips import SampleSkipped
 from ..geometry.camera import backproject_depth, validate_intrinsics
 from ..geometry.pose import invert_rigid, transform_points
+from ..models.inputs import reference_condition
 from ..models.one2any import One2Any
 from .layout import inference_variables
 from .loading import load_model
@@ -37,7 +38,6 @@ from .predictors import (
     Predictor,
     model_predictor,
     model_tokens_predictor,
-    reference_condition,
     reference_encoder,
 )
 from .solver import SolverSettings, make_solver

@@ -18,10 +18,9 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-import orbax.checkpoint as ocp
 
+from ..checkpoint import CheckpointError, checkpoints_dir, restore_variables
 from ..config import from_dict
 from ..convert.checkpoint import (
     CONFIG_ITEM,
@@ -31,12 +30,10 @@ from ..convert.checkpoint import (
     load_converted,
     variable_mismatches,
 )
+from ..experiment import CHECKPOINTS_DIR, CONFIG_FILE, ExperimentConfig, load_experiment
+from ..models import structure
 from ..models.config import ModelConfig
 from ..models.one2any import One2Any
-from ..train_config import ExperimentConfig, load_experiment
-
-TRAIN_CHECKPOINTS = "checkpoints"
-TRAIN_CONFIG = "config.json"
 
 
 @dataclass(frozen=True)
@@ -65,13 +62,7 @@ def abstract_variables(config: ModelConfig, image_size: int = 64) -> dict[str, A
 
 @functools.cache
 def _abstract_variables(config: ModelConfig, image_size: int) -> dict[str, Any]:
-    model = One2Any(config)
-    query = jax.ShapeDtypeStruct((1, image_size, image_size, 3), jnp.float32)
-    ref = jax.ShapeDtypeStruct((1, image_size, image_size, 7), jnp.float32)
-    shapes = jax.eval_shape(
-        lambda r, q, c: model.init(r, q, c, train=False), jax.random.key(0), query, ref
-    )
-    return {"params": shapes["params"], "batch_stats": shapes.get("batch_stats", {})}
+    return structure.abstract_variables(One2Any(config), image_size)
 
 
 def random_variables(config: ModelConfig, *, seed: int = 0, std: float = 0.05) -> dict[str, Any]:
@@ -95,14 +86,6 @@ def random_variables(config: ModelConfig, *, seed: int = 0, std: float = 0.05) -
     return jax.tree_util.tree_map_with_path(leaf, abstract_variables(config))
 
 
-def _checkpoints_dir(path: Path) -> Path | None:
-    if (path / TRAIN_CHECKPOINTS).is_dir():
-        return path / TRAIN_CHECKPOINTS
-    if path.name == TRAIN_CHECKPOINTS and path.is_dir():
-        return path
-    return None
-
-
 def _check_against(saved: dict[str, Any], config: ModelConfig, where: str) -> None:
     wanted = abstract_variables(config)
     if not wanted["batch_stats"]:
@@ -116,63 +99,22 @@ def _check_against(saved: dict[str, Any], config: ModelConfig, where: str) -> No
         )
 
 
-def _load_workdir(ckpt_dir: Path, model_config: ModelConfig | None) -> LoadedModel:
-    manager = ocp.CheckpointManager(
-        ckpt_dir,
-        item_names=("state", "config"),
-        item_handlers={
-            "state": ocp.PyTreeCheckpointHandler(),
-            "config": ocp.JsonCheckpointHandler(),
-        },
-    )
+def _load_workdir(path: Path, model_config: ModelConfig | None) -> LoadedModel:
     try:
-        step = manager.latest_step()
-        if step is None:
-            raise FileNotFoundError(f"checkpoint: no complete training step under {ckpt_dir}")
-        # Only params and batch_stats are read (partial restore): the optimizer moments are
-        # twice the parameters (7 GB for sd15). They go onto this process's first device
-        # whatever mesh saved them (a run on 8 devices evaluated by a 1-device process).
-        saved = manager.item_metadata(step)["state"]
-        saved = getattr(saved, "tree", saved)["train"]
-        wanted = {"train": {k: saved[k] for k in ("params", "batch_stats") if saved.get(k)}}
-        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-        target = jax.tree.map(
-            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), wanted
-        )
-        out = manager.restore(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.PyTreeRestore(
-                    item=target,
-                    restore_args=jax.tree.map(
-                        lambda _: ocp.ArrayRestoreArgs(sharding=device), target
-                    ),
-                    partial_restore=True,
-                ),
-                config=ocp.args.JsonRestore(),
-            ),
-        )
-    finally:
-        manager.close()
-    train_state = out["state"]["train"]
-    experiment = from_dict(ExperimentConfig, dict(out["config"]))
+        saved = restore_variables(path)
+    except CheckpointError as err:
+        raise FileNotFoundError(str(err)) from err
+    experiment = from_dict(ExperimentConfig, saved.config)
     config = model_config if model_config is not None else experiment.model
-    variables = {
-        "params": jax.tree.map(np.asarray, train_state["params"]),
-        "batch_stats": jax.tree.map(np.asarray, train_state.get("batch_stats") or {}),
-    }
-    where = f"{ckpt_dir}/{step}"
-    _check_against(variables, config, where)
+    variables = dict(saved.variables)
+    _check_against(variables, config, str(saved.directory))
     if not variables["batch_stats"]:
         variables.pop("batch_stats")
+    run = saved.directory.parent.parent
     return LoadedModel(
-        One2Any(config),
-        variables,
-        config,
-        experiment,
-        f"train work dir {ckpt_dir.parent} step {step}",
-        int(step),
-    )
+        One2Any(config), variables, config, experiment, f"train work dir {run} step {saved.step}",
+        saved.step,
+    )  # fmt: skip
 
 
 def load_model(path: str | Path, model_config: ModelConfig | None = None) -> LoadedModel:
@@ -204,17 +146,16 @@ def load_model(path: str | Path, model_config: ModelConfig | None = None) -> Loa
         return LoadedModel(
             One2Any(config), dict(variables), config, None, f"converted checkpoint {path}", None
         )
-    ckpt_dir = _checkpoints_dir(path)
-    if ckpt_dir is None:
+    if checkpoints_dir(path) is None:
         raise FileNotFoundError(
             f"checkpoint: {path} is neither a converted checkpoint ({VARIABLES_ITEM}/ + "
-            f"{CONFIG_ITEM}/) nor a train.py work directory ({TRAIN_CHECKPOINTS}/ + "
-            f"{TRAIN_CONFIG})"
+            f"{CONFIG_ITEM}/) nor a train.py work directory ({CHECKPOINTS_DIR}/ + "
+            f"{CONFIG_FILE})"
         )
-    return _load_workdir(ckpt_dir, model_config)
+    return _load_workdir(path, model_config)
 
 
 def load_experiment_config(spec: str | Path) -> ExperimentConfig:
     """An ExperimentConfig from `configs/<name>.py` (its `get_config()`) or a config JSON
-    (`o2a_jax.train_config.load_experiment`; ConfigError when it cannot be built)."""
+    (`o2a_jax.experiment.load_experiment`; ConfigError when it cannot be built)."""
     return load_experiment(str(spec))[1]

@@ -19,19 +19,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from ..models.inputs import reference_condition
+
 Predictor = Callable[[Any, Mapping[str, Any]], Any]
-
-
-def reference_condition(ref_rgb, ref_roc, ref_mask):
-    """The model's 7-channel reference input [RGB, ROC, mask] (B, H, W, 7) float32 (EVAL. 8.4).
-
-    ref_rgb (B, H, W, 3) in [0, 1]; ref_roc (B, H, W, 3) in [0, 1], 0 off-mask; ref_mask
-    (B, H, W) bool.
-    """
-    mask = jnp.asarray(ref_mask).astype(jnp.float32)[..., None]
-    return jnp.concatenate(
-        [jnp.asarray(ref_rgb, jnp.float32), jnp.asarray(ref_roc, jnp.float32), mask], axis=-1
-    )
 
 
 def oracle_predictor(variables, batch):

@@ -14,8 +14,10 @@ blocks per level), the timestep is 1, the image side must be a multiple of 64.
 from __future__ import annotations
 
 import dataclasses
+import json
 from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 import jax.numpy as jnp
@@ -322,3 +324,14 @@ def preset(name: str) -> ModelConfig:
     if name not in PRESETS:
         raise ConfigError(f"unknown model preset {name!r}; known: {sorted(PRESETS)}")
     return PRESETS[name]()
+
+
+def load_model_config(spec: str) -> ModelConfig:
+    """A preset name (`PRESETS`) or the path of an official-style config.json (the official
+    `first_stage_config` / `unet_config` layout, `ModelConfig.from_official`)."""
+    if spec in PRESETS:
+        return preset(spec)
+    path = Path(spec)
+    if not path.is_file():
+        raise ValueError(f"--config: {spec!r} is neither a preset {sorted(PRESETS)} nor a file")
+    return ModelConfig.from_official(json.loads(path.read_text()))

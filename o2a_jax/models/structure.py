@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from o2a_jax.models.config import ModelConfig
+from o2a_jax.models.inputs import dummy_inputs
 from o2a_jax.models.one2any import One2Any
 from o2a_jax.nn.conv import Conv2d, ConvTranspose2d, Linear
 from o2a_jax.nn.init import WeightInit
@@ -37,6 +38,16 @@ def model_structure(config: ModelConfig) -> tuple[dict[str, jax.ShapeDtypeStruct
     """
     leaves, types, _ = _structure(config)
     return leaves, types
+
+
+def abstract_variables(model: nn.Module, image_size: int) -> dict[str, Any]:
+    """ShapeDtypeStructs {"params", "batch_stats" ({} when none)} of `model` (One2Any or a
+    module with its call signature) initialised on `image_size` crops; nothing is computed."""
+    shapes = jax.eval_shape(
+        lambda rng: model.init(rng, *dummy_inputs(1, image_size), train=False),
+        jax.random.key(0),
+    )
+    return {"params": shapes["params"], "batch_stats": shapes.get("batch_stats", {})}
 
 
 def weight_inits(config: ModelConfig) -> dict[str, WeightInit]:

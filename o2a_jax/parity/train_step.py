@@ -6,7 +6,7 @@
 CONFIG and STATE_DICT as for the forward comparison (o2a_jax.compare); B.npz is a batch under
 the official loader's keys (o2a_jax.parity.batch_file). The official recipe's optimizer
 (configs/sd15: AdamW lr 1e-4, wd 0.05, UNet x 0.01, poly 0.9 to 1e-6) runs with the decay
-horizon `--decay-steps`; this project's step is `train_lib.device_gradients` +
+horizon `--decay-steps`; this project's step is `device_gradients` +
 `apply_gradients` on one device, float32, BatchNorm in train mode.
 
 The other side is the eager-torch port trained by `o2a_jax.parity.torch_train`, or, with
@@ -41,21 +41,17 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from o2a_jax import parallel
 from o2a_jax.convert.torch_layout import flax_to_torch_state_dict, torch_state_dict_to_flax
-from o2a_jax.losses import roc_loss_terms
-from o2a_jax.models.config import ModelConfig
+from o2a_jax.models.config import ModelConfig, load_model_config
+from o2a_jax.models.inputs import model_inputs
 from o2a_jax.models.one2any import One2Any
-from o2a_jax.optim import make_optimizer, official_schedule
 from o2a_jax.parity.torch_model import UNET
-from o2a_jax.train_config import TrainConfig
-from o2a_jax.train_lib import (
-    TrainState,
-    abstract_params,
-    apply_gradients,
-    device_gradients,
-    model_inputs,
-)
+from o2a_jax.train import sharding
+from o2a_jax.train.config import TrainConfig
+from o2a_jax.train.losses import roc_loss_terms
+from o2a_jax.train.optim import make_optimizer, official_schedule
+from o2a_jax.train.state import TrainState, abstract_params
+from o2a_jax.train.step import apply_gradients, device_gradients
 
 EXIT_FAIL = 2
 LOSS_RTOL = 2e-6
@@ -87,7 +83,7 @@ def _jax_step_fns(config: ModelConfig, train_cfg: TrainConfig):
     comparisons in one process compile once."""
     model = One2Any(config)
     optimizer = make_optimizer(train_cfg, abstract_params(model, 64))
-    mesh = parallel.make_mesh(jax.devices()[:1])
+    mesh = sharding.make_mesh(jax.devices()[:1])
     schedule = official_schedule(train_cfg)
     gradients = functools.partial(
         device_gradients,
@@ -102,7 +98,7 @@ def _jax_step_fns(config: ModelConfig, train_cfg: TrainConfig):
         loss, grads, stats, aux = gradients(state, batch, rng)
         return (loss, grads, stats), aux
 
-    sharded = parallel.data_parallel(per_device, mesh)
+    sharded = sharding.data_parallel(per_device, mesh)
 
     @jax.jit
     def step(state, batch, rng):
@@ -147,7 +143,7 @@ def run_jax_steps(
         ),
         replicated,
     )
-    batch = parallel.host_to_global(pair_batch, mesh)
+    batch = sharding.host_to_global(pair_batch, mesh)
     records = []
     for _ in range(steps):
         chosen = choices(state.params, state.batch_stats, batch)
@@ -327,12 +323,11 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from o2a_jax.compare import load_config
     from o2a_jax.convert.formats import load_state_dict
     from o2a_jax.parity.batch_file import load_batch, to_pair_batch
 
     args = _parse(argv)
-    config = load_config(args.config)
+    config = load_model_config(args.config)
     state_dict = {k: np.asarray(v) for k, v in load_state_dict(args.weights).items()}
     official = load_batch(args.batch)
     train_cfg = official_train_config(official["image"].shape[0], args.decay_steps, args.steps)

@@ -2,8 +2,8 @@
 
 Parameter groups are decided by path predicates on the Flax parameter tree (torch-shaped names):
 
-* frozen: any path whose first key is in `frozen` (default `("vae",)`): `optax.set_to_zero`
-  through `optax.multi_transform`, so no optimizer state is allocated for it;
+* frozen: any path whose first key is in `frozen` (default `DEFAULT_FROZEN_GROUPS`, the VAE):
+  `optax.set_to_zero` through `optax.multi_transform`, so no optimizer state is allocated for it;
 * learning-rate scale: `unet_lr_scale` for paths under `unet`, 1.0 elsewhere (applied to the
   whole AdamW step, weight decay included, like a torch parameter group's lr);
 * weight decay: only on parameters with ndim >= 2 whose leaf name is not `bias` / `scale`
@@ -21,10 +21,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from o2a_jax.train_config import TrainConfig
+from o2a_jax.train.config import DEFAULT_FROZEN_GROUPS, TrainConfig
 
-FROZEN = "frozen"
-TRAIN = "train"
+FROZEN_LABEL = "frozen"
+TRAIN_LABEL = "train"
 NO_DECAY_NAMES = ("bias", "scale")
 
 
@@ -36,11 +36,12 @@ def _path_names(path: tuple) -> tuple[str, ...]:
     return tuple(_key_name(p) for p in path)
 
 
-def group_labels(params: Any, frozen: tuple[str, ...] = ("vae",)) -> Any:
+def group_labels(params: Any, frozen: tuple[str, ...] = DEFAULT_FROZEN_GROUPS) -> Any:
     """Tree of "frozen" / "train" labels, one per parameter leaf."""
 
     def label(path, _leaf):
-        return FROZEN if _path_names(path)[:1] and _path_names(path)[0] in frozen else TRAIN
+        names = _path_names(path)
+        return FROZEN_LABEL if names[:1] and names[0] in frozen else TRAIN_LABEL
 
     return jax.tree_util.tree_map_with_path(label, params)
 
@@ -113,7 +114,7 @@ def make_optimizer(
     `frozen` top-level groups get no update and no state; default `cfg.frozen_groups`.
     """
     labels = group_labels(params, cfg.frozen_groups if frozen is None else frozen)
-    train_params = _select(params, labels, TRAIN)
+    train_params = _select(params, labels, TRAIN_LABEL)
     steps: list[optax.GradientTransformation] = []
     if cfg.clip_grad_norm > 0:
         steps.append(optax.clip_by_global_norm(cfg.clip_grad_norm))
@@ -123,7 +124,9 @@ def make_optimizer(
         _scale_by_tree(lr_scales(train_params, cfg.unet_lr_scale)),
         optax.scale_by_learning_rate(official_schedule(cfg)),
     ]
-    return optax.multi_transform({TRAIN: optax.chain(*steps), FROZEN: optax.set_to_zero()}, labels)
+    return optax.multi_transform(
+        {TRAIN_LABEL: optax.chain(*steps), FROZEN_LABEL: optax.set_to_zero()}, labels
+    )
 
 
 def _select(params: Any, labels: Any, which: str) -> Any:

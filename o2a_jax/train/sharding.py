@@ -38,17 +38,14 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-DATA_AXIS = "data"
-FSDP_AXIS = "fsdp"
-MESH_AXES = (DATA_AXIS, FSDP_AXIS)
-"""The mesh axes, major to minor."""
+from o2a_jax.train.config import DATA_AXIS, FSDP_AXIS, MESH_AXES
 
 
 def make_mesh(devices: list | None = None, shape: Mapping[str, int] | None = None) -> Mesh:
     """The 2-D mesh (`data`, `fsdp`) over `devices` (default: all devices of all processes).
 
     `shape` maps both axes to their sizes, e.g. {"data": 4, "fsdp": 2}, product = the device
-    count (`train_config.ParallelConfig.resolve` gives it from the config); default
+    count (`ParallelConfig.resolve` gives it from the config); default
     {"data": len(devices), "fsdp": 1}. Devices fill the mesh in their order, `fsdp` minor, so
     an fsdp group is consecutive devices (of one process where the group fits in it).
     """
@@ -262,3 +259,15 @@ def device_rng(rng: jax.Array) -> jax.Array:
     """Per-device key inside `data_parallel`: `fold_in(rng, linear device index)`, the index
     over `batch_axes()` (d F + f; the `data` index when `fsdp` is 1)."""
     return jax.random.fold_in(rng, jax.lax.axis_index(_entry(batch_axes())))
+
+
+def structs(tree: Any, sharding: jax.sharding.Sharding) -> Any:
+    """ShapeDtypeStructs of `tree`'s leaves, each with `sharding`."""
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), tree)
+
+
+def structs_like(tree: Any, shardings: Any) -> Any:
+    """ShapeDtypeStructs of `tree`'s leaves with the matching leaf of the `shardings` tree."""
+    return jax.tree.map(
+        lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh), tree, shardings
+    )

@@ -1,5 +1,6 @@
-"""Typed training configuration: `TrainConfig`, `ParallelConfig` and the whole-experiment
-`ExperimentConfig`.
+"""Typed training configuration: `TrainConfig` (optimisation, schedule, logging, checkpoints)
+and `ParallelConfig` (the device mesh); o2a_jax.experiment combines them with the model and
+data configs.
 
 Frozen dataclasses built on o2a_jax.config (unknown keys and wrong types raise `ConfigError`
 naming the key). Steps count optimizer updates; one step consumes one global batch of
@@ -9,16 +10,11 @@ naming the key). Steps count optimizer updates; one step consumes one global bat
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
-import json
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Literal
 
-from o2a_jax.config import ConfigError, from_dict
-from o2a_jax.data.config import DataConfig
-from o2a_jax.models.config import ModelConfig
+from o2a_jax.config import ConfigError
 
 
 @dataclass(frozen=True)
@@ -164,20 +160,25 @@ class TrainConfig:
     @property
     def frozen_groups(self) -> tuple[str, ...]:
         """Top-level parameter groups that get no gradient and no optimizer state."""
-        return ("vae",) if self.freeze_vae else ()
+        return DEFAULT_FROZEN_GROUPS if self.freeze_vae else ()
 
 
-MESH_AXES = ("data", "fsdp")
-"""The axes of o2a_jax.parallel.make_mesh, major to minor (the same tuple as parallel's)."""
+DATA_AXIS = "data"
+FSDP_AXIS = "fsdp"
+MESH_AXES = (DATA_AXIS, FSDP_AXIS)
+"""The axes of the device mesh (o2a_jax.train.sharding.make_mesh), major to minor."""
+
+DEFAULT_FROZEN_GROUPS = ("vae",)
+"""Top-level parameter groups a run never trains by default (`TrainConfig.freeze_vae`)."""
 
 
 def _default_mesh() -> dict[str, int]:
-    return {"data": -1, "fsdp": 1}
+    return {DATA_AXIS: -1, FSDP_AXIS: 1}
 
 
 @dataclass(frozen=True)
 class ParallelConfig:
-    """The device mesh: `mesh` maps each axis of parallel.make_mesh to its size.
+    """The device mesh: `mesh` maps each axis of sharding.make_mesh to its size.
 
     `data` x `fsdp` devices: the batch splits over all of them; parameters split over `fsdp`
     (replicated over `data`) and are all-gathered for the step; with
@@ -229,67 +230,3 @@ class ParallelConfig:
                 f"devices (the product of the sizes must be the device count)"
             )
         return {name: sizes[name] for name in MESH_AXES}
-
-
-@dataclass(frozen=True)
-class ExperimentConfig:
-    """One experiment: model, data, training and device mesh (each validated on construction)."""
-
-    model: ModelConfig
-    data: DataConfig
-    train: TrainConfig
-    parallel: ParallelConfig = field(default_factory=ParallelConfig)
-
-    def __post_init__(self) -> None:
-        self.validate()
-
-    def validate(self) -> None:
-        """Cross-field checks; each part validates itself."""
-        parts = (
-            ("model", ModelConfig),
-            ("data", DataConfig),
-            ("train", TrainConfig),
-            ("parallel", ParallelConfig),
-        )
-        for name, cls in parts:
-            if not isinstance(getattr(self, name), cls):
-                raise ConfigError(f"config key '{name}': expected a {cls.__name__}")
-        if self.train.bn_stats == "global" and self.parallel.mesh["fsdp"] != 1:
-            raise ConfigError(
-                "config key 'train.bn_stats': 'global' pools BatchNorm statistics over the "
-                f"`data` axis only, so it needs parallel.mesh fsdp = 1 (got {self.parallel.mesh})"
-            )
-
-
-CONFIGS_DIR = Path(__file__).resolve().parents[1] / "configs"
-"""The repository's `configs/` folder (experiment modules with a `get_config()`)."""
-
-
-def load_experiment(spec: str) -> tuple[str, ExperimentConfig]:
-    """(name, config) from `spec`: a config module path (with or without `.py`), a name in
-    `configs/` (the module's `get_config()` builds it), or a JSON file of `to_dict(config)`
-    (e.g. a run's resolved `config.json`). Raises ConfigError naming what was tried."""
-    path = Path(spec)
-    if path.suffix == ".json":
-        if not path.is_file():
-            raise ConfigError(f"--config: no JSON file at {spec!r}")
-        return path.stem, from_dict(ExperimentConfig, json.loads(path.read_text()))
-    candidates = [path, path.with_suffix(".py"), CONFIGS_DIR / f"{spec}.py"]
-    for candidate in candidates:
-        if candidate.is_file():
-            module_spec = importlib.util.spec_from_file_location(candidate.stem, candidate)
-            module = importlib.util.module_from_spec(module_spec)
-            module_spec.loader.exec_module(module)
-            get_config = getattr(module, "get_config", None)
-            if not callable(get_config):
-                raise ConfigError(f"--config: {candidate} has no get_config() function")
-            cfg = get_config()
-            if not isinstance(cfg, ExperimentConfig):
-                raise ConfigError(
-                    f"--config: {candidate} get_config() returned {type(cfg).__name__}, "
-                    "expected an ExperimentConfig"
-                )
-            return candidate.stem, cfg
-    raise ConfigError(
-        f"--config: no config module at {spec!r} (tried {[str(c) for c in candidates]})"
-    )

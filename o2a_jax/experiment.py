@@ -1,0 +1,124 @@
+"""One experiment: its config (model, data, training, mesh), where configs come from, and the
+layout of a run's work directory.
+
+Sits above o2a_jax.train and o2a_jax.eval: training writes a `WorkDir`, evaluation and inference
+read one (through o2a_jax.checkpoint), and neither needs the other's internals. Light to import
+(no orbax, no model code run), so command lines parse their configs before any heavy import.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from o2a_jax.config import ConfigError, from_dict
+from o2a_jax.data.config import DataConfig
+from o2a_jax.models.config import ModelConfig
+from o2a_jax.train.config import ParallelConfig, TrainConfig
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """One experiment: model, data, training and device mesh (each validated on construction)."""
+
+    model: ModelConfig
+    data: DataConfig
+    train: TrainConfig
+    parallel: ParallelConfig = field(default_factory=ParallelConfig)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Cross-field checks; each part validates itself."""
+        parts = (
+            ("model", ModelConfig),
+            ("data", DataConfig),
+            ("train", TrainConfig),
+            ("parallel", ParallelConfig),
+        )
+        for name, cls in parts:
+            if not isinstance(getattr(self, name), cls):
+                raise ConfigError(f"config key '{name}': expected a {cls.__name__}")
+        if self.train.bn_stats == "global" and self.parallel.mesh["fsdp"] != 1:
+            raise ConfigError(
+                "config key 'train.bn_stats': 'global' pools BatchNorm statistics over the "
+                f"`data` axis only, so it needs parallel.mesh fsdp = 1 (got {self.parallel.mesh})"
+            )
+
+
+CONFIGS_DIR = Path(__file__).resolve().parents[1] / "configs"
+"""The repository's `configs/` folder (experiment modules with a `get_config()`)."""
+
+
+def load_experiment(spec: str) -> tuple[str, ExperimentConfig]:
+    """(name, config) from `spec`: a config module path (with or without `.py`), a name in
+    `configs/` (the module's `get_config()` builds it), or a JSON file of `to_dict(config)`
+    (e.g. a run's resolved `config.json`). Raises ConfigError naming what was tried."""
+    path = Path(spec)
+    if path.suffix == ".json":
+        if not path.is_file():
+            raise ConfigError(f"--config: no JSON file at {spec!r}")
+        return path.stem, from_dict(ExperimentConfig, json.loads(path.read_text()))
+    candidates = [path, path.with_suffix(".py"), CONFIGS_DIR / f"{spec}.py"]
+    for candidate in candidates:
+        if candidate.is_file():
+            module_spec = importlib.util.spec_from_file_location(candidate.stem, candidate)
+            module = importlib.util.module_from_spec(module_spec)
+            module_spec.loader.exec_module(module)
+            get_config = getattr(module, "get_config", None)
+            if not callable(get_config):
+                raise ConfigError(f"--config: {candidate} has no get_config() function")
+            cfg = get_config()
+            if not isinstance(cfg, ExperimentConfig):
+                raise ConfigError(
+                    f"--config: {candidate} get_config() returned {type(cfg).__name__}, "
+                    "expected an ExperimentConfig"
+                )
+            return candidate.stem, cfg
+    raise ConfigError(
+        f"--config: no config module at {spec!r} (tried {[str(c) for c in candidates]})"
+    )
+
+
+CONFIG_FILE = "config.json"
+CHECKPOINTS_DIR = "checkpoints"
+METRICS_FILE = "metrics.jsonl"
+
+
+@dataclass(frozen=True)
+class WorkDir:
+    """The files of one training run under `root`.
+
+    config.json (the resolved ExperimentConfig), checkpoints/ (o2a_jax.checkpoint), metrics.jsonl
+    (one JSON object per logged step), tb/ (TensorBoard events), profile/ (jax.profiler traces),
+    jax_cache/ (the persistent compilation cache unless `train.compile_cache_dir` is set).
+    """
+
+    root: Path
+
+    @property
+    def config(self) -> Path:
+        return self.root / CONFIG_FILE
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.root / CHECKPOINTS_DIR
+
+    @property
+    def metrics(self) -> Path:
+        return self.root / METRICS_FILE
+
+    @property
+    def tensorboard(self) -> Path:
+        return self.root / "tb"
+
+    @property
+    def profile(self) -> Path:
+        return self.root / "profile"
+
+    @property
+    def compile_cache(self) -> Path:
+        return self.root / "jax_cache"

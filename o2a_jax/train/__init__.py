@@ -1,0 +1,10 @@
+"""Training: config, state, step, sharding, optimizer, loss, metric writers and the loop.
+
+- `config`: TrainConfig and ParallelConfig (the experiment config is o2a_jax.experiment);
+- `sharding`: the `data` x `fsdp` mesh, layouts, host -> global batches, the shard_map wrapper;
+- `state`: TrainState, its layout, fresh / restored / --init-from first states;
+- `step`: per-device gradients and the update, `make_train_step`;
+- `setup`: `setup(cfg, mesh)`, the one place a step is built from a config;
+- `optim`, `losses`: AdamW with the official groups and lr; the symmetry-aware ROC loss;
+- `writers`, `loop`: metrics.jsonl / TensorBoard, and `train(cfg, workdir)`.
+"""
