@@ -19,7 +19,7 @@ from o2a_jax.config import to_dict
 from o2a_jax.data.skips import SampleSkipped
 from o2a_jax.data.synthetic.bop_export import write_bop_dataset
 from o2a_jax.data.synthetic.generator import SyntheticPairSource
-from o2a_jax.eval import reports, scoring
+from o2a_jax.eval import metric_registry, reports, scoring
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
 from o2a_jax.eval.progress import ProgressBar
 from o2a_jax.eval.protocols import get_protocol, known_protocols
@@ -129,14 +129,27 @@ def test_oracle_roc_gives_exact_poses_through_crop_solver_metrics_and_reports(tm
     assert "Metric mode: `default`" in (out / reports.REPORT_MD).read_text()
 
 
-def test_unsolvable_and_unbuildable_queries_are_failures_in_every_metric(tmp_path):
+def test_unsolvable_and_unbuildable_queries_are_failures_in_every_metric(tmp_path, monkeypatch):
     cfg = small_experiment(num_heldout_pairs=6)
     protocol = get_protocol("synthetic")
     source, models = open_synthetic_source(protocol, cfg.data.synthetic)
     defective = SkipOne(Unsolvable(source, bad=1), bad=4)
+    scored_indices = []  # the pairs any metric was computed for
+    add_spec = metric_registry.METRICS["auc_add"]
+
+    def recording_add(pairs):
+        scored_indices.extend(o.index for o in pairs.outcomes)
+        return add_spec.per_pair(pairs)
+
+    monkeypatch.setitem(
+        metric_registry.METRICS, "auc_add", dataclasses.replace(add_spec, per_pair=recording_add)
+    )
     summary = evaluate(
         _request(tmp_path, "invalid"), predictor=oracle_predictor, source=(defective, models)
     )
+    # under the "failure" policy the unsolvable query (1) gets no metric computed at all
+    assert sorted(scored_indices) == [0, 2, 3, 5]
+    monkeypatch.setitem(metric_registry.METRICS, "auc_add", add_spec)
     data = json.loads((tmp_path / "invalid" / reports.RESULTS_JSON).read_text())
     pairs = data["pairs"]
     # every target stays: 4 scored, the unsolvable one and the unbuildable one failed
@@ -458,11 +471,13 @@ def test_official_mode_renders_vsd_from_the_float16_poses(monkeypatch):
     from types import SimpleNamespace
 
     from o2a_jax.data.pairs import View
-    from o2a_jax.eval import scoring
+    from o2a_jax.eval import metric_registry, scoring
 
     seen = []
     monkeypatch.setattr(
-        scoring, "vsd_error", lambda r, m, est, gt, *a: seen.append((est, gt)) or np.zeros(10)
+        metric_registry,
+        "vsd_error",
+        lambda r, m, est, gt, *a: seen.append((est, gt)) or np.zeros(10),
     )
     rng = np.random.default_rng(0)
     est = np.tile(np.eye(4), (2, 1, 1))
@@ -476,7 +491,8 @@ def test_official_mode_renders_vsd_from_the_float16_poses(monkeypatch):
     protocol = SimpleNamespace(metrics=("ar",), query_intrinsics="query")
     for mode in ("official", "default"):
         seen.clear()
-        scoring._ar_parts(group, est, gt, model, protocol, mode, renderer=object())
+        pairs = metric_registry.ObjectPairs(group, est, gt, model, protocol, mode, object())
+        metric_registry.METRICS["ar"].per_pair(pairs)
         for row, (e, g) in enumerate(seen):
             if mode == "official":
                 for got, exact in ((e, est[row]), (g, gt[row])):

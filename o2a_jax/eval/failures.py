@@ -27,10 +27,6 @@ UNSCORABLE_POLICIES = ("failure", "official")
 SOLVER_FAILED = "solver_failed"
 INDEX_PREFIX = "index: "
 
-ERROR_FIELDS = ("add_m", "adds_m", "adds_01d_m", "rot_deg", "trans_cm")
-AR_ERROR_FIELDS = ("mssd_mm", "mspd_px")
-AR_PART_FIELDS = ("ar_mssd", "ar_mspd", "ar")
-
 
 @dataclass(frozen=True)
 class FailedTarget:
@@ -63,21 +59,18 @@ def default_policy(metrics_mode: str) -> str:
 def failure_row(
     target: FailedTarget,
     *,
-    degree_cm_fields: tuple[str, ...],
-    with_ar: bool,
-    with_vsd: bool,
+    metric_fields: Mapping[str, Any],
     model_fields: Mapping[str, Any] | None = None,
     extra: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The results row of `target`: ids, reason, errors +inf, flags and AR parts 0.
+    """The results row of `target`: ids, reason, and the metrics' failure values.
 
-    degree_cm_fields: the protocol's n°m-cm flag fields; with_ar: the protocol computes AR;
-    with_vsd: VSD is computed for this object (its AR_VSD part is then 0, else None);
-    model_fields: diameter_m / symmetric of the object when its model is known; extra: fields
-    the caller keeps (e.g. the solver's fallback poses of an unsolvable query).
+    metric_fields: every per-pair metric field with its failure value (errors +inf,
+    correctness flags and AR parts 0: `metric_registry.MetricSpec.failure`); model_fields:
+    diameter_m / symmetric of the object when its model is known; extra: fields the caller
+    keeps (e.g. the solver's fallback poses of an unsolvable query).
     """
     m = target.meta
-    inf = float("inf")
     row: dict[str, Any] = {
         "index": target.index,
         "scene_id": m.scene_id,
@@ -103,15 +96,7 @@ def failure_row(
     }
     row.update(dict(model_fields or {}))
     row.update(dict(extra or {}))
-    row.update({k: inf for k in ERROR_FIELDS})
-    row["add_01d_correct"] = 0
-    row.update({k: 0 for k in degree_cm_fields})
-    if with_ar:
-        row.update({k: inf for k in AR_ERROR_FIELDS})
-        row.update({k: 0.0 for k in AR_PART_FIELDS})
-        row["vsd"] = None
-        row["image_width"] = None
-        row["ar_vsd"] = 0.0 if with_vsd else None
+    row.update(dict(metric_fields))
     return row
 
 

@@ -1,8 +1,9 @@
 """Per-pair errors of the evaluated poses and the per-protocol summary tables.
 
 Every number comes from `o2a_jax.metrics` (ADD family, curves, n°m-cm, MSSD / MSPD / AR,
-tables) and `o2a_jax.eval.vsd`; this module only decides, per protocol and metric mode, which
-errors to compute for which pair and how the tables are laid out.
+tables) and `o2a_jax.eval.vsd`, through the metrics by name of `metric_registry`; this module
+groups the pairs by object, builds the results rows (scored and failed) and lays out the
+tables. An unsolvable query under the "failure" policy gets no metric computed at all.
 
 Per-pair fields (all JSON-able; metres unless named otherwise):
   add_m, adds_m (ADD-S, GT -> estimate: the ADI of the AUC), adds_01d_m (the ADD(S) error of
@@ -21,17 +22,15 @@ from typing import Any
 import numpy as np
 
 from ..geometry.pose import relative_pose
-from ..geometry.symmetry import is_symmetric, symmetry_transforms
-from ..metrics import add as add_metrics
-from ..metrics import bop, curves, degree_cm
-from ..metrics.mode import MetricsMode, check_mode, max_sym_disc_step
+from ..geometry.symmetry import is_symmetric
+from ..metrics.mode import MetricsMode, check_mode
 from ..metrics.tables import Column, MetricsTable, build_table
 from ..render.base import Renderer
 from ..render.mesh import Mesh
 from .failures import SOLVER_FAILED, FailedTarget, check_policy, counts_by_reason, failure_row
+from .metric_registry import METRICS, ObjectPairs, row_metrics
 from .protocols import Protocol
 from .runner import PairOutcome
-from .vsd import vsd_error
 
 
 @dataclass(frozen=True)
@@ -55,17 +54,6 @@ class ObjectModel:
     @property
     def symmetric(self) -> bool:
         return self.models_info is not None and is_symmetric(self.models_info)
-
-
-def _image_width(outcome: PairOutcome) -> int | None:
-    view = outcome.query_view
-    return None if view is None else int(np.asarray(view.rgb).shape[1])
-
-
-def _metric_intrinsics(outcome: PairOutcome, protocol: Protocol) -> np.ndarray:
-    """Full-image K for MSPD / VSD: the reference's (official evaluator) or the query's."""
-    key = "ref_K_full" if protocol.query_intrinsics == "reference" else "query_K_full"
-    return np.asarray(outcome.record[key], np.float64)
 
 
 def score_outcomes(
@@ -98,29 +86,26 @@ def score_outcomes(
     missing = sorted(set(by_obj) - set(models))
     if missing:
         raise ValueError(f"models: no ObjectModel for object ids {missing}")
-    thresholds = degree_cm.degree_cm_thresholds(mode)
     for obj_id, idx in by_obj.items():
         model = models[obj_id]
+        failed = [i for i in idx if not outcomes[i].valid and unscorable == "failure"]
+        for i in failed:  # no metric is computed for them (no VSD render)
+            o = outcomes[i]
+            target = FailedTarget(o.meta, SOLVER_FAILED, f"{o.num_points} points", o.index)
+            results[i] = _failure_row(
+                target, models, protocol, mode, renderer, extra=_pose_fields(o)
+            )
+        idx = [i for i in idx if i not in set(failed)]
+        if not idx:
+            continue
         group = [outcomes[i] for i in idx]
         est = np.stack([o.pred_pose for o in group])
         gt = np.stack([np.asarray(o.record["query_pose"], np.float64) for o in group])
-        pts = model.points
-        add_m = add_metrics.add_error(est, gt, pts, mode=mode)
-        adds_m = add_metrics.adds_error(est, gt, pts, direction="gt_to_est", mode=mode)
-        adds_01d_m = add_metrics.add_or_adds_error(
-            est, gt, pts, symmetric=model.symmetric, mode=mode
-        )
-        correct_01d = curves.add_01d_correct(adds_01d_m, model.diameter_m)
-        rot, trans = degree_cm.rotation_translation_errors(
-            est,
-            gt,
-            symmetry=model.nocs_symmetry,
-            mode=mode,  # type: ignore[arg-type]
-        )
-        deg_cm = degree_cm.degree_cm_correct(rot, trans, thresholds)
-        ar_parts = _ar_parts(group, est, gt, model, protocol, mode, renderer)
+        pairs = ObjectPairs(group, est, gt, model, protocol, mode, renderer)
+        fields: dict[str, Sequence[Any]] = {}
+        for name in row_metrics(protocol):
+            fields.update(METRICS[name].per_pair(pairs))
         for row, (i, o) in enumerate(zip(idx, group, strict=True)):
-            gt_rel = relative_pose(np.asarray(o.record["ref_pose"], np.float64), gt[row])
             res = {
                 "index": o.index,
                 "scene_id": o.meta.scene_id,
@@ -131,52 +116,46 @@ def score_outcomes(
                 "sequence": o.meta.sequence,
                 "valid": o.valid,
                 "inlier_ratio": o.inlier_ratio,
-                "num_points": o.num_points,
-                "time_s": o.time_s,
-                "first_batch": o.first_batch,
                 "diameter_m": float(model.diameter_m),
                 "symmetric": model.symmetric,
-                "pred_rel_pose": o.pred_rel_pose.tolist(),
-                "gt_rel_pose": gt_rel.tolist(),
-                "pred_pose": est[row].tolist(),
-                "gt_pose": gt[row].tolist(),
-                "add_m": float(add_m[row]),
-                "adds_m": float(adds_m[row]),
-                "adds_01d_m": float(adds_01d_m[row]),
-                "add_01d_correct": int(correct_01d[row]),
-                "rot_deg": float(rot[row]),
-                "trans_cm": float(trans[row]),
+                **_pose_fields(o),
             }
-            res.update({k: int(v[row]) for k, v in deg_cm.items()})
-            if ar_parts is not None:
-                res.update({k: v[row] for k, v in ar_parts.items()})
+            res.update({k: v[row] for k, v in fields.items()})
             res.update(scored=True, failure=None)
-            if not o.valid and unscorable == "failure":
-                target = FailedTarget(o.meta, SOLVER_FAILED, f"{o.num_points} points", o.index)
-                keep = ("pred_rel_pose", "gt_rel_pose", "pred_pose", "gt_pose", "num_points",
-                        "time_s", "first_batch")  # fmt: skip
-                res = _failure_row(
-                    target, models, protocol, mode, renderer, extra={k: res[k] for k in keep}
-                )
             results[i] = res
     return [r for r in results if r is not None]
 
 
+def _pose_fields(o: PairOutcome) -> dict[str, Any]:
+    """An outcome's poses (lists) and solver / timing fields, kept in its row even when the
+    row is a failure (the solver's fallback pose of an unsolvable query)."""
+    gt = np.asarray(o.record["query_pose"], np.float64)
+    return {
+        "num_points": o.num_points,
+        "time_s": o.time_s,
+        "first_batch": o.first_batch,
+        "pred_rel_pose": o.pred_rel_pose.tolist(),
+        "gt_rel_pose": relative_pose(np.asarray(o.record["ref_pose"], np.float64), gt).tolist(),
+        "pred_pose": np.asarray(o.pred_pose).tolist(),
+        "gt_pose": gt.tolist(),
+    }
+
+
 def _failure_row(target, models, protocol, mode, renderer, extra=None) -> dict[str, Any]:
     model = models.get(int(target.meta.obj_id))
-    with_ar = "ar" in protocol.metrics
     fields = None
     if model is not None:
         fields = {"diameter_m": float(model.diameter_m), "symmetric": model.symmetric}
-    labels = tuple(degree_cm.degree_cm_label(n, m) for n, m in degree_cm.degree_cm_thresholds(mode))
-    return failure_row(
-        target,
-        degree_cm_fields=labels,
-        with_ar=with_ar,
-        with_vsd=with_ar and renderer is not None and model is not None and model.mesh is not None,
-        model_fields=fields,
-        extra=extra,
+    with_vsd = (
+        "ar" in protocol.metrics
+        and renderer is not None
+        and model is not None
+        and model.mesh is not None
     )
+    metric_fields: dict[str, Any] = {}
+    for name in row_metrics(protocol):
+        metric_fields.update(METRICS[name].failure(mode, with_vsd))
+    return failure_row(target, metric_fields=metric_fields, model_fields=fields, extra=extra)
 
 
 def failure_results(
@@ -193,76 +172,10 @@ def failure_results(
     return [_failure_row(t, models, protocol, mode, renderer) for t in targets]
 
 
-def _ar_parts(group, est, gt, model, protocol, mode, renderer) -> dict[str, list] | None:
-    """Per-pair MSSD, MSPD, VSD errors and per-pair AR parts, or None without AR."""
-    if "ar" not in protocol.metrics:
-        return None
-    info = model.models_info if model.models_info is not None else {}
-    sym, count = symmetry_transforms(info, max_sym_disc_step=max_sym_disc_step(mode))
-    K = np.stack([_metric_intrinsics(o, protocol) for o in group])
-    mssd = bop.mssd_error(est, gt, model.points, sym, count, mode=mode)
-    mspd = bop.mspd_error(est, gt, model.points, K, sym, count, mode=mode)
-    mssd_ok = bop.mssd_correct(mssd, model.diameter_m)
-    # [O2A] the official evaluator renders VSD from the float16 poses it scores MSSD / MSPD with
-    vsd_est, vsd_gt = (
-        (bop.official_pose_m(est), bop.official_pose_m(gt)) if mode == "official" else (est, gt)
-    )
-    out: dict[str, list] = {"mssd_mm": [], "mspd_px": [], "vsd": [], "image_width": []}
-    for key in ("ar_mssd", "ar_mspd", "ar_vsd", "ar"):
-        out[key] = []
-    for row, o in enumerate(group):
-        width = _image_width(o)
-        mspd_ok = bop.mspd_correct(
-            mspd[row : row + 1], width or bop.MSPD_REFERENCE_WIDTH, mode=mode
-        )[0]
-        vsd = None
-        if renderer is not None and model.mesh is not None and o.query_view is not None:
-            vsd = vsd_error(
-                renderer,
-                model.mesh,
-                vsd_est[row],
-                vsd_gt[row],
-                np.asarray(o.query_view.depth, np.float64),
-                K[row],
-                model.diameter_m,
-            )
-        parts = [float(mssd_ok[row].mean()), float(mspd_ok.mean())]
-        ar_vsd = None
-        if vsd is not None:
-            ar_vsd = float(bop.vsd_correct(vsd[None])[0].mean())
-            parts.append(ar_vsd)
-        out["mssd_mm"].append(float(mssd[row]))
-        out["mspd_px"].append(float(mspd[row]))
-        out["vsd"].append(None if vsd is None else [float(v) for v in vsd])
-        out["image_width"].append(width)
-        out["ar_mssd"].append(parts[0])
-        out["ar_mspd"].append(parts[1])
-        out["ar_vsd"].append(ar_vsd)
-        out["ar"].append(float(np.mean(parts)))
-    return out
-
-
 def table_columns(protocol: Protocol, mode: MetricsMode, results: Sequence[Mapping]) -> list:
-    """The columns of the protocol's table (its metrics, in its order)."""
-    columns: list[Column] = []
-    for metric in protocol.metrics:
-        if metric == "add_01d":
-            columns.append(Column("ADD(S)-0.1d", "add_01d_correct"))
-        elif metric == "auc_adds":
-            columns.append(Column("ADD-S AUC", "adds_m", reduce=curves.vocap_auc))
-        elif metric == "auc_add":
-            columns.append(Column("ADD AUC", "add_m", reduce=curves.vocap_auc))
-        elif metric == "nm_cm":
-            for n, m in degree_cm.degree_cm_thresholds(mode):
-                label = degree_cm.degree_cm_label(n, m)
-                columns.append(Column(label.replace("deg", "°").replace("cm", " cm"), label))
-        elif metric == "ar":
-            columns.append(Column("AR", "ar"))
-            columns.append(Column("AR_MSSD", "ar_mssd"))
-            columns.append(Column("AR_MSPD", "ar_mspd"))
-            if results and all(r.get("ar_vsd") is not None for r in results):
-                columns.append(Column("AR_VSD", "ar_vsd"))
-    return columns
+    """The columns of the protocol's table: each of its metrics' (`metric_registry`), in its
+    order."""
+    return [c for name in protocol.metrics for c in METRICS[name].columns(mode, results)]
 
 
 # Column name -> paper metric key of `paper_numbers.PAPER_TABLES`.
