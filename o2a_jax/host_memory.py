@@ -8,8 +8,8 @@ advised `MADV_HUGEPAGE`, which glibc does only when the tunable `glibc.malloc.hu
 (glibc >= 2.35). So every call faults its buffers in afresh, 4 KiB at a time, and the strided
 reads of the Winograd transforms and the large matmuls miss the TLB. Tunables are read by the
 dynamic loader at process start, hence `reexec_with_huge_pages` re-executes the interpreter
-once with the tunable added (same argv, same PID, same file descriptors). The sd15 CPU forward
-gains ~15 % at batch 1 (benchmarks/README.md: measurements).
+once with the tunable added (same argv, same PID, same file descriptors). benchmarks/README.md
+("CPU huge pages") has the measured gain.
 
 It is a CPU measure: the process re-executes only when its JAX backend will be the CPU
 (`expected_backend`: `JAX_PLATFORMS` names cpu first, or no accelerator plugin is installed),

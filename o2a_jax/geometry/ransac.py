@@ -130,7 +130,7 @@ def _ranks_to_indices(valid, ranks):
 def _matmul_precision():
     """Full float32 for the residual matrix product: GPUs default to TF32 (10-bit mantissa), whose
     ~1e-3 relative error on (0.1 m)^2 terms rivals a squared threshold of (3 mm)^2; on CPU the
-    default already is float32 and HIGHEST only selects a slower kernel (measured ~3x)."""
+    default already is float32 and HIGHEST only selects a slower kernel."""
     return None if jax.default_backend() == "cpu" else jax.lax.Precision.HIGHEST
 
 
@@ -401,8 +401,8 @@ def batched_ransac_umeyama(keys, source, target, valid, *, vectorize=None, **opt
     `ransac_umeyama(keys[b], ...)` calls. `scale_reference` may be a scalar or (B,).
     vectorize: True = `vmap` over the batch, False = a sequential `lax.map` (one sample's
       program at a time), None (default) = False on CPU, True on accelerators. On XLA CPU the
-      batched program is slower per sample than the per-sample one (measured 2.2-2.8 vs
-      1.3 ms CPU time per sample, batch 64, N = 5000).
+      batched program is slower per sample than the per-sample one (benchmarks/README.md,
+      "RANSAC on CPU").
     Options as in `ransac_umeyama`; results have a leading B axis.
     """
     source, target, valid = jnp.asarray(source), jnp.asarray(target), jnp.asarray(valid)
