@@ -77,7 +77,7 @@ def bench_sphere(repeats: int) -> dict:
 
 
 def bench_pairs(image_size: int, n_pairs: int, num_objects: int, warmup: int) -> dict:
-    cfg = SyntheticConfig(image_size=image_size, num_objects=num_objects, crop_size=192)
+    cfg = SyntheticConfig(image_size=image_size, num_objects=num_objects)
     timed = TimedRenderer(NumpyRasterizer())
     source = SyntheticPairSource(cfg, "train", renderer=timed)
     t0 = time.process_time()
@@ -101,16 +101,13 @@ def bench_pairs(image_size: int, n_pairs: int, num_objects: int, warmup: int) ->
     t0 = time.process_time()
     for p in pairs:
         make_pair_record(
-            p.ref.view, p.query.view, source.object_info(int(p.record["obj_id"])),
-            crop_size=cfg.crop_size, crop_ratio=cfg.crop_ratio, crop_mode=cfg.crop_mode,
-            roc_rule=cfg.roc_rule, max_symmetries=cfg.max_symmetries,
-            max_sym_disc_step=cfg.max_sym_disc_step,
-        )  # fmt: skip
+            p.ref.view, p.query.view, source.object_info(int(p.record["obj_id"])), source.settings
+        )
     record_ms = (time.process_time() - t0) / n_pairs * 1e3
     visible = np.mean([p.ref.view.mask.sum() for p in pairs])
     return {
         "image_size": image_size,
-        "crop_size": cfg.crop_size,
+        "crop_size": source.settings.crop_size,
         "pairs": n_pairs,
         "pairs_per_s_cpu": 1.0 / cpu,
         "pairs_per_s_wall": 1.0 / wall,

@@ -25,7 +25,6 @@ COMMAND: python train.py --config configs/sd15 --init-from <converted SD-1.5 dir
 """
 
 from o2a_jax.data.config import DataConfig
-from o2a_jax.data.synthetic.config import SyntheticConfig
 from o2a_jax.experiment import ExperimentConfig
 from o2a_jax.models.config import sd15
 from o2a_jax.train.config import TrainConfig
@@ -37,7 +36,7 @@ GLOBAL_BATCH = 96
 def get_config() -> ExperimentConfig:
     return ExperimentConfig(
         model=sd15(dtype="bfloat16", remat=True),
-        data=DataConfig(crop_size=192, synthetic=SyntheticConfig(crop_size=192)),
+        data=DataConfig(crop_size=192),
         train=TrainConfig(
             epochs=EPOCHS,
             global_batch_size=GLOBAL_BATCH,

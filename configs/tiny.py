@@ -14,13 +14,7 @@ MAX_SYMMETRIES = 64
 
 
 def get_config() -> ExperimentConfig:
-    synthetic = SyntheticConfig(
-        image_size=128,
-        crop_size=CROP,
-        num_objects=16,
-        max_triangles=800,
-        max_symmetries=MAX_SYMMETRIES,
-    )
+    synthetic = SyntheticConfig(image_size=128, num_objects=16, max_triangles=800)
     return ExperimentConfig(
         model=tiny(),
         data=DataConfig(crop_size=CROP, max_symmetries=MAX_SYMMETRIES, synthetic=synthetic),

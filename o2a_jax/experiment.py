@@ -61,7 +61,7 @@ def load_experiment(spec: str) -> tuple[str, ExperimentConfig]:
     if path.suffix == ".json":
         if not path.is_file():
             raise ConfigError(f"--config: no JSON file at {spec!r}")
-        return path.stem, from_dict(ExperimentConfig, json.loads(path.read_text()))
+        return path.stem, experiment_from_dict(json.loads(path.read_text()))
     candidates = [path, path.with_suffix(".py"), CONFIGS_DIR / f"{spec}.py"]
     for candidate in candidates:
         if candidate.is_file():
@@ -81,6 +81,25 @@ def load_experiment(spec: str) -> tuple[str, ExperimentConfig]:
     raise ConfigError(
         f"--config: no config module at {spec!r} (tried {[str(c) for c in candidates]})"
     )
+
+
+SYNTHETIC_RECORD_KEYS = (
+    "crop_size", "crop_ratio", "crop_mode", "roc_rule", "max_symmetries", "max_sym_disc_step",
+)  # fmt: skip
+"""Keys a run's config.json held under data.synthetic before the record settings were the
+data config's alone (o2a_jax.data.record_settings); the loader always used data's values."""
+
+
+def experiment_from_dict(data: dict) -> ExperimentConfig:
+    """An ExperimentConfig from its `to_dict` form (a run's config.json), accepting configs
+    written before data.synthetic lost its copies of the record settings (dropped)."""
+    data = dict(data)
+    if isinstance(data.get("data"), dict) and isinstance(data["data"].get("synthetic"), dict):
+        synthetic = {
+            k: v for k, v in data["data"]["synthetic"].items() if k not in SYNTHETIC_RECORD_KEYS
+        }
+        data["data"] = {**data["data"], "synthetic": synthetic}
+    return from_dict(ExperimentConfig, data)
 
 
 CONFIG_FILE = "config.json"

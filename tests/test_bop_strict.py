@@ -18,8 +18,9 @@ from test_readers import _write_bop
 
 from o2a_jax.data import skips
 from o2a_jax.data.readers import BopReader, DatasetLayoutError
+from o2a_jax.data.record_settings import RecordSettings
 
-KW = {"crop_size": 16, "max_symmetries": 128, "roc_rule": "clip", "min_query_pixels": 10}
+KW = RecordSettings(crop_size=16, max_symmetries=128, roc_rule="clip", min_query_pixels=10)
 
 
 def _edit(path, change):
@@ -29,7 +30,7 @@ def _edit(path, change):
 
 
 def _reader(root):
-    return BopReader(root, "test", pair_kwargs=KW)
+    return BopReader(root, "test", settings=KW)
 
 
 def _keys(reader):

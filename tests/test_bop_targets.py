@@ -18,13 +18,14 @@ import numpy as np
 import pytest
 from test_readers import _box_mask, _write_bop
 
+from o2a_jax.data.record_settings import RecordSettings
 from o2a_jax.eval import reports
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
 from o2a_jax.eval.protocols import get_protocol
 from o2a_jax.eval.sources import MISSING_TARGET, open_dataset_source, read_bop_targets
 from o2a_jax.inference.predictors import oracle_predictor
 
-KW = {"crop_size": 16, "max_symmetries": 128, "roc_rule": "clip", "min_query_pixels": 1}
+KW = RecordSettings(crop_size=16, max_symmetries=128, roc_rule="clip", min_query_pixels=1)
 
 
 def _targets(root, entries):
@@ -55,16 +56,16 @@ def _evaluate_linemod(root, out):
 def test_targets_restrict_the_queries_and_all_targets_lifts_it(tmp_path):
     root = _write_bop(tmp_path / "lm")
     protocol = get_protocol("linemod")
-    everything, _ = open_dataset_source(protocol, root, record_kwargs=KW)
+    everything, _ = open_dataset_source(protocol, root, settings=KW)
     _targets(root, [
         {"scene_id": 1, "im_id": 3, "obj_id": 1, "inst_count": 1},
         {"scene_id": 2, "im_id": 2, "obj_id": 2, "inst_count": 1},
         {"scene_id": 2, "im_id": 9, "obj_id": 2, "inst_count": 1},  # no such image
     ])  # fmt: skip
-    listed, _ = open_dataset_source(protocol, root, record_kwargs=KW)
+    listed, _ = open_dataset_source(protocol, root, settings=KW)
     assert _queries(listed) == [(1, 3, 1), (2, 2, 2)]
     assert listed.skips.as_dict()[MISSING_TARGET] == 1
-    lifted, _ = open_dataset_source(protocol, root, record_kwargs=KW, all_targets=True)
+    lifted, _ = open_dataset_source(protocol, root, settings=KW, all_targets=True)
     assert _queries(lifted) == _queries(everything) and len(everything) > 2
 
 

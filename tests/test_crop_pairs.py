@@ -7,6 +7,7 @@ import pytest
 from o2a_jax.data.crop import CropJitter, crop_window, mask_bbox, nearest_indices, square_box
 from o2a_jax.data.pairs import ObjectInfo, View, make_pair_record
 from o2a_jax.data.record import MAX_SYMMETRIES, validate_pair_record
+from o2a_jax.data.record_settings import RecordSettings
 from o2a_jax.data.skips import QUERY_TOO_FEW_PIXELS, REF_TOO_FEW_PIXELS, SampleSkipped
 from o2a_jax.data.synthetic.config import SyntheticConfig
 from o2a_jax.data.synthetic.generator import SyntheticPairSource
@@ -349,17 +350,16 @@ def test_synthetic_stream_records_equal_full_frame_pipeline():
         seed=5,
         num_objects=6,
         image_size=96,
-        crop_size=48,
         max_triangles=400,
         min_visible_pixels=80,
         symmetric_fraction=0.5,
     )
-    source = SyntheticPairSource(cfg, "train")
+    source = SyntheticPairSource(cfg, "train", settings=RecordSettings(crop_size=48))
     for index in range(3):
         pair = source.generate(index)
         obj = source.object_info(int(pair.record["obj_id"]))
         want = _full_frame_record(
-            pair.ref.view, pair.query.view, obj, crop_size=48, max_symmetries=cfg.max_symmetries
+            pair.ref.view, pair.query.view, obj, crop_size=48, max_symmetries=MAX_SYMMETRIES
         )
         _assert_records_match(pair.record, want)
 
@@ -409,7 +409,6 @@ def test_eval_builds_every_query_with_one_pixel_as_the_official_loaders():
     # loaders keep every query with >= 1 pixel), so a 20-pixel query is built with the
     # protocols' settings and only a query without any pixel is a (counted) skip.
     from o2a_jax.eval.protocols import get_protocol
-    from o2a_jax.eval.sources import pair_kwargs
 
     ref, query = _pair_views(np.random.default_rng(6))
     small = np.zeros_like(query.mask)
@@ -419,9 +418,9 @@ def test_eval_builds_every_query_with_one_pixel_as_the_official_loaders():
     with pytest.raises(SampleSkipped):
         make_pair_record(ref, tiny_query, obj, crop_size=32)  # the training default: 50
     for name in ("linemod", "ycbv", "synthetic"):
-        kwargs = pair_kwargs(get_protocol(name), crop_size=32)
-        record = make_pair_record(ref, tiny_query, obj, **kwargs)
+        settings = get_protocol(name).record_settings(crop_size=32)
+        record = make_pair_record(ref, tiny_query, obj, settings)
         assert int(record["query_mask"].sum()) > 0, name  # (the crop zooms in on the object)
         empty = View(query.rgb, query.depth, np.zeros_like(small), query.K, query.pose)
         with pytest.raises(SampleSkipped, match=QUERY_TOO_FEW_PIXELS):
-            make_pair_record(ref, empty, obj, **kwargs)
+            make_pair_record(ref, empty, obj, settings)

@@ -109,7 +109,7 @@ def test_oracle_roc_gives_exact_poses_through_crop_solver_metrics_and_reports(tm
     summary = evaluate(
         _request(tmp_path, "oracle"),
         predictor=oracle_predictor,
-        synthetic_config=close_views,
+        synthetic_data=dataclasses.replace(cfg.data, synthetic=close_views),
     )
     out = tmp_path / "oracle"
     for name in EXPECTED_FILES:
@@ -132,7 +132,7 @@ def test_oracle_roc_gives_exact_poses_through_crop_solver_metrics_and_reports(tm
 def test_unsolvable_and_unbuildable_queries_are_failures_in_every_metric(tmp_path, monkeypatch):
     cfg = small_experiment(num_heldout_pairs=6)
     protocol = get_protocol("synthetic")
-    source, models = open_synthetic_source(protocol, cfg.data.synthetic)
+    source, models = open_synthetic_source(protocol, cfg.data)
     defective = SkipOne(Unsolvable(source, bad=1), bad=4)
     scored_indices = []  # the pairs any metric was computed for
     add_spec = metric_registry.METRICS["auc_add"]
@@ -452,7 +452,7 @@ def test_solver_and_metrics_mode_are_chosen_independently(tmp_path):
         summary = evaluate(
             _request(tmp_path, name, metrics_mode="official", solver=solver),
             predictor=oracle_predictor,
-            synthetic_config=cfg.data.synthetic,
+            synthetic_data=cfg.data,
         )
         saved = json.loads((tmp_path / name / reports.RESULTS_JSON).read_text())["summary"]
         assert summary["solver"]["official"] is want_official, name
@@ -460,7 +460,7 @@ def test_solver_and_metrics_mode_are_chosen_independently(tmp_path):
     default = evaluate(
         _request(tmp_path, "default_metrics_official_solver", solver=SolverSettings(official=True)),
         predictor=oracle_predictor,
-        synthetic_config=cfg.data.synthetic,
+        synthetic_data=cfg.data,
     )
     assert default["solver"]["official"] is True and default["metrics_mode"] == "default"
 

@@ -34,7 +34,7 @@ from o2a_jax.eval import reports
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
 from o2a_jax.eval.protocols import YCBV_GROUPS, get_protocol
 from o2a_jax.eval.runner import run_pairs
-from o2a_jax.eval.sources import open_dataset_source, pair_kwargs
+from o2a_jax.eval.sources import open_dataset_source
 from o2a_jax.geometry.pose import random_rotation, rotation_matrix
 from o2a_jax.inference.predictors import oracle_predictor
 from o2a_jax.models.one2any import One2Any
@@ -483,8 +483,8 @@ def test_tracking_runner_gives_every_batch_the_inputs_of_its_own_sequence(
     # run_pairs with a recording stand-in step: `sequence_inputs` runs once per video, on its
     # first frame, and each batch carries the inputs of the video its frames belong to.
     protocol = get_protocol("ycbv_tracking")
-    kwargs = pair_kwargs(protocol, crop_size=experiment.data.crop_size)
-    source, _ = open_dataset_source(protocol, ycbv_root, record_kwargs=kwargs)
+    settings = protocol.record_settings(crop_size=experiment.data.crop_size)
+    source, _ = open_dataset_source(protocol, ycbv_root, settings=settings)
     encoded, batches = [], []
 
     def sequence_inputs(pair):
@@ -618,9 +618,9 @@ def test_tyol_same_scene_pair_list_with_vsd_in_the_ar_recomputed(experiment, hel
     for o in points:
         ply = read_ply(root / "models_eval" / f"obj_{o:06d}.ply")
         write_ply(root / "models_eval" / f"obj_{o:06d}.ply", 2.0 * ply.vertices, ply.faces)
-    kw = pair_kwargs(protocol, crop_size=16)
+    kw = protocol.record_settings(crop_size=16)
     for mode, folder in (("default", "models"), ("official", "models_eval")):
-        _, models = open_dataset_source(protocol, root, record_kwargs=kw, metrics_mode=mode)
+        _, models = open_dataset_source(protocol, root, settings=kw, metrics_mode=mode)
         for o, model in models.items():
             want = read_ply(root / folder / f"obj_{o:06d}.ply").vertices / 1000.0
             np.testing.assert_allclose(model.mesh.vertices, want, rtol=1e-6, err_msg=mode)

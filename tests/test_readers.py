@@ -15,10 +15,11 @@ from o2a_jax.data.readers.obj import read_obj
 from o2a_jax.data.readers.ply import read_ply, write_ply
 from o2a_jax.data.readers.real275 import REAL275_K, Real275Reader
 from o2a_jax.data.record import validate_pair_record
+from o2a_jax.data.record_settings import RecordSettings
 from o2a_jax.data.skips import SampleSkipped
 
 H, W = 48, 64
-PAIR_KW = {"crop_size": 16, "max_symmetries": 64, "roc_rule": "clip", "min_query_pixels": 10}
+PAIR_KW = RecordSettings(crop_size=16, max_symmetries=64, roc_rule="clip", min_query_pixels=10)
 
 
 def _rot(rx, ry, rz):
@@ -225,7 +226,7 @@ def bop_root(tmp_path):
 
 
 def test_bop_first_view_pairing_and_broken_frame_counted(bop_root):
-    reader = BopReader(bop_root, "test", pair_kwargs=PAIR_KW)
+    reader = BopReader(bop_root, "test", settings=PAIR_KW)
     pairs = [
         tuple((i.scene_dir.name, i.im_id, i.k) for i in reader.pair_instances(j))
         for j in range(len(reader))
@@ -245,7 +246,7 @@ def test_bop_first_view_pairing_and_broken_frame_counted(bop_root):
 
 
 def test_bop_views_poses_depth_scale_masks(bop_root):
-    reader = BopReader(bop_root, "test", pair_kwargs=PAIR_KW)
+    reader = BopReader(bop_root, "test", settings=PAIR_KW)
     ref, query = reader.pair_instances(5)  # scene 2 (depth_scale 0.1), frames 1 and 2
     view = reader.view(query)
     _assert_gt_roc_independent(reader[5], reader.view(ref))
@@ -262,7 +263,7 @@ def test_bop_views_poses_depth_scale_masks(bop_root):
 
 
 def test_bop_models_and_symmetries(bop_root):
-    reader = BopReader(bop_root, "test", pair_kwargs=PAIR_KW)
+    reader = BopReader(bop_root, "test", settings=PAIR_KW)
     np.testing.assert_allclose(reader.model_points(1), [[0.01, 0, 0], [0, 0.02, 0], [0, 0, 0.03]])
     np.testing.assert_allclose(reader.model_points(2), [[0.005] * 3, [-0.005] * 3])
     assert reader[4]["sym_count"] == 63  # continuous symmetry at step 0.05
@@ -271,7 +272,7 @@ def test_bop_models_and_symmetries(bop_root):
 
 
 def test_bop_corrupt_image_and_wrong_depth_size_raise_skip(bop_root):
-    reader = BopReader(bop_root, "test", pair_kwargs=PAIR_KW)
+    reader = BopReader(bop_root, "test", settings=PAIR_KW)
     (bop_root / "test" / "000001" / "rgb" / "000007.png").write_bytes(b"not a png")
     with pytest.raises(SampleSkipped) as err:
         reader[2]
@@ -285,8 +286,8 @@ def test_bop_corrupt_image_and_wrong_depth_size_raise_skip(bop_root):
 
 
 def test_bop_random_pairing_filters_and_pair_list(bop_root, tmp_path):
-    a = BopReader(bop_root, "test", pairing="random_in_scene", seed=3, pair_kwargs=PAIR_KW)
-    b = BopReader(bop_root, "test", pairing="random_in_scene", seed=3, pair_kwargs=PAIR_KW)
+    a = BopReader(bop_root, "test", pairing="random_in_scene", seed=3, settings=PAIR_KW)
+    b = BopReader(bop_root, "test", pairing="random_in_scene", seed=3, settings=PAIR_KW)
     assert a._pairs == b._pairs and len(a) == 6
     for j in range(len(a)):
         ref, query = a.pair_instances(j)
@@ -402,7 +403,7 @@ def _write_fp(root):
 
 def test_foundationpose_camera_pose_flip_masks_and_occlusion(tmp_path):
     root, cams, ob = _write_fp(tmp_path / "fp")
-    reader = FoundationPoseReader(root, pair_kwargs=PAIR_KW)
+    reader = FoundationPoseReader(root, settings=PAIR_KW)
     assert [p.name for p in reader._pairs] == ["box", "mug"] and reader.object_names == [
         "box",
         "mug",
@@ -441,7 +442,7 @@ def test_foundationpose_broken_frame_json_counted(tmp_path):
 def test_foundationpose_object_missing_from_the_segmentation_mapping_is_a_named_skip(tmp_path):
     # no guessed empty mask: the view names the mapping file and the object
     root, _, ob = _write_fp(tmp_path / "fp")
-    reader = FoundationPoseReader(root, pair_kwargs=PAIR_KW)
+    reader = FoundationPoseReader(root, settings=PAIR_KW)
     frame = reader._pairs[1].frame_dir
     product = "RenderProduct_Replicator"
     seg_dir = frame / product / "instance_segmentation"
@@ -491,7 +492,7 @@ def _write_real275(root):
 
 def test_real275_poses_without_scale_masks_depth_and_models(tmp_path):
     root, poses = _write_real275(tmp_path / "real275")
-    reader = Real275Reader(root, "cross_scene_test", pair_kwargs=PAIR_KW)
+    reader = Real275Reader(root, "cross_scene_test", settings=PAIR_KW)
     assert len(reader) == 2 and reader.object_names == ["bottle_a", "mug_b"]
     view = reader.view(2, 5, "mug_b", 6)
     R, t = poses[(2, 5, 2)]
@@ -521,13 +522,11 @@ def test_synthetic_bop_export_reads_back_as_the_generator(tmp_path):
     from o2a_jax.data.synthetic.generator import SyntheticPairSource
 
     cfg = SyntheticConfig(num_objects=2, num_pairs=2, num_heldout_pairs=1, image_size=64,
-                          max_triangles=200, crop_size=32, max_symmetries=128,
-                          num_distractors=0)  # fmt: skip
-    source = SyntheticPairSource(cfg, "train")
+                          max_triangles=200, num_distractors=0)  # fmt: skip
+    settings = RecordSettings(crop_size=32, max_symmetries=128)
+    source = SyntheticPairSource(cfg, "train", settings=settings)
     write_bop_dataset(source, tmp_path / "syn", 2, 3, depth_scale=0.1)
-    reader = BopReader(
-        tmp_path / "syn", "train", pair_kwargs={"crop_size": 32, "max_symmetries": 128}
-    )
+    reader = BopReader(tmp_path / "syn", "train", settings=settings)
     assert len(reader) == 6  # 2 scenes x 3 views, reference = image 0
     for scene in range(2):
         got, want = reader[3 * scene + 1], source[scene]

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 from o2a_jax.config import ConfigError
+from o2a_jax.data.config import DataConfig
 from o2a_jax.data.record import validate_pair_record
+from o2a_jax.data.record_settings import RecordSettings
 from o2a_jax.data.synthetic.bop_export import write_bop_dataset
 from o2a_jax.data.synthetic.config import SyntheticConfig
 from o2a_jax.data.synthetic.generator import SyntheticPairSource
@@ -17,11 +19,11 @@ from o2a_jax.data.synthetic.objects import SYMMETRIC_KINDS, make_object
 from o2a_jax.data.synthetic.scenes import WORLD_UP, look_at
 from o2a_jax.geometry.symmetry import symmetry_transforms
 
+SETTINGS = RecordSettings(crop_size=64)
 SMALL = SyntheticConfig(
     seed=3,
     num_objects=8,
     image_size=128,
-    crop_size=64,
     max_triangles=800,
     num_pairs=50,
     num_heldout_pairs=20,
@@ -31,7 +33,7 @@ SMALL = SyntheticConfig(
 
 @pytest.fixture(scope="module")
 def train():
-    return SyntheticPairSource(SMALL, "train")
+    return SyntheticPairSource(SMALL, "train", settings=SETTINGS)
 
 
 def test_config_rejects_bad_values_and_splits_are_disjoint():
@@ -39,8 +41,10 @@ def test_config_rejects_bad_values_and_splits_are_disjoint():
         SyntheticConfig(heldout_fraction=1.0)
     with pytest.raises(ConfigError, match="heldout_ids"):
         SyntheticConfig(num_objects=4, heldout_ids=(5,))
-    with pytest.raises(ConfigError, match="max_symmetries"):
-        SyntheticConfig(max_sym_disc_step=0.01)  # 315 transforms per continuous symmetry
+    with pytest.raises(ConfigError, match="max_symmetries"):  # 315 transforms per continuous
+        SyntheticPairSource(SyntheticConfig(), settings=RecordSettings(max_sym_disc_step=0.01))
+    with pytest.raises(ConfigError, match="DataConfig.max_symmetries"):  # caught in the config
+        DataConfig(max_sym_disc_step=0.01)
     cfg = SyntheticConfig(num_objects=10, heldout_fraction=0.3)
     tr, ho = cfg.split_ids("train"), cfg.split_ids("heldout")
     assert set(tr).isdisjoint(ho) and sorted(tr + ho) == list(range(1, 11)) and len(ho) == 3
@@ -49,7 +53,7 @@ def test_config_rejects_bad_values_and_splits_are_disjoint():
 
 
 def test_same_index_gives_identical_records_and_different_indices_differ(train):
-    a, b = train[5], SyntheticPairSource(SMALL, "train")[5]
+    a, b = train[5], SyntheticPairSource(SMALL, "train", settings=SETTINGS)[5]
     assert all(np.array_equal(a[k], b[k]) for k in a)
     c = train[6]
     assert not np.array_equal(a["query_pose"], c["query_pose"])
@@ -59,12 +63,12 @@ def test_same_index_gives_identical_records_and_different_indices_differ(train):
 
 
 def test_records_validate_and_held_out_objects_never_appear_in_training(train):
-    held = SyntheticPairSource(SMALL, "heldout")
+    held = SyntheticPairSource(SMALL, "heldout", settings=SETTINGS)
     assert set(train.object_ids).isdisjoint(held.object_ids)
     for source, n in ((train, 6), (held, 4)):
         for i in range(n):
             rec = source[i]
-            validate_pair_record(rec, crop_size=64, max_symmetries=SMALL.max_symmetries)
+            validate_pair_record(rec, crop_size=64, max_symmetries=SETTINGS.max_symmetries)
             assert int(rec["obj_id"]) in source.object_ids
             assert rec["query_mask"].sum() > 0 and rec["ref_mask"].sum() > 0
     with pytest.raises(ValueError, match="not in split"):
@@ -107,8 +111,8 @@ def test_views_differ_by_large_angles_and_objects_lie_in_the_size_range(train):
 
 def test_depth_noise_perturbs_only_object_depth_by_the_configured_std():
     noisy_cfg = dataclasses.replace(SMALL, depth_noise_std=0.002)
-    clean = SyntheticPairSource(SMALL).generate(1).ref.view
-    noisy = SyntheticPairSource(noisy_cfg).generate(1).ref.view
+    clean = SyntheticPairSource(SMALL, settings=SETTINGS).generate(1).ref.view
+    noisy = SyntheticPairSource(noisy_cfg, settings=SETTINGS).generate(1).ref.view
     np.testing.assert_array_equal(clean.pose, noisy.pose)
     fg = clean.depth > 0
     np.testing.assert_array_equal(fg, noisy.depth > 0)
@@ -239,11 +243,11 @@ def test_object_info_is_one_instance_per_object_with_the_objects_symmetries(trai
     info = train.object_info(sym_id)
     assert train.object_info(sym_id) is info  # its symmetry cache lives as long as the source
     assert info.models_info is train.object(sym_id).models_info
-    syms, count = info.symmetries(SMALL.max_symmetries, SMALL.max_sym_disc_step)
+    syms, count = info.symmetries(SETTINGS.max_symmetries, SETTINGS.max_sym_disc_step)
     want, want_count = symmetry_transforms(
         train.object(sym_id).models_info,
-        max_sym_disc_step=SMALL.max_sym_disc_step,
-        max_count=SMALL.max_symmetries,
+        max_sym_disc_step=SETTINGS.max_sym_disc_step,
+        max_count=SETTINGS.max_symmetries,
     )
     np.testing.assert_array_equal(syms, want)
     assert count == want_count > 1
@@ -282,7 +286,7 @@ def test_inplane_and_view_angle_limits_bound_the_relative_rotation():
     bound = 2.0 * np.degrees(np.arctan(0.1 * np.sqrt(3.0) / SMALL.distance_min))
     angles = {}
     for name, cfg in (("still", still), ("free", free)):
-        source = SyntheticPairSource(cfg, "train")
+        source = SyntheticPairSource(cfg, "train", settings=SETTINGS)
         angles[name] = [
             _rotation_deg(rec["rel_pose"][:3, :3].astype(np.float64))
             for rec in (source[i] for i in range(8))

@@ -25,7 +25,7 @@ from o2a_jax.data.synthetic.generator import SyntheticPairSource
 from o2a_jax.eval import reports
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
 from o2a_jax.eval.protocols import get_protocol
-from o2a_jax.eval.sources import open_dataset_source, pair_kwargs
+from o2a_jax.eval.sources import open_dataset_source
 from o2a_jax.geometry.symmetry import symmetry_transforms
 from o2a_jax.inference.predictors import oracle_predictor
 from tests.eval_helpers import add_ref, adds_ref, small_experiment
@@ -105,8 +105,8 @@ def test_tless_protocol_reference_rule_records_and_symmetries(tless):
     root, _, _, info = tless
     protocol = get_protocol("tless")
     assert protocol.split == "test_primesense" and protocol.vsd_mesh_dir == "models_cad"
-    kw = pair_kwargs(protocol, crop_size=64)
-    source, models = open_dataset_source(protocol, root, record_kwargs=kw)
+    settings = protocol.record_settings(crop_size=64)
+    source, models = open_dataset_source(protocol, root, settings=settings)
     transforms, count = symmetry_transforms(info, max_sym_disc_step=0.05)
     assert count == 126  # 63 steps of the continuous symmetry x {identity, flip}
     metas = [source.meta(i) for i in range(len(source))]

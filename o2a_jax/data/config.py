@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from o2a_jax.config import ConfigError
-from o2a_jax.data.record import MAX_SYMMETRIES
-from o2a_jax.data.synthetic.config import SyntheticConfig
+from o2a_jax.data.record_settings import RecordSettings
+from o2a_jax.data.synthetic.config import SyntheticConfig, check_symmetry_capacity
 
 READER_NAMES = ("bop", "foundationpose", "real275")
 """Dataset readers (o2a_jax.data.readers registry)."""
@@ -106,15 +106,16 @@ class SourceConfig(SourceSelection):
 
 
 @dataclass(frozen=True)
-class DataConfig(SourceSelection):
-    """Pair source and pair-record settings.
+class DataConfig(SourceSelection, RecordSettings):
+    """Pair source and pair-record settings (the fields of `RecordSettings`, one key each for
+    every source; `record_settings()` gives them alone).
 
     source: "synthetic" (embedded generator, `synthetic` settings), "shards" (shard files under
       `root`, see o2a_jax.data.shards) or a reader name (`READER_NAMES`, dataset under `root`).
     split: the reader's split folder ("test", "train", "real_test"...) or the synthetic split
       ("train" / "heldout").
     crop_*, roc_rule, max_symmetries, max_sym_disc_step, min_*_pixels, depth_outlier_filter:
-      o2a_jax.data.pairs.make_pair_record arguments (docs/evaluation.md §8).
+      the `RecordSettings` of o2a_jax.data.pairs.make_pair_record (docs/evaluation.md §8).
     pairing: BOP reader reference rule: "first_view" (LM / YCB-V: first image per (scene,
       object) is the reference, every view a query), "random_in_scene" (OO3D-9D: a reference
       drawn per query from the same scene folder, fixed by `seed`), "pair_list" (Oryon
@@ -130,20 +131,8 @@ class DataConfig(SourceSelection):
       `max_pairs` pairs (0 = all).
     seed, shuffle, prefetch: loader settings (prefetch = batches queued by the background
       thread).
-    For source "synthetic" the record settings here (crop_size, crop_ratio, crop_mode, roc_rule,
-    max_symmetries, max_sym_disc_step) replace the copies in `synthetic` (`synthetic_config()`),
-    so one key controls each setting for every source.
     """
 
-    crop_size: int = 192
-    crop_ratio: float = 1.2
-    crop_mode: Literal["train", "test"] = "train"
-    roc_rule: Literal["drop", "clip"] = "drop"
-    max_symmetries: int = MAX_SYMMETRIES
-    max_sym_disc_step: float = 0.05
-    min_ref_pixels: int = 1
-    min_query_pixels: int = 50
-    depth_outlier_filter: float | None = None
     sources: tuple[SourceConfig, ...] = ()
     seed: int = 0
     shuffle: bool = True
@@ -156,7 +145,7 @@ class DataConfig(SourceSelection):
 
     def validate(self) -> None:
         """Raise ConfigError naming the first invalid field."""
-        outlier = self.depth_outlier_filter
+        RecordSettings.validate(self)
         _check(
             "DataConfig",
             [
@@ -168,13 +157,6 @@ class DataConfig(SourceSelection):
                 ),
                 ("min_bbox_visib", self.min_bbox_visib >= 0, ">= 0 px"),
                 ("split", bool(self.split), "a non-empty split name"),
-                ("crop_size", self.crop_size >= 8, ">= 8"),
-                ("crop_ratio", self.crop_ratio >= 1.0, ">= 1"),
-                ("max_symmetries", self.max_symmetries >= 1, ">= 1"),
-                ("max_sym_disc_step", 0.0 < self.max_sym_disc_step <= 1.0, "in (0, 1]"),
-                ("min_ref_pixels", self.min_ref_pixels >= 1, ">= 1"),
-                ("min_query_pixels", self.min_query_pixels >= 1, ">= 1"),
-                ("depth_outlier_filter", outlier is None or outlier > 0, "None or > 0 m"),
                 (
                     "pair_list",
                     self.pairing != "pair_list" or bool(self.pair_list),
@@ -195,35 +177,11 @@ class DataConfig(SourceSelection):
         labels = [m.label for m in self.sources]
         if len(set(labels)) != len(labels):
             raise ConfigError(f"DataConfig.sources: member names {labels} repeat; set 'name'")
+        if "synthetic" in (self.source, *(m.source for m in self.sources)):
+            check_symmetry_capacity(self.synthetic, self)
 
     def member(self, index: int) -> DataConfig:
         """This config with `sources[index]`'s selection in place of its own (no members)."""
         chosen = self.sources[index]
         fields = {f.name: getattr(chosen, f.name) for f in dataclasses.fields(SourceSelection)}
         return dataclasses.replace(self, sources=(), **fields)
-
-    def synthetic_config(self) -> SyntheticConfig:
-        """`synthetic` with this config's record settings (see the class doc)."""
-        return dataclasses.replace(
-            self.synthetic,
-            crop_size=self.crop_size,
-            crop_ratio=self.crop_ratio,
-            crop_mode=self.crop_mode,
-            roc_rule=self.roc_rule,
-            max_symmetries=self.max_symmetries,
-            max_sym_disc_step=self.max_sym_disc_step,
-        )
-
-    def pair_kwargs(self) -> dict:
-        """Keyword arguments of `make_pair_record` taken from this config."""
-        return {
-            "crop_size": self.crop_size,
-            "crop_ratio": self.crop_ratio,
-            "crop_mode": self.crop_mode,
-            "roc_rule": self.roc_rule,
-            "max_symmetries": self.max_symmetries,
-            "max_sym_disc_step": self.max_sym_disc_step,
-            "depth_outlier_filter": self.depth_outlier_filter,
-            "min_ref_pixels": self.min_ref_pixels,
-            "min_query_pixels": self.min_query_pixels,
-        }

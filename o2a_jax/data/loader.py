@@ -335,7 +335,7 @@ def open_source(cfg) -> PairSource:
     if cfg.source == "synthetic":
         from .synthetic.generator import SyntheticPairSource
 
-        source = SyntheticPairSource(cfg.synthetic_config(), split=cfg.split)
+        source = SyntheticPairSource(cfg.synthetic, split=cfg.split, settings=cfg)
     elif cfg.source == "shards":
         from .shards import ShardedPairSource, ShardFormatError
 

@@ -25,6 +25,7 @@ box arrays (`CropWindow.apply(origin=...)`). The record equals the full-frame co
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,7 +35,6 @@ import numpy as np
 from o2a_jax.geometry.camera import backproject_depth, validate_depth, validate_intrinsics
 from o2a_jax.geometry.pose import relative_pose
 from o2a_jax.geometry.roc import (
-    ROC_RULES,
     apply_query_roc_rule,
     points_to_roc,
     query_gt_roc,
@@ -43,8 +43,9 @@ from o2a_jax.geometry.roc import (
 from o2a_jax.geometry.symmetry import symmetry_transforms
 
 from . import skips
-from .crop import CROP_MODES, CropJitter, bbox_window, mask_bbox
-from .record import MAX_SYMMETRIES, validate_pair_record
+from .crop import CropJitter, bbox_window, mask_bbox
+from .record import validate_pair_record
+from .record_settings import RECORD_SETTING_NAMES, RecordSettings
 from .skips import SampleSkipped
 
 
@@ -189,43 +190,36 @@ def make_pair_record(
     ref_view: View,
     query_view: View,
     obj: ObjectInfo,
+    settings: RecordSettings | None = None,
     *,
-    crop_size: int = 192,
-    crop_ratio: float = 1.2,
-    crop_mode: str = "train",
-    roc_rule: str = "drop",
-    max_symmetries: int = MAX_SYMMETRIES,
-    max_sym_disc_step: float = 0.05,
-    depth_outlier_filter: float | None = None,
-    min_ref_pixels: int = 1,
-    min_query_pixels: int = 50,
     ref_jitter: CropJitter | None = None,
     query_jitter: CropJitter | None = None,
+    **setting_overrides: Any,
 ) -> dict[str, np.ndarray]:
     """The pair record of (reference, query) views of `obj` (fields: `record.PAIR_FIELDS`).
 
     Args:
       ref_view, query_view: full-resolution views (see `View`).
       obj: the object (id, diameter, symmetry entry).
-      crop_size: output crop side, px. crop_ratio: box enlargement r (1.2 train, 1.5 official
-        test loaders). crop_mode: "train" (clipped window resized) or "test" (zero-padded
-        square canvas).
-      roc_rule: "drop" (training) or "clip" (test) for query ROC outside [0, 1].
-      max_symmetries, max_sym_disc_step: symmetry padding and discretisation (evaluation.md §5).
-      depth_outlier_filter: metres, or None for no filter (official LM / YCB-V: 0.1).
-      min_ref_pixels, min_query_pixels: minimum object pixels (full resolution, after filtering
-        and the ROC rule) below which the pair is skipped.
+      settings: crop, ROC rule, symmetry and pixel-count settings (`RecordSettings`, default
+        its defaults); `setting_overrides` replace some of its fields (e.g. `crop_size=32`).
       ref_jitter, query_jitter: optional crop perturbations (training augmentation).
     Returns:
       The pair record, validated.
     Raises:
       SampleSkipped: too few pixels, degenerate reference cloud, empty crop window.
-      ValueError: inconsistent inputs or settings (names the argument).
+      ValueError: inconsistent inputs or settings (names the argument or the setting).
     """
-    if crop_mode not in CROP_MODES:
-        raise ValueError(f"crop_mode: expected one of {CROP_MODES}, got {crop_mode!r}")
-    if roc_rule not in ROC_RULES:
-        raise ValueError(f"roc_rule: expected one of {ROC_RULES}, got {roc_rule!r}")
+    s = settings if settings is not None else RecordSettings()
+    if setting_overrides:
+        unknown = sorted(set(setting_overrides) - set(RECORD_SETTING_NAMES))
+        if unknown:
+            raise ValueError(f"make_pair_record: unknown settings {unknown}")
+        s = dataclasses.replace(s.record_settings(), **setting_overrides)
+    crop_size, crop_ratio, crop_mode, roc_rule = s.crop_size, s.crop_ratio, s.crop_mode, s.roc_rule
+    max_symmetries, max_sym_disc_step = s.max_symmetries, s.max_sym_disc_step
+    min_ref_pixels, min_query_pixels = s.min_ref_pixels, s.min_query_pixels
+    depth_outlier_filter = s.depth_outlier_filter
     ref_view.check("ref_view")
     query_view.check("query_view")
 

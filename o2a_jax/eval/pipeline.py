@@ -29,7 +29,7 @@ from . import reports, scoring
 from .failures import FailedTarget, check_policy, default_policy
 from .protocols import Protocol, get_protocol
 from .runner import run_pairs
-from .sources import open_dataset_source, pair_kwargs
+from .sources import open_dataset_source
 from .synthetic_source import open_synthetic_source
 
 log = logging.getLogger(__name__)
@@ -95,7 +95,7 @@ def evaluate(
     *,
     config: ExperimentConfig | None = None,
     predictor: Predictor | None = None,
-    synthetic_config=None,
+    synthetic_data=None,
     protocol: Protocol | None = None,
     source=None,
 ) -> dict[str, Any]:
@@ -107,8 +107,9 @@ def evaluate(
         and its synthetic data config defines the held-out set. Default: the checkpoint's.
       predictor: an injected ROC predictor (`predictors.oracle_predictor` in tests); when given,
         no checkpoint is loaded (variables None).
-      synthetic_config: SyntheticConfig of the "synthetic" protocol (default: the checkpoint's
-        training data config, else the generator defaults).
+      synthetic_data: the DataConfig of the "synthetic" protocol (its `synthetic` generator
+        and its crop size and symmetry settings; default: the checkpoint's training data
+        config, else DataConfig()).
       protocol: an explicit protocol (default `get_protocol(request.dataset)`).
       source: an explicit `(PairSource, {obj_id: ObjectModel})` instead of the protocol's
         (tests: sources with injected defects).
@@ -136,7 +137,7 @@ def evaluate(
             predictor = model_predictor(loaded.model)
     experiment = config if config is not None else (loaded.experiment if loaded else None)
     if source is None:
-        source, models, crop_size = _open_source(protocol, request, experiment, synthetic_config)
+        source, models, crop_size = _open_source(protocol, request, experiment, synthetic_data)
     else:
         source, models = source
         crop_size = int(source[0].record["query_rgb"].shape[0]) if len(source) else 0
@@ -205,21 +206,20 @@ def evaluate(
     return summary
 
 
-def _open_source(protocol: Protocol, request: EvalRequest, experiment, synthetic_config):
+def _open_source(protocol: Protocol, request: EvalRequest, experiment, synthetic_data):
     if protocol.name == "synthetic":
-        cfg = synthetic_config
-        if cfg is None and experiment is not None:
-            cfg = experiment.data.synthetic
-        source, models = open_synthetic_source(protocol, cfg)
+        data = synthetic_data
+        if data is None and experiment is not None:
+            data = experiment.data
+        source, models = open_synthetic_source(protocol, data)
         return source, models, source.crop_size
     if not request.data_root:
         raise ValueError(f"--data-root: required for dataset {protocol.name!r}")
     crop = experiment.data.crop_size if experiment is not None else 192
-    kwargs = pair_kwargs(protocol, crop_size=crop)
     source, models = open_dataset_source(
         protocol,
         Path(request.data_root),
-        record_kwargs=kwargs,
+        settings=protocol.record_settings(crop_size=crop),
         all_targets=request.all_targets,
         metrics_mode=request.metrics_mode,
     )

@@ -15,6 +15,9 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
+from ..data.record import MAX_SYMMETRIES
+from ..data.record_settings import RecordSettings
+
 ReferenceRule = Literal["synthetic", "first_view", "first_frame", "pair_list"]
 Metric = Literal["add_01d", "auc_add", "auc_adds", "ar", "nm_cm"]
 
@@ -101,6 +104,29 @@ class Protocol:
     def object_name(self, obj_id: int) -> str:
         """Name of `obj_id` for tables ("obj_000005" style when the protocol has no names)."""
         return self.objects.get(int(obj_id), f"obj_{int(obj_id):06d}")
+
+    def record_settings(
+        self,
+        *,
+        crop_size: int,
+        max_symmetries: int = MAX_SYMMETRIES,
+        max_sym_disc_step: float = 0.05,
+    ) -> RecordSettings:
+        """How this protocol cuts its records at the model's `crop_size`: its crop ratio, crop
+        mode, ROC rule and depth filter; every query and reference with at least one object
+        pixel with valid depth is built, as the official test loaders do (a query too small to
+        solve is then scored as a failure by the runner, not dropped)."""
+        return RecordSettings(
+            crop_size=crop_size,
+            crop_ratio=self.crop_ratio,
+            crop_mode=self.crop_mode,
+            roc_rule=self.roc_rule,
+            max_symmetries=max_symmetries,
+            max_sym_disc_step=max_sym_disc_step,
+            min_ref_pixels=1,
+            min_query_pixels=1,
+            depth_outlier_filter=self.depth_outlier_m,
+        )
 
     def settings(self) -> dict[str, object]:
         """The preprocessing / protocol settings printed in every report."""

@@ -12,7 +12,6 @@ import json
 import logging
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -20,7 +19,7 @@ from ..data.pairs import make_pair_record
 from ..data.readers import BopReader, Real275Reader
 from ..data.readers.obj import read_obj
 from ..data.readers.ply import read_ply
-from ..data.record import MAX_SYMMETRIES
+from ..data.record_settings import RecordSettings
 from ..data.skips import SkipCounter
 from ..metrics.degree_cm import nocs_symmetry
 from ..render.mesh import Mesh
@@ -38,29 +37,6 @@ log = logging.getLogger(__name__)
 
 TARGETS_FILE = "test_targets_bop19.json"
 MISSING_TARGET = "listed_target_without_pair"
-
-
-def pair_kwargs(
-    protocol: Protocol,
-    *,
-    crop_size: int,
-    max_symmetries: int = MAX_SYMMETRIES,
-    max_sym_disc_step: float = 0.05,
-) -> dict[str, Any]:
-    """`make_pair_record` arguments of the protocol's preprocessing. Every query and reference
-    with at least one object pixel with valid depth is built, as the official test loaders
-    do; a query too small to solve is then scored as a failure (`runner`), not dropped."""
-    return {
-        "min_ref_pixels": 1,
-        "min_query_pixels": 1,
-        "crop_size": crop_size,
-        "crop_ratio": protocol.crop_ratio,
-        "crop_mode": protocol.crop_mode,
-        "roc_rule": protocol.roc_rule,
-        "max_symmetries": max_symmetries,
-        "max_sym_disc_step": max_sym_disc_step,
-        "depth_outlier_filter": protocol.depth_outlier_m,
-    }
 
 
 def _scene_number(scene_dir: Path) -> int:
@@ -169,7 +145,7 @@ class BopEvalSource:
             self.reader.view(ref),
             query_view,
             self.reader.object_info(query.obj_id),
-            **self.reader.pair_kwargs,
+            self.reader.settings,
         )
         return EvalPair(self.meta(index), record, query_view)
 
@@ -231,7 +207,7 @@ class Real275EvalSource:
         query_view = self.reader.view(*pair.query, pair.model, pair.class_id)
         ref_view = self.reader.view(*pair.ref, pair.model, pair.class_id)
         info = self.reader.object_info(pair.model)
-        record = make_pair_record(ref_view, query_view, info, **self.reader.pair_kwargs)
+        record = make_pair_record(ref_view, query_view, info, self.reader.settings)
         return EvalPair(self.meta(index), record, query_view)
 
     def object_models(self) -> dict[int, ObjectModel]:
@@ -293,11 +269,12 @@ def open_dataset_source(
     protocol: Protocol,
     data_root: str | Path,
     *,
-    record_kwargs: Mapping[str, Any],
+    settings: RecordSettings,
     all_targets: bool = False,
     metrics_mode: str = "default",
 ):
-    """(source, object models) of a dataset protocol under `data_root`.
+    """(source, object models) of a dataset protocol under `data_root`, its records cut with
+    `settings` (`Protocol.record_settings`).
 
     BOP layouts: when `<data_root>/test_targets_bop19.json` exists the queries are its targets
     (the BOP challenge's test set), unless `all_targets` (every annotated instance). VSD meshes
@@ -308,7 +285,7 @@ def open_dataset_source(
     if not root.is_dir():
         raise FileNotFoundError(f"--data-root: {root} is not a directory ({protocol.title})")
     if protocol.name == "real275":
-        reader = Real275Reader(root, pair_kwargs=record_kwargs)
+        reader = Real275Reader(root, settings=settings)
         source = Real275EvalSource(reader)
     else:
         pairing = "pair_list" if protocol.reference_rule == "pair_list" else "first_view"
@@ -318,7 +295,7 @@ def open_dataset_source(
             pairing=pairing,
             pair_list=_find_pair_list(root) if pairing == "pair_list" else None,
             obj_ids=tuple(protocol.objects),
-            pair_kwargs=record_kwargs,
+            settings=settings,
         )
         target_file = root / TARGETS_FILE
         targets = (

@@ -1,22 +1,22 @@
 """The embedded synthetic generator's held-out objects as an evaluation source.
 
 Pairs come from `SyntheticPairSource(config, "heldout")` (objects never used in training). The
-generated views are re-cropped with the protocol's preprocessing (`sources.pair_kwargs`: crop
-ratio, crop mode, ROC rule "clip" - the GT-dependent "drop" rule is a training-only filter), and
-the full query view is kept as the VSD test depth.
+generated views are re-cropped with the protocol's preprocessing (`Protocol.record_settings` at
+the generator's crop size and symmetry settings: crop ratio, crop mode, ROC rule "clip" - the
+GT-dependent "drop" rule is a training-only filter), and the full query view is kept as the VSD
+test depth.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from ..data.config import DataConfig
 from ..data.pairs import make_pair_record
-from ..data.synthetic.config import SyntheticConfig
 from ..data.synthetic.generator import SyntheticPairSource
 from .protocols import Protocol
 from .runner import EvalPair, PairMeta
 from .scoring import ObjectModel
-from .sources import pair_kwargs
 
 MODEL_POINTS = 1000
 """Surface points per synthetic object for the point metrics (area-uniform, deterministic)."""
@@ -30,13 +30,12 @@ class SyntheticEvalSource:
 
     def __init__(self, generator: SyntheticPairSource, protocol: Protocol) -> None:
         self.generator = generator
-        cfg = generator.config
-        self.crop_size = cfg.crop_size
-        self.record_kwargs = pair_kwargs(
-            protocol,
-            crop_size=cfg.crop_size,
-            max_symmetries=cfg.max_symmetries,
-            max_sym_disc_step=cfg.max_sym_disc_step,
+        made = generator.settings
+        self.crop_size = made.crop_size
+        self.settings = protocol.record_settings(
+            crop_size=made.crop_size,
+            max_symmetries=made.max_symmetries,
+            max_sym_disc_step=made.max_sym_disc_step,
         )
 
     def __len__(self) -> int:
@@ -52,7 +51,7 @@ class SyntheticEvalSource:
         pair = self.generator.generate(index)
         obj_id = int(pair.record["obj_id"])
         record = make_pair_record(
-            pair.ref.view, pair.query.view, self.generator.object_info(obj_id), **self.record_kwargs
+            pair.ref.view, pair.query.view, self.generator.object_info(obj_id), self.settings
         )
         return EvalPair(self.meta(index), record, pair.query.view)
 
@@ -70,10 +69,10 @@ class SyntheticEvalSource:
         return out
 
 
-def open_synthetic_source(protocol: Protocol, config: SyntheticConfig | None):
-    """(source, object models) of the held-out split of `config` (default SyntheticConfig())."""
-    generator = SyntheticPairSource(
-        config if config is not None else SyntheticConfig(), protocol.split
-    )
+def open_synthetic_source(protocol: Protocol, data: DataConfig | None = None):
+    """(source, object models) of the held-out split of `data.synthetic` at `data`'s crop
+    size and symmetry settings (default DataConfig(): SyntheticConfig(), 192 px)."""
+    data = DataConfig() if data is None else data
+    generator = SyntheticPairSource(data.synthetic, protocol.split, settings=data)
     source = SyntheticEvalSource(generator, protocol)
     return source, source.object_models()

@@ -26,6 +26,7 @@ import jax
 import numpy as np
 
 from ..data.pairs import ObjectInfo, View, make_pair_record
+from ..data.record_settings import RecordSettings
 from ..data.skips import SampleSkipped
 from ..geometry.camera import backproject_depth, validate_intrinsics
 from ..geometry.pose import invert_rigid, transform_points
@@ -161,11 +162,11 @@ class PoseEstimator:
             self.variables = inference_variables(variables, model.config)
         else:
             self.variables = jax.device_put(variables)
-        self.record_kwargs = {
-            "crop_size": crop_size, "crop_ratio": crop_ratio, "crop_mode": crop_mode,
-            "roc_rule": "clip", "max_symmetries": 1, "depth_outlier_filter": depth_outlier_filter,
-            "min_ref_pixels": min_pixels, "min_query_pixels": min_pixels,
-        }  # fmt: skip
+        self.settings = RecordSettings(
+            crop_size=crop_size, crop_ratio=crop_ratio, crop_mode=crop_mode, roc_rule="clip",
+            max_symmetries=1, depth_outlier_filter=depth_outlier_filter,
+            min_ref_pixels=min_pixels, min_query_pixels=min_pixels,
+        )  # fmt: skip
         self.batch_size = batch_size
         self._key = jax.random.key(seed)
         self._calls = 0
@@ -219,14 +220,14 @@ class PoseEstimator:
                         reference.view(ref_pose),
                         query.view(gt),
                         ObjectInfo(obj_id=0),
-                        **self.record_kwargs,
+                        self.settings,
                     )
                 )
             except SampleSkipped as err:
                 who = "reference" if err.reason.startswith("ref") else f"queries[{i}]"
                 raise ValueError(
                     f"{who}: cannot be used ({err}); the mask needs at least "
-                    f"{self.record_kwargs['min_query_pixels']} pixels with valid depth"
+                    f"{self.settings.min_query_pixels} pixels with valid depth"
                 ) from err
         return records, ref_pose
 

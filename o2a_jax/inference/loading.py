@@ -30,7 +30,13 @@ from ..convert.checkpoint import (
     load_converted,
     variable_mismatches,
 )
-from ..experiment import CHECKPOINTS_DIR, CONFIG_FILE, ExperimentConfig, load_experiment
+from ..experiment import (
+    CHECKPOINTS_DIR,
+    CONFIG_FILE,
+    ExperimentConfig,
+    experiment_from_dict,
+    load_experiment,
+)
 from ..models import structure
 from ..models.config import ModelConfig
 from ..models.one2any import One2Any
@@ -104,7 +110,7 @@ def _load_workdir(path: Path, model_config: ModelConfig | None) -> LoadedModel:
         saved = restore_variables(path)
     except CheckpointError as err:
         raise FileNotFoundError(str(err)) from err
-    experiment = from_dict(ExperimentConfig, saved.config)
+    experiment = experiment_from_dict(saved.config)
     config = model_config if model_config is not None else experiment.model
     variables = dict(saved.variables)
     _check_against(variables, config, str(saved.directory))

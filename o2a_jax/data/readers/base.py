@@ -8,11 +8,11 @@ indexing the dataset (a broken annotation entry) are counted in `reader.skips`.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
+from ..record_settings import RecordSettings
 from ..skips import SkipCounter
 
 
@@ -25,8 +25,8 @@ class PairReader(ABC):
 
     name = "reader"
 
-    def __init__(self, *, pair_kwargs: Mapping[str, Any] | None, max_pairs: int = 0) -> None:
-        self.pair_kwargs = dict(pair_kwargs or {})
+    def __init__(self, *, settings: RecordSettings | None, max_pairs: int = 0) -> None:
+        self.settings = RecordSettings() if settings is None else settings.record_settings()
         self.max_pairs = max_pairs
         self.skips = SkipCounter()
         self._pairs: list = []
@@ -39,7 +39,7 @@ class PairReader(ABC):
     @staticmethod
     def _common(cfg: Any) -> dict[str, Any]:
         """The keyword arguments every reader takes from a `DataConfig`."""
-        return {"pair_kwargs": cfg.pair_kwargs(), "max_pairs": cfg.max_pairs}
+        return {"settings": cfg.record_settings(), "max_pairs": cfg.max_pairs}
 
     def _finish_index(self) -> None:
         if self.max_pairs:

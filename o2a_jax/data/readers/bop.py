@@ -24,7 +24,7 @@ failed targets); a missing or corrupt image, or a depth / mask of the wrong size
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,6 +33,7 @@ import numpy as np
 
 from .. import skips
 from ..pairs import ObjectInfo, View, make_pair_record
+from ..record_settings import RecordSettings
 from ..skips import SampleSkipped
 from ._io import (
     DatasetLayoutError,
@@ -157,7 +158,7 @@ class BopReader(PairReader):
       single_object_only: keep only frames with one annotated object (OO3D official).
       min_bbox_visib: keep instances whose visible bbox w and h are >= this (OO3D: 50).
       seed: pairing seed ("random_in_scene").
-      pair_kwargs: `make_pair_record` keyword arguments. max_pairs: first N pairs (0 = all).
+      settings: the `RecordSettings` of the records. max_pairs: first N pairs (0 = all).
     """
 
     name = "bop"
@@ -176,10 +177,10 @@ class BopReader(PairReader):
         single_object_only: bool = False,
         min_bbox_visib: int = 0,
         seed: int = 0,
-        pair_kwargs: Mapping[str, Any] | None = None,
+        settings: RecordSettings | None = None,
         max_pairs: int = 0,
     ) -> None:
-        super().__init__(pair_kwargs=pair_kwargs, max_pairs=max_pairs)
+        super().__init__(settings=settings, max_pairs=max_pairs)
         if pairing not in PAIRINGS:
             raise ValueError(f"pairing: expected one of {PAIRINGS}, got {pairing!r}")
         self.root = require_dir(Path(root), "a BOP dataset folder")
@@ -414,7 +415,7 @@ class BopReader(PairReader):
     def _record(self, pair) -> dict[str, np.ndarray]:
         ref, query = self.instances[pair[0]], self.instances[pair[1]]
         return make_pair_record(
-            self.view(ref), self.view(query), self.object_info(query.obj_id), **self.pair_kwargs
+            self.view(ref), self.view(query), self.object_info(query.obj_id), self.settings
         )
 
     def model_points(self, obj_id: int) -> np.ndarray:

@@ -32,6 +32,7 @@ import numpy as np
 
 from .. import skips
 from ..pairs import ObjectInfo, View, make_pair_record
+from ..record_settings import RecordSettings
 from ..skips import SampleSkipped
 from ._io import DatasetLayoutError, check_shape, load_json, read_raw, read_rgb, require_dir
 from .base import PairReader
@@ -124,7 +125,7 @@ class FoundationPoseReader(PairReader):
       root: folder holding `<set>/<scene>/<sub_scene>/states.json` (`split` is ignored: the
         data has no split folders).
       max_occlusion: occlusion-ratio threshold of the filter (official 0.5).
-      pair_kwargs, max_pairs: as `BopReader`.
+      settings, max_pairs: as `BopReader`.
     """
 
     name = "foundationpose"
@@ -138,10 +139,10 @@ class FoundationPoseReader(PairReader):
         root: str | Path,
         *,
         max_occlusion: float = 0.5,
-        pair_kwargs: Mapping[str, Any] | None = None,
+        settings: RecordSettings | None = None,
         max_pairs: int = 0,
     ) -> None:
-        super().__init__(pair_kwargs=pair_kwargs, max_pairs=max_pairs)
+        super().__init__(settings=settings, max_pairs=max_pairs)
         self.root = require_dir(Path(root), "a FoundationPose render folder")
         self.max_occlusion = max_occlusion
         states = sorted(self.root.glob("*/*/*/states.json"))
@@ -236,7 +237,7 @@ class FoundationPoseReader(PairReader):
                 )
         ref = self.view(pair.frame_dir, REF_PRODUCT, pair.name, ob_in_world)
         query = self.view(pair.frame_dir, QUERY_PRODUCT, pair.name, ob_in_world)
-        return make_pair_record(ref, query, ObjectInfo(self._ids[pair.name]), **self.pair_kwargs)
+        return make_pair_record(ref, query, ObjectInfo(self._ids[pair.name]), self.settings)
 
     def model_points(self, obj_id: int) -> np.ndarray:
         raise DatasetLayoutError(

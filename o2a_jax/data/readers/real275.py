@@ -16,10 +16,8 @@ from __future__ import annotations
 
 import logging
 import pickle
-from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -27,6 +25,7 @@ from o2a_jax.geometry.pose import remove_scale
 
 from .. import skips
 from ..pairs import ObjectInfo, View, make_pair_record
+from ..record_settings import RecordSettings
 from ..skips import SampleSkipped
 from ._io import (
     DatasetLayoutError,
@@ -77,7 +76,7 @@ class Real275Reader(PairReader):
     Args:
       root: the Real275 folder. split: `fixed_split/<split>` (e.g. "cross_scene_test").
       pair_list: explicit instance_list.txt (default `fixed_split/<split>/instance_list.txt`).
-      pair_kwargs, max_pairs: as `BopReader`.
+      settings, max_pairs: as `BopReader`.
     """
 
     name = "real275"
@@ -92,10 +91,10 @@ class Real275Reader(PairReader):
         split: str = "cross_scene_test",
         *,
         pair_list: str | Path | None = None,
-        pair_kwargs: Mapping[str, Any] | None = None,
+        settings: RecordSettings | None = None,
         max_pairs: int = 0,
     ) -> None:
-        super().__init__(pair_kwargs=pair_kwargs, max_pairs=max_pairs)
+        super().__init__(settings=settings, max_pairs=max_pairs)
         self.root = require_dir(Path(root), "a Real275 (NOCS) folder")
         self.image_dir = require_dir(self.root / "split" / SUBSET, "NOCS split/real_test/")
         self.gt_dir = require_dir(self.root / "gts" / SUBSET, "NOCS gts/real_test/")
@@ -207,7 +206,7 @@ class Real275Reader(PairReader):
     def _record(self, pair: Real275Pair) -> dict[str, np.ndarray]:
         ref = self.view(*pair.ref, pair.model, pair.class_id)
         query = self.view(*pair.query, pair.model, pair.class_id)
-        return make_pair_record(ref, query, self.object_info(pair.model), **self.pair_kwargs)
+        return make_pair_record(ref, query, self.object_info(pair.model), self.settings)
 
     def model_points(self, obj_id: int) -> np.ndarray:
         if obj_id not in self._points:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from o2a_jax.config import ConfigError
-from o2a_jax.data.record import MAX_SYMMETRIES
+from o2a_jax.data.record_settings import RecordSettings
 
 
 @dataclass(frozen=True)
@@ -54,13 +54,6 @@ class SyntheticConfig:
     occluder_probability: float = 0.5
     # Gaussian depth noise std on valid pixels (m); 0 = exact depth.
     depth_noise_std: float = 0.0
-    # Pair-record settings passed to o2a_jax.data.pairs.make_pair_record.
-    crop_size: int = 192
-    crop_ratio: float = 1.2
-    crop_mode: Literal["train", "test"] = "train"
-    roc_rule: Literal["drop", "clip"] = "drop"
-    max_symmetries: int = MAX_SYMMETRIES
-    max_sym_disc_step: float = 0.05
     # Fraction of objects given a discrete or continuous symmetry.
     symmetric_fraction: float = 0.3
     # Minimum visible object pixels (full frame) a view needs; views are re-drawn until this
@@ -93,10 +86,6 @@ class SyntheticConfig:
             ("num_distractors", self.num_distractors >= 0, ">= 0"),
             ("occluder_probability", 0.0 <= self.occluder_probability <= 1.0, "in [0, 1]"),
             ("depth_noise_std", self.depth_noise_std >= 0.0, ">= 0"),
-            ("crop_size", self.crop_size >= 8, ">= 8"),
-            ("crop_ratio", self.crop_ratio >= 1.0, ">= 1"),
-            ("max_symmetries", self.max_symmetries >= 1, ">= 1"),
-            ("max_sym_disc_step", 0.0 < self.max_sym_disc_step <= 1.0, "in (0, 1]"),
             ("symmetric_fraction", 0.0 <= self.symmetric_fraction <= 1.0, "in [0, 1]"),
             ("min_visible_pixels", self.min_visible_pixels >= 1, ">= 1"),
             ("max_view_retries", self.max_view_retries >= 1, ">= 1"),
@@ -110,13 +99,6 @@ class SyntheticConfig:
         if bad:
             raise ConfigError(
                 f"SyntheticConfig.heldout_ids: {bad} outside 1..num_objects={self.num_objects}"
-            )
-        n_continuous = math.ceil(math.pi / self.max_sym_disc_step)
-        if self.symmetric_fraction > 0 and n_continuous > self.max_symmetries:
-            raise ConfigError(
-                f"SyntheticConfig.max_symmetries: {self.max_symmetries} < {n_continuous}, the "
-                f"transforms of one continuous symmetry at max_sym_disc_step "
-                f"{self.max_sym_disc_step} (or set symmetric_fraction = 0)"
             )
         if len(set(self.heldout_ids)) >= self.num_objects:
             raise ConfigError("SyntheticConfig.heldout_ids: leaves no training object")
@@ -135,3 +117,15 @@ class SyntheticConfig:
         if split == "heldout":
             return tuple(i for i in ids if i in held)
         return tuple(i for i in ids if i not in held)
+
+
+def check_symmetry_capacity(config: SyntheticConfig, settings: RecordSettings) -> None:
+    """Raise ConfigError when the record's symmetry padding cannot hold the transforms of one
+    continuous symmetry at its discretisation step and the generator makes symmetric objects."""
+    n_continuous = math.ceil(math.pi / settings.max_sym_disc_step)
+    if config.symmetric_fraction > 0 and n_continuous > settings.max_symmetries:
+        raise ConfigError(
+            f"{type(settings).__name__}.max_symmetries: {settings.max_symmetries} < "
+            f"{n_continuous}, the transforms of one continuous symmetry at max_sym_disc_step "
+            f"{settings.max_sym_disc_step} (or set SyntheticConfig.symmetric_fraction = 0)"
+        )

@@ -23,12 +23,13 @@ import numpy as np
 
 from o2a_jax.data import skips
 from o2a_jax.data.pairs import ObjectInfo, make_pair_record
+from o2a_jax.data.record_settings import RecordSettings
 from o2a_jax.data.skips import SampleSkipped
 from o2a_jax.render.base import Renderer
 from o2a_jax.render.mesh import Mesh
 from o2a_jax.render.rasterizer import NumpyRasterizer
 
-from .config import SyntheticConfig
+from .config import SyntheticConfig, check_symmetry_capacity
 from .objects import SyntheticObject, make_object
 from .scenes import (
     RenderedView,
@@ -63,19 +64,29 @@ class SyntheticPairSource:
     Args:
       config: generator settings.
       split: "train" or "heldout" (disjoint object sets).
+      settings: how the records are cut from the rendered views (`RecordSettings`, default its
+        defaults; training passes the data config's).
       renderer: any `o2a_jax.render.base.Renderer` (default: the numpy CPU rasteriser).
     Objects (with their `ObjectInfo`), clutter meshes and background textures are built on first
     use and cached.
     """
 
     def __init__(
-        self, config: SyntheticConfig, split: str = "train", renderer: Renderer | None = None
+        self,
+        config: SyntheticConfig,
+        split: str = "train",
+        *,
+        settings: RecordSettings | None = None,
+        renderer: Renderer | None = None,
     ) -> None:
         if not isinstance(config, SyntheticConfig):
             raise ValueError(f"config: expected a SyntheticConfig, got {type(config).__name__}")
         if split not in SPLITS:
             raise ValueError(f"split: expected one of {tuple(SPLITS)}, got {split!r}")
+        settings = RecordSettings() if settings is None else settings.record_settings()
+        check_symmetry_capacity(config, settings)
         self.config = config
+        self.settings = settings
         self.split = split
         self.object_ids: tuple[int, ...] = config.split_ids(split)
         self.renderer: Renderer = renderer if renderer is not None else NumpyRasterizer()
@@ -184,17 +195,7 @@ class SyntheticPairSource:
                 last_reason = f"visible pixels ref {n_ref}, query {n_query}"
                 continue
             try:
-                record = make_pair_record(
-                    ref.view,
-                    query.view,
-                    info,
-                    crop_size=cfg.crop_size,
-                    crop_ratio=cfg.crop_ratio,
-                    crop_mode=cfg.crop_mode,
-                    roc_rule=cfg.roc_rule,
-                    max_symmetries=cfg.max_symmetries,
-                    max_sym_disc_step=cfg.max_sym_disc_step,
-                )
+                record = make_pair_record(ref.view, query.view, info, self.settings)
             except SampleSkipped as err:
                 last_reason = str(err)
                 continue
