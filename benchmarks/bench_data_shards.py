@@ -53,8 +53,9 @@ import numpy as np
 
 from o2a_jax.data import shards
 from o2a_jax.data.config import DataConfig
-from o2a_jax.data.loader import loader_from_config, open_source
+from o2a_jax.data.loader import loader_from_config
 from o2a_jax.data.record import PAIR_FIELDS
+from o2a_jax.data.source_factory import open_source
 from o2a_jax.experiment import load_experiment
 
 GROUP_SIZE_NOTE = (

@@ -61,8 +61,8 @@ import common  # noqa: E402
 
 from o2a_jax import host_memory  # noqa: E402
 from o2a_jax.config import add_override_flag, apply_overrides  # noqa: E402
-from o2a_jax.data.loader import open_source  # noqa: E402
 from o2a_jax.data.record import stack_records  # noqa: E402
+from o2a_jax.data.source_factory import open_source  # noqa: E402
 from o2a_jax.experiment import load_experiment  # noqa: E402
 from o2a_jax.geometry.ransac import batched_ransac_umeyama  # noqa: E402
 from o2a_jax.geometry.roc import roc_to_points  # noqa: E402

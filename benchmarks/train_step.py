@@ -76,8 +76,8 @@ def worker_throughput(spec: dict) -> dict:
     """Compiled-step throughput on one fixed batch, then with the loader (data-wait share)."""
     cfg = _config(spec["config"], spec.get("overrides", []))
     jax, mesh, init, step, abstract, shardings = _setup(cfg)
-    from o2a_jax.data.loader import open_source
     from o2a_jax.data.shards import ShardedPairSource, write_shards
+    from o2a_jax.data.source_factory import open_source
     from o2a_jax.train import sharding
     from o2a_jax.train.loop import make_loader
     from o2a_jax.train.step import compile_step

@@ -89,7 +89,7 @@ def main() -> int:
 
     from configs.tiny import get_config
     from o2a_jax.config import apply_overrides
-    from o2a_jax.data.loader import open_source
+    from o2a_jax.data.source_factory import open_source
     from o2a_jax.train import sharding
     from o2a_jax.train.loop import train
 

@@ -17,8 +17,9 @@ from test_readers import _write_bop, _write_fp
 from o2a_jax.config import ConfigError, apply_overrides
 from o2a_jax.data.combined import CombinedSource
 from o2a_jax.data.config import DataConfig
-from o2a_jax.data.loader import PairLoader, open_source
+from o2a_jax.data.loader import PairLoader
 from o2a_jax.data.skips import SampleSkipped, SkipCounter
+from o2a_jax.data.source_factory import open_source
 
 RECORD = ["crop_size=16", "max_symmetries=64", "roc_rule=clip", "min_query_pixels=10"]
 
@@ -34,7 +35,7 @@ def test_members_concatenate_in_order_with_counts_in_the_log(tmp_path, caplog):
         f' {{"source": "foundationpose", "root": "{fp}", "name": "gso"}}]'
     )
     cfg = _config(tmp_path, members)
-    with caplog.at_level(logging.INFO, logger="o2a_jax.data.loader"):
+    with caplog.at_level(logging.INFO, logger="o2a_jax.data.source_factory"):
         combined = open_source(cfg)
     alone = [open_source(cfg.member(i)) for i in range(2)]
     assert isinstance(combined, CombinedSource)

@@ -19,7 +19,7 @@ from tree_asserts import assert_trees_close
 
 from configs.tiny import get_config
 from o2a_jax.config import apply_overrides
-from o2a_jax.data.loader import open_source
+from o2a_jax.data.source_factory import open_source
 from o2a_jax.models.inputs import model_inputs
 from o2a_jax.train import sharding
 from o2a_jax.train.config import TrainConfig

@@ -303,59 +303,6 @@ class PairLoader(Iterator[Record]):
         return self._skips.as_dict()
 
 
-class _Head:
-    """The first `count` pairs of a source."""
-
-    def __init__(self, source: PairSource, count: int) -> None:
-        self.source, self.count = source, min(count, len(source))
-        self.skips = getattr(source, "skips", None)
-
-    def __len__(self) -> int:
-        return self.count
-
-    def __getitem__(self, index: int) -> Record:
-        if not 0 <= index < self.count:
-            raise IndexError(f"index {index} out of range [0, {self.count})")
-        return self.source[index]
-
-
-def open_source(cfg) -> PairSource:
-    """The pair source a `DataConfig` names: synthetic generator, shard folder, reader, or the
-    concatenation of `cfg.sources` (o2a_jax.data.combined). Logs the pairs per member (per
-    shard prefix for a shard folder)."""
-    if cfg.sources:
-        from .combined import CombinedSource
-
-        members = [
-            (member.label, open_source(cfg.member(i))) for i, member in enumerate(cfg.sources)
-        ]
-        combined = CombinedSource(members)
-        log.info(combined.summary())
-        return combined
-    if cfg.source == "synthetic":
-        from .synthetic.generator import SyntheticPairSource
-
-        source = SyntheticPairSource(cfg.synthetic, split=cfg.split, settings=cfg)
-    elif cfg.source == "shards":
-        from .shards import ShardedPairSource, ShardFormatError
-
-        source = ShardedPairSource(cfg.root)
-        log.info(
-            "shards in %s: %s", cfg.root, ", ".join(f"{k} {v}" for k, v in source.counts.items())
-        )
-        if (source.crop_size, source.max_symmetries) != (cfg.crop_size, cfg.max_symmetries):
-            raise ShardFormatError(
-                f"{cfg.root}: shards hold crop_size {source.crop_size} / max_symmetries "
-                f"{source.max_symmetries}, the config expects {cfg.crop_size} / "
-                f"{cfg.max_symmetries}"
-            )
-    else:
-        from .readers import open_reader
-
-        return open_reader(cfg)  # applies cfg.max_pairs itself
-    return _Head(source, cfg.max_pairs) if cfg.max_pairs else source
-
-
 def loader_from_config(
     cfg, source: PairSource, *, global_batch_size: int, process_index: int = 0,
     process_count: int = 1, num_epochs: int | None = None, workers: int = 1,

@@ -15,9 +15,9 @@ from pathlib import Path
 
 from ..config import ConfigError, apply_overrides, to_dict
 from .config import DataConfig
-from .loader import open_source
 from .readers import DatasetLayoutError
 from .shards import RGB_CODECS, ShardFormatError, write_shards
+from .source_factory import open_source
 
 
 def _main(argv: Sequence[str] | None = None) -> int:

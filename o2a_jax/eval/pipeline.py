@@ -111,7 +111,7 @@ def evaluate(
         and its crop size and symmetry settings; default: the checkpoint's training data
         config, else DataConfig()).
       protocol: an explicit protocol (default `get_protocol(request.dataset)`).
-      source: an explicit `(PairSource, {obj_id: ObjectModel})` instead of the protocol's
+      source: an explicit `(EvalPairSource, {obj_id: ObjectModel})` instead of the protocol's
         (tests: sources with injected defects).
     Returns:
       The summary dict (also in results.json), with "files" listing the written paths.

@@ -62,7 +62,7 @@ class EvalPair:
     query_view: View | None = None
 
 
-class PairSource(Protocol):
+class EvalPairSource(Protocol):
     """Random-access evaluation pairs; `source[i]` may raise `SampleSkipped`, `meta(i)` gives
     pair i's ids without reading its files (to count a skipped pair against its object)."""
 
@@ -128,7 +128,7 @@ def _batch_for_device(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def run_pairs(
-    source: PairSource,
+    source: EvalPairSource,
     step,
     variables,
     *,
@@ -143,7 +143,7 @@ def run_pairs(
     """Run `step` (from `make_pose_step`) over `source` in fixed-size batches.
 
     Args:
-      source: random-access pairs (`PairSource`).
+      source: random-access pairs (`EvalPairSource`).
       step: the jitted per-batch function; called as `step(variables, batch, key)`.
       variables: model variables pytree (or None for the oracle).
       batch_size: pairs per jitted call (the last batch is padded).

@@ -1,4 +1,4 @@
-"""Evaluation pair sources per protocol: the data readers wrapped as `runner.PairSource`.
+"""Evaluation pair sources per protocol: the data readers wrapped as `runner.EvalPairSource`.
 
 Each `open_source(protocol, data_root, ...)` returns `(source, models)`: a random-access source
 of `runner.EvalPair` (ids, pair record, full query view for VSD) and `scoring.ObjectModel` per

@@ -25,7 +25,8 @@ from jax.experimental import multihost_utils
 
 from o2a_jax.checkpoint import Checkpointer, run_tree
 from o2a_jax.config import to_dict
-from o2a_jax.data.loader import PairLoader, loader_from_config, open_source
+from o2a_jax.data.loader import PairLoader, loader_from_config
+from o2a_jax.data.source_factory import open_source
 from o2a_jax.experiment import ExperimentConfig, WorkDir
 from o2a_jax.train import sharding
 from o2a_jax.train.setup import setup
