@@ -82,12 +82,15 @@ def test_explicit_cpu_tuned_is_kept_on_tpu_and_replaces_native_convolutions(v5e_
 
 
 def _small_config():
-    """`tiny` with one UNet attention level: every module type, a short TPU compile."""
+    """`tiny` with one UNet attention level and 4 symmetry slots: every module type, a short
+    TPU compile (the generator then makes no symmetric objects: 4 slots cannot hold a
+    continuous symmetry; only the shapes are used here)."""
     cfg = load_experiment("tiny")[1]
+    synthetic = dataclasses.replace(cfg.data.synthetic, symmetric_fraction=0.0)
     return dataclasses.replace(
         cfg,
         model=cfg.model.replace(unet_attention_resolutions=(4,)),
-        data=dataclasses.replace(cfg.data, max_symmetries=4),
+        data=dataclasses.replace(cfg.data, max_symmetries=4, synthetic=synthetic),
     )
 
 
