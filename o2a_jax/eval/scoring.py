@@ -88,14 +88,16 @@ def score_outcomes(
         raise ValueError(f"models: no ObjectModel for object ids {missing}")
     for obj_id, idx in by_obj.items():
         model = models[obj_id]
-        failed = [i for i in idx if not outcomes[i].valid and unscorable == "failure"]
+        failed, scorable = [], []
+        for i in idx:
+            (failed if not outcomes[i].valid and unscorable == "failure" else scorable).append(i)
+        idx = scorable
         for i in failed:  # no metric is computed for them (no VSD render)
             o = outcomes[i]
             target = FailedTarget(o.meta, SOLVER_FAILED, f"{o.num_points} points", o.index)
             results[i] = _failure_row(
                 target, models, protocol, mode, renderer, extra=_pose_fields(o)
             )
-        idx = [i for i in idx if i not in set(failed)]
         if not idx:
             continue
         group = [outcomes[i] for i in idx]
