@@ -2,7 +2,7 @@
 
 `make_pair_record` (o2a_jax.data.pairs) reads these nine settings; training takes them from the
 data config (`DataConfig` derives from this class, so each is one `data.*` key for every
-source), evaluation from its protocol (`Protocol.record_settings`), the inference API from its
+source), evaluation from its protocol (`EvalProtocol.record_settings`), the inference API from its
 arguments. Nothing else spells them out.
 """
 

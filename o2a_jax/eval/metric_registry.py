@@ -1,7 +1,7 @@
 """The evaluation metrics by name: what each computes per pair, its values for a target without
 a pose, and its columns in the summary table.
 
-A protocol names its metrics (`Protocol.metrics`, keys of `METRICS`). `scoring` computes, one
+A protocol names its metrics (`EvalProtocol.metrics`, keys of `METRICS`). `scoring` computes, one
 object's pairs at a time, the per-pair fields of every metric in `ROW_METRICS` (every results
 row carries them, whatever the protocol) and of the protocol's own; a failed target gets each of
 those metrics' failure values; the summary table takes the columns of the protocol's metrics in
@@ -31,7 +31,7 @@ class ObjectPairs:
 
     outcomes: the runner's `PairOutcome`s; est, gt: estimated and ground-truth object -> query
     camera poses (N, 4, 4), metres; model: the object's `scoring.ObjectModel`; protocol: the
-    `Protocol`; mode: the metric mode; renderer: renders model depth for VSD (None: no VSD).
+    `EvalProtocol`; mode: the metric mode; renderer: renders model depth for VSD (None: no VSD).
     """
 
     outcomes: Sequence[Any]

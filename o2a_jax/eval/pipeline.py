@@ -27,7 +27,7 @@ from ..metrics.mode import check_mode
 from ..render.rasterizer import NumpyRasterizer
 from . import reports, scoring
 from .failures import FailedTarget, check_policy, default_policy
-from .protocols import Protocol, get_protocol
+from .protocols import EvalProtocol, get_protocol
 from .runner import run_pairs
 from .sources import open_dataset_source
 from .synthetic_source import open_synthetic_source
@@ -96,7 +96,7 @@ def evaluate(
     config: ExperimentConfig | None = None,
     predictor: Predictor | None = None,
     synthetic_data=None,
-    protocol: Protocol | None = None,
+    protocol: EvalProtocol | None = None,
     source=None,
 ) -> dict[str, Any]:
     """Run one evaluation and write every report into `request.workdir`.
@@ -206,7 +206,7 @@ def evaluate(
     return summary
 
 
-def _open_source(protocol: Protocol, request: EvalRequest, experiment, synthetic_data):
+def _open_source(protocol: EvalProtocol, request: EvalRequest, experiment, synthetic_data):
     if protocol.name == "synthetic":
         data = synthetic_data
         if data is None and experiment is not None:

@@ -1,6 +1,6 @@
 """Evaluation protocols: which pairs are scored, how they are preprocessed, which metrics count.
 
-One frozen `Protocol` per benchmark of the paper (docs/evaluation.md §7) plus the embedded synthetic
+One frozen `EvalProtocol` per benchmark of the paper (docs/evaluation.md §7) plus the embedded synthetic
 held-out set. Preprocessing settings that differ between the training loader and the official
 test loaders (crop enlargement 1.2 vs 1.5, zero padding, ROC out-of-range rule, depth outlier
 filter, which intrinsics back-project the query) are fields whose defaults are the official test
@@ -49,7 +49,7 @@ YCBV_GROUPS: dict[str, tuple[int, ...]] = {
 
 
 @dataclass(frozen=True)
-class Protocol:
+class EvalProtocol:
     """Settings of one evaluation protocol.
 
     name: the `--dataset` value.
@@ -142,10 +142,10 @@ _OFFICIAL_LOADER_NOTE = (
     "(training uses 1.2 without padding)"
 )
 
-PROTOCOLS: dict[str, Protocol] = {
+PROTOCOLS: dict[str, EvalProtocol] = {
     p.name: p
     for p in (
-        Protocol(
+        EvalProtocol(
             name="synthetic",
             title="Synthetic held-out objects (embedded generator)",
             reference_rule="synthetic",
@@ -161,7 +161,7 @@ PROTOCOLS: dict[str, Protocol] = {
                 "not a paper benchmark: no paper numbers",
             ),
         ),
-        Protocol(
+        EvalProtocol(
             name="linemod",
             title="LINEMOD, first view as reference (paper Table: large view variations)",
             reference_rule="first_view",
@@ -171,7 +171,7 @@ PROTOCOLS: dict[str, Protocol] = {
             paper_table="linemod",
             notes=(_OFFICIAL_LOADER_NOTE, "BOP lm test split; record which image set is used"),
         ),
-        Protocol(
+        EvalProtocol(
             name="lmo",
             title="LINEMOD-Occlusion, first occurrence as reference",
             reference_rule="first_view",
@@ -180,7 +180,7 @@ PROTOCOLS: dict[str, Protocol] = {
             objects=LMO_OBJECTS,
             notes=(_OFFICIAL_LOADER_NOTE, "the paper reports no LM-O table"),
         ),
-        Protocol(
+        EvalProtocol(
             name="ycbv",
             title="YCB-Video, first frame as reference (paper Table: occluded YCB-Video)",
             reference_rule="first_frame",
@@ -195,7 +195,7 @@ PROTOCOLS: dict[str, Protocol] = {
                 "the AUC pooled over all samples",
             ),
         ),
-        Protocol(
+        EvalProtocol(
             name="ycbv_tracking",
             title="YCB-Video tracking, first frame held as reference (paper Table: tracking)",
             reference_rule="first_frame",
@@ -210,7 +210,7 @@ PROTOCOLS: dict[str, Protocol] = {
                 "reference encoded once per sequence; every frame estimated independently",
             ),
         ),
-        Protocol(
+        EvalProtocol(
             name="tless",
             title="T-LESS (BOP test_primesense), first view as reference",
             reference_rule="first_view",
@@ -228,7 +228,7 @@ PROTOCOLS: dict[str, Protocol] = {
                 "discrete symmetry (126 transforms at the official step 0.05)",
             ),
         ),
-        Protocol(
+        EvalProtocol(
             name="real275",
             title="Real275, Oryon 2000 reference-query pairs (paper Table: Real275)",
             reference_rule="pair_list",
@@ -242,7 +242,7 @@ PROTOCOLS: dict[str, Protocol] = {
                 "NOCS meshes (obj_models/real_test/<name>.obj); paper mean = over the pairs",
             ),
         ),
-        Protocol(
+        EvalProtocol(
             name="tyol",
             title="Toyota-Light, Oryon 2000 reference-query pairs (paper Table: Toyota-Light)",
             reference_rule="pair_list",
@@ -266,7 +266,7 @@ def known_protocols() -> tuple[str, ...]:
     return tuple(PROTOCOLS)
 
 
-def get_protocol(name: str, **overrides) -> Protocol:
+def get_protocol(name: str, **overrides) -> EvalProtocol:
     """The protocol called `name`, with optional field overrides (e.g. crop_ratio=1.2).
 
     Raises ValueError listing the known names for an unknown `name`, and naming the field for an
@@ -275,7 +275,7 @@ def get_protocol(name: str, **overrides) -> Protocol:
     if name not in PROTOCOLS:
         raise ValueError(f"unknown dataset {name!r}; known datasets: {', '.join(PROTOCOLS)}")
     protocol = PROTOCOLS[name]
-    fields = {f.name for f in dataclasses.fields(Protocol)}
+    fields = {f.name for f in dataclasses.fields(EvalProtocol)}
     unknown = sorted(set(overrides) - fields)
     if unknown:
         raise ValueError(f"protocol overrides: unknown field(s) {unknown}; known: {sorted(fields)}")

@@ -26,7 +26,7 @@ from ..inference import drawing
 from ..metrics import curves
 from ..metrics.tables import MetricsTable
 from .paper_numbers import paper_value
-from .protocols import Protocol
+from .protocols import EvalProtocol
 from .runner import PairOutcome
 from .scoring import AR_WITHOUT_VSD_NOTE, PAPER_METRIC, ObjectModel, ar_without_vsd
 
@@ -131,7 +131,7 @@ PAPER_COMPARISON_NOTE = {
 }
 
 
-def paper_layout_markdown(table: MetricsTable, protocol: Protocol) -> str:
+def paper_layout_markdown(table: MetricsTable, protocol: EvalProtocol) -> str:
     """The table in the paper's layout, with the paper's One2Any numbers beside ours.
 
     LINEMOD: objects as columns (ours and paper rows); YCB-V: category rows + mean (ours =
@@ -202,7 +202,7 @@ def paper_layout_markdown(table: MetricsTable, protocol: Protocol) -> str:
     return "The paper reports no table for this protocol; see the per-object table below.\n"
 
 
-def markdown_report(summary: Mapping[str, Any], table: MetricsTable, protocol: Protocol) -> str:
+def markdown_report(summary: Mapping[str, Any], table: MetricsTable, protocol: EvalProtocol) -> str:
     """The whole report.md text."""
     lines = [
         f"# Evaluation: {protocol.title}",
@@ -332,7 +332,7 @@ def write_reports(
     results: Sequence[Mapping[str, Any]],
     outcomes: Sequence[PairOutcome],
     models: Mapping[int, ObjectModel],
-    protocol: Protocol,
+    protocol: EvalProtocol,
     num_overlays: int = 6,
 ) -> dict[str, Path]:
     """Write every output file into `out_dir` (created); returns {name: path}."""

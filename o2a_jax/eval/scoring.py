@@ -29,7 +29,7 @@ from ..render.base import Renderer
 from ..render.mesh import Mesh
 from .failures import SOLVER_FAILED, FailedTarget, check_policy, counts_by_reason, failure_row
 from .metric_registry import METRICS, ObjectPairs, row_metrics
-from .protocols import Protocol
+from .protocols import EvalProtocol
 from .runner import PairOutcome
 
 
@@ -59,7 +59,7 @@ class ObjectModel:
 def score_outcomes(
     outcomes: Sequence[PairOutcome],
     models: Mapping[int, ObjectModel],
-    protocol: Protocol,
+    protocol: EvalProtocol,
     *,
     mode: MetricsMode = "default",
     renderer: Renderer | None = None,
@@ -163,7 +163,7 @@ def _failure_row(target, models, protocol, mode, renderer, extra=None) -> dict[s
 def failure_results(
     targets: Sequence[FailedTarget],
     models: Mapping[int, ObjectModel],
-    protocol: Protocol,
+    protocol: EvalProtocol,
     *,
     mode: MetricsMode = "default",
     renderer: Renderer | None = None,
@@ -174,7 +174,7 @@ def failure_results(
     return [_failure_row(t, models, protocol, mode, renderer) for t in targets]
 
 
-def table_columns(protocol: Protocol, mode: MetricsMode, results: Sequence[Mapping]) -> list:
+def table_columns(protocol: EvalProtocol, mode: MetricsMode, results: Sequence[Mapping]) -> list:
     """The columns of the protocol's table: each of its metrics' (`metric_registry`), in its
     order."""
     return [c for name in protocol.metrics for c in METRICS[name].columns(mode, results)]
@@ -185,7 +185,7 @@ PAPER_METRIC = {"ADD(S)-0.1d": "add_01d", "ADD-S AUC": "auc_adds", "ADD AUC": "a
 
 
 def summary_table(
-    results: Sequence[Mapping[str, Any]], protocol: Protocol, mode: MetricsMode
+    results: Sequence[Mapping[str, Any]], protocol: EvalProtocol, mode: MetricsMode
 ) -> MetricsTable:
     """The per-object table with group, mean and (AUC protocols) pooled rows."""
     groups = None
@@ -215,7 +215,7 @@ AR_WITHOUT_VSD_NOTE = (
 )
 
 
-def ar_without_vsd(protocol: Protocol, columns: Sequence[Column]) -> bool:
+def ar_without_vsd(protocol: EvalProtocol, columns: Sequence[Column]) -> bool:
     """The protocol reports AR but the table has no AR_VSD column."""
     names = {c.name for c in columns}
     return "ar" in protocol.metrics and "AR_VSD" not in names
@@ -223,7 +223,7 @@ def ar_without_vsd(protocol: Protocol, columns: Sequence[Column]) -> bool:
 
 def summarize(
     results: Sequence[Mapping[str, Any]],
-    protocol: Protocol,
+    protocol: EvalProtocol,
     mode: MetricsMode,
     *,
     unscorable: str = "failure",

@@ -1,9 +1,9 @@
-"""Evaluation pair sources per protocol: the data readers wrapped as `runner.EvalPairSource`.
+"""Evaluation pair sources per protocol: the data readers wrapped as `ViewEvalSource`s.
 
-Each `open_source(protocol, data_root, ...)` returns `(source, models)`: a random-access source
-of `runner.EvalPair` (ids, pair record, full query view for VSD) and `scoring.ObjectModel` per
-object id (model points, diameter, models_info, mesh). Records are built by
-`o2a_jax.data.pairs.make_pair_record` with the protocol's preprocessing settings.
+`open_dataset_source(protocol, data_root, ...)` returns `(source, models)`: a random-access
+source of `runner.EvalPair` (ids, pair record, full query view for VSD) and `scoring.ObjectModel`
+per object id (model points, diameter, models_info, mesh). The readers are built with the
+protocol's preprocessing settings, which cut their records.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data.pairs import make_pair_record
 from ..data.readers import BopReader, Real275Reader
 from ..data.readers.obj import read_obj
 from ..data.readers.ply import read_ply
@@ -24,13 +23,14 @@ from ..data.skips import SkipCounter
 from ..metrics.degree_cm import nocs_symmetry
 from ..render.mesh import Mesh
 from .failures import INDEX_PREFIX, FailedTarget
-from .protocols import Protocol
-from .runner import EvalPair, PairMeta
+from .protocols import EvalProtocol
+from .runner import PairMeta
 from .scoring import ObjectModel
+from .view_eval_source import ViewEvalSource
 
 MESH_DIR = "models"
-"""Default BOP folder with the meshes rendered for VSD (`Protocol.vsd_mesh_dir`; models_eval
-holds the resampled points); the official evaluator renders `Protocol.official_vsd_mesh_dir`
+"""Default BOP folder with the meshes rendered for VSD (`EvalProtocol.vsd_mesh_dir`; models_eval
+holds the resampled points); the official evaluator renders `EvalProtocol.official_vsd_mesh_dir`
 instead in official mode."""
 
 log = logging.getLogger(__name__)
@@ -44,7 +44,7 @@ def _scene_number(scene_dir: Path) -> int:
     return int(digits) if digits else 0
 
 
-class BopEvalSource:
+class BopEvalSource(ViewEvalSource):
     """A `BopReader` (LM, LM-O, YCB-V, TYO-L) as an evaluation source.
 
     The query view is read once and used both for the record and as VSD test depth.
@@ -65,14 +65,18 @@ class BopEvalSource:
         pair_list: bool = False,
         mesh_dir: str = MESH_DIR,
     ) -> None:
+        super().__init__(
+            reader,
+            reader.settings,
+            [
+                i for i in range(len(reader))
+                if reference_query or reader.pair_instances(i)[0] != reader.pair_instances(i)[1]
+            ],
+        )  # fmt: skip
         self.reader = reader
         self.tracking = tracking
         self.mesh_dir = mesh_dir
         self.skips = SkipCounter({**reader.skips.as_dict()})
-        self.indices = [
-            i for i in range(len(reader))
-            if reference_query or reader.pair_instances(i)[0] != reader.pair_instances(i)[1]
-        ]  # fmt: skip
         dropped = reader.dropped_pairs if pair_list else reader.dropped
         self.failed_targets = [
             FailedTarget(
@@ -122,9 +126,6 @@ class BopEvalSource:
             )
         return kept
 
-    def __len__(self) -> int:
-        return len(self.indices)
-
     def meta(self, index: int) -> PairMeta:
         """The ids of pair `index` (no file is read)."""
         ref, query = self.reader.pair_instances(self.indices[index])
@@ -137,17 +138,6 @@ class BopEvalSource:
             ref_im_id=ref.im_id,
             sequence=sequence,
         )
-
-    def __getitem__(self, index: int) -> EvalPair:
-        ref, query = self.reader.pair_instances(self.indices[index])
-        query_view = self.reader.view(query)
-        record = make_pair_record(
-            self.reader.view(ref),
-            query_view,
-            self.reader.object_info(query.obj_id),
-            self.reader.settings,
-        )
-        return EvalPair(self.meta(index), record, query_view)
 
     def object_models(self) -> dict[int, ObjectModel]:
         """Model points (models_eval), diameters, symmetries and meshes (`mesh_dir`) per
@@ -180,20 +170,18 @@ def _bop_mesh(path: Path) -> Mesh | None:
     return Mesh(vertices=np.asarray(ply.vertices, np.float64) / 1000.0, faces=faces)
 
 
-class Real275EvalSource:
+class Real275EvalSource(ViewEvalSource):
     """The Oryon Real275 pair list as an evaluation source; VSD renders the NOCS mesh
     `obj_models/real_test/<name>.obj` (metres) where it exists (else AR is labelled as
     computed without VSD)."""
 
     def __init__(self, reader: Real275Reader) -> None:
+        super().__init__(reader, reader.settings)
         self.reader = reader
-
-    def __len__(self) -> int:
-        return len(self.reader)
 
     def meta(self, index: int) -> PairMeta:
         """The ids of pair `index`."""
-        pair = self.reader.pair(index)
+        pair = self.reader.pair(self.indices[index])
         return PairMeta(
             scene_id=pair.query[0],
             im_id=pair.query[1],
@@ -201,14 +189,6 @@ class Real275EvalSource:
             ref_scene_id=pair.ref[0],
             ref_im_id=pair.ref[1],
         )
-
-    def __getitem__(self, index: int) -> EvalPair:
-        pair = self.reader.pair(index)
-        query_view = self.reader.view(*pair.query, pair.model, pair.class_id)
-        ref_view = self.reader.view(*pair.ref, pair.model, pair.class_id)
-        info = self.reader.object_info(pair.model)
-        record = make_pair_record(ref_view, query_view, info, self.reader.settings)
-        return EvalPair(self.meta(index), record, query_view)
 
     def object_models(self) -> dict[int, ObjectModel]:
         out = {}
@@ -266,7 +246,7 @@ def read_bop_targets(path: Path) -> dict[tuple[int, int, int], int]:
 
 
 def open_dataset_source(
-    protocol: Protocol,
+    protocol: EvalProtocol,
     data_root: str | Path,
     *,
     settings: RecordSettings,
@@ -274,7 +254,7 @@ def open_dataset_source(
     metrics_mode: str = "default",
 ):
     """(source, object models) of a dataset protocol under `data_root`, its records cut with
-    `settings` (`Protocol.record_settings`).
+    `settings` (`EvalProtocol.record_settings`).
 
     BOP layouts: when `<data_root>/test_targets_bop19.json` exists the queries are its targets
     (the BOP challenge's test set), unless `all_targets` (every annotated instance). VSD meshes

@@ -1,7 +1,7 @@
 """The embedded synthetic generator's held-out objects as an evaluation source.
 
 Pairs come from `SyntheticPairSource(config, "heldout")` (objects never used in training). The
-generated views are re-cropped with the protocol's preprocessing (`Protocol.record_settings` at
+generated views are re-cropped with the protocol's preprocessing (`EvalProtocol.record_settings` at
 the generator's crop size and symmetry settings: crop ratio, crop mode, ROC rule "clip" - the
 GT-dependent "drop" rule is a training-only filter), and the full query view is kept as the VSD
 test depth.
@@ -12,48 +12,39 @@ from __future__ import annotations
 import numpy as np
 
 from ..data.config import DataConfig
-from ..data.pairs import make_pair_record
 from ..data.synthetic.generator import SyntheticPairSource
-from .protocols import Protocol
-from .runner import EvalPair, PairMeta
+from .protocols import EvalProtocol
+from .runner import PairMeta
 from .scoring import ObjectModel
+from .view_eval_source import ViewEvalSource
 
 MODEL_POINTS = 1000
 """Surface points per synthetic object for the point metrics (area-uniform, deterministic)."""
 
 
-class SyntheticEvalSource:
+class SyntheticEvalSource(ViewEvalSource):
     """Held-out synthetic pairs (random access, deterministic in the config and index).
 
     scene_id = 0, im_id = pair index (the BOP CSV ids of synthetic pairs).
     """
 
-    def __init__(self, generator: SyntheticPairSource, protocol: Protocol) -> None:
-        self.generator = generator
+    def __init__(self, generator: SyntheticPairSource, protocol: EvalProtocol) -> None:
         made = generator.settings
-        self.crop_size = made.crop_size
-        self.settings = protocol.record_settings(
-            crop_size=made.crop_size,
-            max_symmetries=made.max_symmetries,
-            max_sym_disc_step=made.max_sym_disc_step,
+        super().__init__(
+            generator,
+            protocol.record_settings(
+                crop_size=made.crop_size,
+                max_symmetries=made.max_symmetries,
+                max_sym_disc_step=made.max_sym_disc_step,
+            ),
         )
-
-    def __len__(self) -> int:
-        return len(self.generator)
+        self.generator = generator
+        self.crop_size = made.crop_size
 
     def meta(self, index: int) -> PairMeta:
         """The ids of pair `index` (nothing is rendered)."""
         obj_id = self.generator.object_id_of(index)
         return PairMeta(scene_id=0, im_id=index, obj_id=obj_id, ref_scene_id=0, ref_im_id=index)
-
-    def __getitem__(self, index: int) -> EvalPair:
-        """Pair `index` (raises SampleSkipped when the generator or the re-crop cannot make it)."""
-        pair = self.generator.generate(index)
-        obj_id = int(pair.record["obj_id"])
-        record = make_pair_record(
-            pair.ref.view, pair.query.view, self.generator.object_info(obj_id), self.settings
-        )
-        return EvalPair(self.meta(index), record, pair.query.view)
 
     def object_models(self) -> dict[int, ObjectModel]:
         out = {}
@@ -69,7 +60,7 @@ class SyntheticEvalSource:
         return out
 
 
-def open_synthetic_source(protocol: Protocol, data: DataConfig | None = None):
+def open_synthetic_source(protocol: EvalProtocol, data: DataConfig | None = None):
     """(source, object models) of the held-out split of `data.synthetic` at `data`'s crop
     size and symmetry settings (default DataConfig(): SyntheticConfig(), 192 px)."""
     data = DataConfig() if data is None else data

@@ -1,25 +1,27 @@
-"""`PairReader`: the random-access interface every dataset reader implements.
+"""`PairReader`: the base of every dataset reader, a `ViewSource` over an index of pairs.
 
-`reader[i]` is the pair record of pair `i` (deterministic: the same index always gives the same
-record) or raises `SampleSkipped`; `len(reader)` is the number of pairs. Problems found while
-indexing the dataset (a broken annotation entry) are counted in `reader.skips`.
+`reader.view_pair(i)` reads the views of pair `i` and `reader[i]` is their pair record
+(deterministic: the same index always gives the same record), either may raise `SampleSkipped`;
+`len(reader)` is the number of pairs. Problems found while indexing the dataset (a broken
+annotation entry) are counted in `reader.skips`.
 """
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
+from abc import abstractmethod
 from typing import Any
 
 import numpy as np
 
 from ..record_settings import RecordSettings
 from ..skips import SkipCounter
+from ..view_source import ViewPair, ViewSource
 
 
-class PairReader(ABC):
-    """Base class: pairs list, record building arguments, model access.
+class PairReader(ViewSource):
+    """Base class: pairs list, record settings, model access.
 
-    Subclasses fill `self._pairs` (any per-pair key) and implement `_record(pair)`,
+    Subclasses fill `self._pairs` (any per-pair key) and implement `_view_pair(pair)`,
     `model_points(obj_id)` and `models_info()`.
     """
 
@@ -48,14 +50,14 @@ class PairReader(ABC):
     def __len__(self) -> int:
         return len(self._pairs)
 
-    def __getitem__(self, index: int) -> dict[str, np.ndarray]:
+    def view_pair(self, index: int) -> ViewPair:
         if not 0 <= index < len(self._pairs):
             raise IndexError(f"{self.name}: pair index {index} out of range [0, {len(self)})")
-        return self._record(self._pairs[index])
+        return self._view_pair(self._pairs[index])
 
     @abstractmethod
-    def _record(self, pair) -> dict[str, np.ndarray]:
-        """The pair record of one entry of `self._pairs` (or SampleSkipped)."""
+    def _view_pair(self, pair) -> ViewPair:
+        """The views of one entry of `self._pairs` (or SampleSkipped)."""
 
     @abstractmethod
     def model_points(self, obj_id: int) -> np.ndarray:

@@ -32,9 +32,10 @@ from typing import Any
 import numpy as np
 
 from .. import skips
-from ..pairs import ObjectInfo, View, make_pair_record
+from ..pairs import ObjectInfo, View
 from ..record_settings import RecordSettings
 from ..skips import SampleSkipped
+from ..view_source import ViewPair
 from ._io import (
     DatasetLayoutError,
     check_shape,
@@ -412,11 +413,9 @@ class BopReader(PairReader):
         ref, query = self._pairs[index]
         return self.instances[ref], self.instances[query]
 
-    def _record(self, pair) -> dict[str, np.ndarray]:
+    def _view_pair(self, pair) -> ViewPair:
         ref, query = self.instances[pair[0]], self.instances[pair[1]]
-        return make_pair_record(
-            self.view(ref), self.view(query), self.object_info(query.obj_id), self.settings
-        )
+        return ViewPair(self.view(ref), self.view(query), self.object_info(query.obj_id))
 
     def model_points(self, obj_id: int) -> np.ndarray:
         if obj_id not in self._points:

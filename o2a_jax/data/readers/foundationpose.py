@@ -31,9 +31,10 @@ from typing import Any
 import numpy as np
 
 from .. import skips
-from ..pairs import ObjectInfo, View, make_pair_record
+from ..pairs import ObjectInfo, View
 from ..record_settings import RecordSettings
 from ..skips import SampleSkipped
+from ..view_source import ViewPair
 from ._io import DatasetLayoutError, check_shape, load_json, read_raw, read_rgb, require_dir
 from .base import PairReader
 
@@ -224,7 +225,7 @@ class FoundationPoseReader(PairReader):
             pose=world_in_cam @ ob_in_world,
         )
 
-    def _record(self, pair: FoundationPosePair) -> dict[str, np.ndarray]:
+    def _view_pair(self, pair: FoundationPosePair) -> ViewPair:
         objects = load_json(pair.states_path)["objects"]
         ob_in_world = _column_major(
             objects[pair.name]["transform_matrix_world"], f"{pair.states_path} {pair.name}"
@@ -237,7 +238,7 @@ class FoundationPoseReader(PairReader):
                 )
         ref = self.view(pair.frame_dir, REF_PRODUCT, pair.name, ob_in_world)
         query = self.view(pair.frame_dir, QUERY_PRODUCT, pair.name, ob_in_world)
-        return make_pair_record(ref, query, ObjectInfo(self._ids[pair.name]), self.settings)
+        return ViewPair(ref, query, ObjectInfo(self._ids[pair.name]))
 
     def model_points(self, obj_id: int) -> np.ndarray:
         raise DatasetLayoutError(

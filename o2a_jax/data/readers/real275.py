@@ -24,9 +24,10 @@ import numpy as np
 from o2a_jax.geometry.pose import remove_scale
 
 from .. import skips
-from ..pairs import ObjectInfo, View, make_pair_record
+from ..pairs import ObjectInfo, View
 from ..record_settings import RecordSettings
 from ..skips import SampleSkipped
+from ..view_source import ViewPair
 from ._io import (
     DatasetLayoutError,
     check_shape,
@@ -203,10 +204,10 @@ class Real275Reader(PairReader):
                 return gt
         return None
 
-    def _record(self, pair: Real275Pair) -> dict[str, np.ndarray]:
+    def _view_pair(self, pair: Real275Pair) -> ViewPair:
         ref = self.view(*pair.ref, pair.model, pair.class_id)
         query = self.view(*pair.query, pair.model, pair.class_id)
-        return make_pair_record(ref, query, self.object_info(pair.model), self.settings)
+        return ViewPair(ref, query, self.object_info(pair.model))
 
     def model_points(self, obj_id: int) -> np.ndarray:
         if obj_id not in self._points:

@@ -24,7 +24,8 @@ import numpy as np
 from o2a_jax.data import skips
 from o2a_jax.data.pairs import ObjectInfo, make_pair_record
 from o2a_jax.data.record_settings import RecordSettings
-from o2a_jax.data.skips import SampleSkipped
+from o2a_jax.data.skips import SampleSkipped, SkipCounter
+from o2a_jax.data.view_source import ViewPair, ViewSource
 from o2a_jax.render.base import Renderer
 from o2a_jax.render.mesh import Mesh
 from o2a_jax.render.rasterizer import NumpyRasterizer
@@ -58,8 +59,9 @@ class GeneratedPair:
     record: dict[str, np.ndarray]
 
 
-class SyntheticPairSource:
-    """Random-access source of synthetic pair records (fields: o2a_jax.data.record).
+class SyntheticPairSource(ViewSource):
+    """Random-access source of synthetic pairs: their views (`view_pair`) and pair records
+    (`source[i]`, fields: o2a_jax.data.record).
 
     Args:
       config: generator settings.
@@ -88,6 +90,7 @@ class SyntheticPairSource:
         self.config = config
         self.settings = settings
         self.split = split
+        self.skips = SkipCounter()  # nothing is indexed, so nothing is left out up front
         self.object_ids: tuple[int, ...] = config.split_ids(split)
         self.renderer: Renderer = renderer if renderer is not None else NumpyRasterizer()
         self._objects: dict[int, SyntheticObject] = {}
@@ -206,6 +209,12 @@ class SyntheticPairSource:
             f"{last_reason}",
         )
 
+    def view_pair(self, index: int) -> ViewPair:
+        """The rendered views of pair `index` (views whose record `self.settings` can cut)."""
+        pair = self.generate(index)
+        obj = self.object_info(int(pair.record["obj_id"]))
+        return ViewPair(pair.ref.view, pair.query.view, obj)
+
     def __getitem__(self, index: int) -> dict[str, np.ndarray]:
-        """The pair record of pair `index` (o2a_jax.data.record fields)."""
+        """The pair record of pair `index` (o2a_jax.data.record fields), made while generating."""
         return self.generate(index).record
