@@ -193,7 +193,7 @@ def bench_formats(unique: list[dict], n_records: int, reads: int, tmp: Path) -> 
         from array_record.python.array_record_module import ArrayRecordReader, ArrayRecordWriter
     except ImportError:
         return rows, "not installed"
-    codecs = shards._codecs("png")
+    codecs = shards.field_codecs("png")
     encoded = [shards.encode_record(r, codecs) for r in unique]
     ar_path = tmp / "pairs.array_record"
     t0 = time.perf_counter()
@@ -477,9 +477,10 @@ def main() -> None:
     for line in lines:
         print(line)
     busy = "unknown" if others is None else f"{others:.2f}"
-    print(f"machine: {machine['platform']}, {machine['cpus']} CPUs, python {machine['python']}, "
-          f"numpy {machine['numpy']}; other processes kept {busy} CPUs busy during the loader "
-          f"runs ({'LOADED: a shared machine' if loaded else 'otherwise idle'}); 1-min load "
+    state = "LOADED: a shared machine" if loaded else "otherwise idle"
+    print(f"machine: {machine['cpu_model']} ({machine['cpu_count']} CPUs), "
+          f"{machine['platform']}, python {machine['python']}, numpy {machine['numpy']}; other "
+          f"processes kept {busy} CPUs busy during the loader runs ({state}); 1-min load "
           f"average at start {load0}")  # fmt: skip
     result = {
         "benchmark": "bench_data_shards",

@@ -1,10 +1,10 @@
 """Evaluation protocols: which pairs are scored, how they are preprocessed, which metrics count.
 
-One frozen `EvalProtocol` per benchmark of the paper (docs/evaluation.md §7) plus the embedded synthetic
-held-out set. Preprocessing settings that differ between the training loader and the official
-test loaders (crop enlargement 1.2 vs 1.5, zero padding, ROC out-of-range rule, depth outlier
-filter, which intrinsics back-project the query) are fields whose defaults are the official test
-values; every report prints them.
+One frozen `EvalProtocol` per benchmark of the paper (docs/evaluation.md §7) plus the embedded
+synthetic held-out set. Preprocessing settings that differ between the training loader and the
+official test loaders (crop enlargement 1.2 vs 1.5, zero padding, ROC out-of-range rule, depth
+outlier filter, which intrinsics back-project the query) are fields whose defaults are the
+official test values; every report prints them.
 
 `get_protocol(name)` raises ValueError listing the known names for an unknown one.
 """
