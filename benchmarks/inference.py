@@ -33,11 +33,11 @@ from o2a_jax import host_memory
 from o2a_jax.data.synthetic.config import SyntheticConfig
 from o2a_jax.data.synthetic.generator import SyntheticPairSource
 from o2a_jax.inference.estimator import Frame, PoseEstimator
-from o2a_jax.inference.loading import random_variables
 from o2a_jax.inference.predictors import model_predictor
 from o2a_jax.inference.solver import make_solver
 from o2a_jax.models.config import preset
 from o2a_jax.models.one2any import One2Any
+from o2a_jax.models.structure import host_init
 
 TORCH_FORWARD_MS_PER_SAMPLE = {1: 2787.0, 4: 2097.0}
 TORCH_SOLVER_MS = 15.6
@@ -131,7 +131,7 @@ def main() -> None:
 
     config = preset(args.preset).replace(dtype=args.dtype)
     t0 = time.perf_counter()
-    variables = random_variables(config, std=0.02)
+    variables = host_init(config)
     setup_s = time.perf_counter() - t0
     reference, query = views(seed=0)
     rows = []

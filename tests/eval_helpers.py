@@ -13,7 +13,7 @@ from configs.tiny import get_config as tiny_config
 from o2a_jax.config import to_dict
 from o2a_jax.convert.checkpoint import save_converted
 from o2a_jax.experiment import ExperimentConfig
-from o2a_jax.inference.loading import random_variables
+from o2a_jax.models.structure import host_init
 
 
 def small_experiment(num_heldout_pairs: int = 6) -> ExperimentConfig:
@@ -32,7 +32,7 @@ def write_config_json(path: Path, cfg: ExperimentConfig) -> Path:
 
 def write_random_checkpoint(path: Path, model_config, seed: int = 0) -> Path:
     """A converted checkpoint (`save_converted`) of random tiny-model variables."""
-    variables = random_variables(model_config, seed=seed)
+    variables = host_init(model_config, seed=seed)
     if not variables["batch_stats"]:
         variables.pop("batch_stats")
     save_converted(path, variables, model_config)

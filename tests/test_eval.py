@@ -26,10 +26,11 @@ from o2a_jax.eval.protocols import get_protocol, known_protocols
 from o2a_jax.eval.runner import EvalPair
 from o2a_jax.eval.synthetic_source import MODEL_POINTS, open_synthetic_source
 from o2a_jax.eval.vsd import vsd_from_depths
-from o2a_jax.inference.loading import load_model, random_variables
+from o2a_jax.inference.loading import load_model
 from o2a_jax.inference.predictors import oracle_predictor
 from o2a_jax.inference.solver import SolverSettings
 from o2a_jax.models.config import tiny
+from o2a_jax.models.structure import host_init
 from tests.eval_helpers import (
     add_ref,
     adds_ref,
@@ -367,7 +368,7 @@ def test_checkpoint_not_matching_the_config_names_first_parameter_and_both_shape
 
 def test_train_work_directory_restores_latest_step_params_and_checks_the_config(tmp_path):
     cfg = small_experiment()
-    variables = random_variables(cfg.model, seed=1)
+    variables = host_init(cfg.model, seed=1)
     state = {
         "train": {
             "step": np.int32(3),

@@ -17,9 +17,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import jax
-import numpy as np
-
 from ..checkpoint import CheckpointError, checkpoints_dir, restore_variables
 from ..config import from_dict
 from ..convert.checkpoint import (
@@ -69,27 +66,6 @@ def abstract_variables(config: ModelConfig, image_size: int = 64) -> dict[str, A
 @functools.cache
 def _abstract_variables(config: ModelConfig, image_size: int) -> dict[str, Any]:
     return structure.abstract_variables(One2Any(config), image_size)
-
-
-def random_variables(config: ModelConfig, *, seed: int = 0, std: float = 0.05) -> dict[str, Any]:
-    """Random numpy {"params", "batch_stats"} with the exact tree of `One2Any(config)`.
-
-    Weights ~ N(0, std^2), BatchNorm means 0 and variances 1. Drawn from the abstract tree
-    (no compiled init, which takes minutes on a small CPU): for benchmarks and pipeline tests,
-    where the values of dense fp32 weights do not matter.
-    """
-    rng = np.random.default_rng(seed)
-
-    def leaf(path, struct):
-        name = str(getattr(path[-1], "key", path[-1]))
-        if name == "var":
-            return np.ones(struct.shape, struct.dtype)
-        if name == "mean":
-            return np.zeros(struct.shape, struct.dtype)
-        values = rng.standard_normal(struct.shape, dtype=np.float32) * np.float32(std)
-        return values.astype(struct.dtype)
-
-    return jax.tree_util.tree_map_with_path(leaf, abstract_variables(config))
 
 
 def _check_against(saved: dict[str, Any], config: ModelConfig, where: str) -> None:
