@@ -30,14 +30,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from o2a_jax import host_memory
+from o2a_jax.cli.common import EXIT_MISMATCH, EXIT_OK, bad_input, run_main, setup_logging
 from o2a_jax.convert.formats import load_state_dict
 from o2a_jax.convert.torch_layout import torch_state_dict_to_flax
 from o2a_jax.models.config import ModelConfig, load_model_config
 from o2a_jax.models.one2any import One2Any
 
 JUDGED = "pred_nocs"
-EXIT_FAIL = 2
+EXIT_FAIL = EXIT_MISMATCH
 
 
 @functools.lru_cache(maxsize=4)
@@ -114,6 +114,14 @@ def main(argv: list[str] | None = None) -> int:
 
         return train_step.main([a for a in argv if a != "--train-step"])
     args = _parse(argv)
+    setup_logging()
+    try:
+        return _compare_forward(args)
+    except (FileNotFoundError, ValueError) as err:
+        return bad_input(err)
+
+
+def _compare_forward(args: argparse.Namespace) -> int:
     config = load_model_config(args.config)
     variables = torch_state_dict_to_flax(load_state_dict(args.weights), config)
     conv = to_nhwc if args.layout == "nchw" else (lambda x: x)
@@ -137,13 +145,12 @@ def main(argv: list[str] | None = None) -> int:
     verdict = "PASS" if ok else "FAIL"
     print(f"{verdict}: {JUDGED} max-abs {report[JUDGED]['max_abs']:.3e} vs {args.tolerance:g}")
     print(json.dumps(report))
-    return 0 if ok else EXIT_FAIL
+    return EXIT_OK if ok else EXIT_FAIL
 
 
 def entry_point() -> None:
-    """`o2a-compare` / `python -m o2a_jax.compare`: huge pages on the CPU backend, then main."""
-    host_memory.reexec_with_huge_pages()  # once, before any XLA buffer exists
-    sys.exit(main())
+    """`o2a-compare` / `python -m o2a_jax.compare` (huge pages on the CPU backend)."""
+    run_main(main, huge_pages=True)
 
 
 if __name__ == "__main__":

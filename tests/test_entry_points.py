@@ -2,7 +2,9 @@
 
 Protects: the six commands exist in pyproject.toml, each target imports and, run as the
 installed script would (argv = [name, "--help"]), prints its usage and exits 0; train.py and
-eval.py stay at the top level as the same CLIs.
+eval.py stay at the top level as the same CLIs; every command's `main(argv)` answers input it
+cannot use (a missing file, an unknown name) with exit status 2 and one `error:` line naming
+it on stderr, not a traceback (`o2a_jax.cli.common`).
 """
 
 from __future__ import annotations
@@ -42,3 +44,37 @@ def test_top_level_scripts_are_the_same_clis():
         loaded = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(loaded)
         assert loaded.main is importlib.import_module(module).main
+
+
+MISSING = "no_such_file.npz"
+BAD_INPUT = {
+    "o2a-train": ["--config", "configs/no_such_config"],
+    "o2a-eval": ["--dataset", "no_such_dataset"],
+    "o2a-predict": [
+        *("--ref-rgb", MISSING, "--ref-depth", MISSING, "--ref-mask", MISSING),
+        *("--query-rgb", MISSING, "--query-depth", MISSING, "--query-mask", MISSING),
+        *("--checkpoint", MISSING, "--fx", "500", "--fy", "500", "--cx", "32", "--cy", "32"),
+    ],
+    "o2a-convert": ["--from", "one2any", "--input", MISSING, "--out", "out", "--config", "tiny"],
+    "o2a-shards": ["write", "--source", "no_such_dataset", "--out", "out", "--num-shards", "1"],
+    "o2a-compare": [
+        *("--config", "tiny", "--weights", MISSING),
+        *("--inputs", MISSING, "--reference", MISSING),
+    ],
+}
+NAMED = {
+    "o2a-train": "no_such_config",
+    "o2a-eval": "no_such_dataset",
+    "o2a-shards": "no_such_dataset",
+}
+
+
+@pytest.mark.parametrize("name", COMMANDS)
+def test_each_command_refuses_bad_input_with_one_error_line(name, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    module = importlib.import_module(SCRIPTS[name].partition(":")[0])
+    assert module.main(BAD_INPUT[name]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    lines = [line for line in err if "error:" in line]
+    assert len(lines) == 1 and "Traceback" not in "\n".join(err), err
+    assert NAMED.get(name, MISSING) in lines[0], lines[0]

@@ -150,13 +150,13 @@ def test_shards_cli_writes_a_bop_reader(tmp_path):
     argv = ["write", "--source", "bop", "--root", str(root), "--split", "test"]
     argv += ["--out", str(out), "--num-shards", "2", "--max-pairs", "5"]
     argv += [a for s in sets for a in ("--set", s)]
-    assert shards_cli._main(argv) == 0
+    assert shards_cli.main(argv) == 0
     source = ShardedPairSource(out)
     assert len(source) == 5 and source.crop_size == 16
     manifest = json.loads((out / "bop-lm.manifest.json").read_text())
     assert manifest["metadata"]["data_config"]["source"] == "bop"
     assert source.counts == {"bop-lm": 5}
-    assert shards_cli._main(argv) == 2  # the same prefix again: refused, nothing overwritten
+    assert shards_cli.main(argv) == 2  # the same prefix again: refused, nothing overwritten
 
 
 # ------------------------------------------------------------------------------ loader

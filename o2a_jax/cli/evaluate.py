@@ -12,10 +12,8 @@ go to --workdir.
 from __future__ import annotations
 
 import argparse
-import logging
-import sys
 
-from o2a_jax.cli import run_main
+from o2a_jax.cli.common import EXIT_OK, bad_input, run_main, setup_logging
 from o2a_jax.eval.failures import UNSCORABLE_POLICIES
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
 from o2a_jax.eval.protocols import get_protocol, known_protocols
@@ -68,10 +66,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(
-        level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", force=True
-    )
     args = parse_args(argv)
+    setup_logging()
     try:
         get_protocol(args.dataset)
         config = load_experiment_config(args.config) if args.config else None
@@ -91,16 +87,15 @@ def main(argv: list[str] | None = None) -> int:
         )
         summary = evaluate(request, config=config)
     except (FileNotFoundError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return bad_input(err)
     print(open(f"{request.workdir}/report.md").read())
     print(f"reports written to {request.workdir}: {len(summary['files'])} files")
-    return 0
+    return EXIT_OK
 
 
 def entry_point() -> None:
-    """The `o2a-eval` / `python eval.py` entry point (`cli.run_main`)."""
-    run_main(main)
+    """The `o2a-eval` / `python eval.py` entry point (huge pages on the CPU backend)."""
+    run_main(main, huge_pages=True)
 
 
 if __name__ == "__main__":

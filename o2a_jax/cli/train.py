@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from o2a_jax import host_memory
-from o2a_jax.cli import run_main
+from o2a_jax.cli.common import EXIT_OK, bad_input, run_main, setup_logging
 from o2a_jax.config import ConfigError, add_override_flag, apply_overrides
 from o2a_jax.experiment import load_experiment
 
@@ -110,16 +110,12 @@ def _env_int(name: str) -> int | None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level, format="%(asctime)s %(levelname)s %(message)s", force=True
-    )
-    logging.getLogger("absl").setLevel(max(logging.WARNING, logging.getLevelName(args.log_level)))
+    setup_logging(args.log_level)
     try:
         name, cfg = load_experiment(args.config)
         cfg = apply_overrides(cfg, args.overrides)
     except ConfigError as err:
-        print(f"config error: {err}", file=sys.stderr)
-        return 2
+        return bad_input(err, "config error")
 
     logging.info("%s", host_memory.describe())
     import jax  # after flags: distributed init must precede any device query
@@ -135,8 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg.train.check_devices(jax.device_count())
     except ConfigError as err:
-        print(f"config error: {err}", file=sys.stderr)
-        return 2
+        return bad_input(err, "config error")
 
     from o2a_jax.train.loop import TrainingDiverged, train
 
@@ -154,12 +149,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"training stopped: {err}", file=sys.stderr)
         return 3
     logging.info("done: step %d (%s) in %s", summary["final_step"], summary["origin"], workdir)
-    return 0
+    return EXIT_OK
 
 
 def entry_point() -> None:
-    """The `o2a-train` / `python train.py` entry point (`cli.run_main`)."""
-    run_main(main)
+    """The `o2a-train` / `python train.py` entry point (huge pages on the CPU backend)."""
+    run_main(main, huge_pages=True)
 
 
 if __name__ == "__main__":

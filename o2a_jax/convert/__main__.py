@@ -27,10 +27,10 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import sys
 import time
 from pathlib import Path
 
+from o2a_jax.cli.common import EXIT_OK, bad_input, run_main, setup_logging
 from o2a_jax.config import add_override_flag, apply_overrides, from_dict
 from o2a_jax.convert import checkpoint, formats, pipeline
 from o2a_jax.models.config import PRESETS, ModelConfig, preset
@@ -122,26 +122,21 @@ def _to_torch(args: argparse.Namespace) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run one conversion; prints a one-line summary. Returns the exit status (0)."""
+    """Run one conversion; prints a one-line summary. Returns the exit status."""
     args = _parser().parse_args(argv)
+    setup_logging()
     start = time.perf_counter()
-    summary = _to_orbax(args) if args.source else _to_torch(args)
+    try:
+        summary = _to_orbax(args) if args.source else _to_torch(args)
+    except (ValueError, FileNotFoundError, ImportError) as err:  # bad input: message, no trace
+        return bad_input(err)
     print(f"{summary} ({time.perf_counter() - start:.1f} s)")
-    return 0
+    return EXIT_OK
 
 
 def entry_point() -> None:
-    """`o2a-convert` / `python -m o2a_jax.convert`: logging, then main; bad input exits 2."""
-    # force: importing orbax/absl may already have put a handler on the root logger.
-    logging.basicConfig(
-        level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", force=True
-    )
-    logging.getLogger("absl").setLevel(logging.WARNING)  # orbax's per-save INFO lines
-    try:
-        sys.exit(main())
-    except (ValueError, FileNotFoundError, ImportError) as err:  # bad input: message, no trace
-        print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
+    """`o2a-convert` / `python -m o2a_jax.convert`."""
+    run_main(main)
 
 
 if __name__ == "__main__":

@@ -8,10 +8,10 @@ shard files (`o2a_jax.data.shards`), with a manifest; an existing prefix is neve
 from __future__ import annotations
 
 import argparse
-import logging
-import sys
 from collections.abc import Sequence
 from pathlib import Path
+
+from o2a_jax.cli.common import EXIT_OK, bad_input, run_main, setup_logging
 
 from ..config import ConfigError, apply_overrides, to_dict
 from .config import DataConfig
@@ -20,7 +20,7 @@ from .shards import RGB_CODECS, ShardFormatError, write_shards
 from .source_factory import open_source
 
 
-def _main(argv: Sequence[str] | None = None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m o2a_jax.data.shards_cli")
     sub = parser.add_subparsers(dest="command", required=True)
     w = sub.add_parser("write", help="write pair records of a source into shard files")
@@ -40,7 +40,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     prefix = args.prefix or "-".join(p for p in (args.source, Path(args.root).name) if p)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    setup_logging()
     overrides = [f"root={args.root}", f"source={args.source}", *args.set]
     if args.split:
         overrides.append(f"split={args.split}")
@@ -48,18 +48,16 @@ def _main(argv: Sequence[str] | None = None) -> int:
         cfg = apply_overrides(DataConfig(), overrides)
         source = open_source(cfg)
     except (ConfigError, DatasetLayoutError, ShardFormatError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return bad_input(err)
     try:
         manifest = _write(source, args, cfg, prefix)
     except ShardFormatError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return bad_input(err)
     print(f"{'shard':<40}{'records':>10}{'MiB':>10}")
     for f in manifest["shards"]:
         print(f"{f['file']:<40}{f['records']:>10}{f['bytes'] / 2**20:>10.2f}")
     print(f"{manifest['records']} records in {manifest['seconds']} s; skipped {manifest['skips']}")
-    return 0
+    return EXIT_OK
 
 
 def _write(source, args: argparse.Namespace, cfg, prefix: str) -> dict:
@@ -79,7 +77,7 @@ def _write(source, args: argparse.Namespace, cfg, prefix: str) -> dict:
 
 def entry_point() -> None:
     """`o2a-shards` / `python -m o2a_jax.data.shards_cli`."""
-    sys.exit(_main())
+    run_main(main)
 
 
 if __name__ == "__main__":

@@ -20,11 +20,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from o2a_jax.cli.common import EXIT_OK, bad_input, run_main, setup_logging
 
 from . import drawing
 from .estimator import Frame, PoseEstimator, PoseResult, object_box_points
@@ -212,18 +213,18 @@ def run(argv: list[str] | None = None) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
+    setup_logging()
     try:
         doc = run(argv)
     except (FileNotFoundError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return bad_input(err)
     print(json.dumps(doc, indent=1))
-    return 0
+    return EXIT_OK
 
 
 def entry_point() -> None:
     """`o2a-predict` / `python -m o2a_jax.inference.predict`."""
-    sys.exit(main())
+    run_main(main)
 
 
 if __name__ == "__main__":

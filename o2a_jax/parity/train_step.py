@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
+from o2a_jax.cli.common import EXIT_MISMATCH, EXIT_OK, bad_input, setup_logging
 from o2a_jax.convert.torch_layout import flax_to_torch_state_dict, torch_state_dict_to_flax
 from o2a_jax.models.config import ModelConfig, load_model_config
 from o2a_jax.models.inputs import model_inputs
@@ -53,7 +54,7 @@ from o2a_jax.train.optim import make_optimizer, official_schedule
 from o2a_jax.train.state import TrainState, abstract_params
 from o2a_jax.train.step import apply_gradients, device_gradients
 
-EXIT_FAIL = 2
+EXIT_FAIL = EXIT_MISMATCH
 LOSS_RTOL = 2e-6
 GRAD_RTOL = 1e-3
 ZERO_GRAD_FRACTION = 1e-6  # of the largest leaf's max |g|: below it a leaf's gradient is noise
@@ -323,10 +324,18 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
+    args = _parse(argv)
+    setup_logging()
+    try:
+        return _compare_steps(args)
+    except (FileNotFoundError, ValueError) as err:
+        return bad_input(err)
+
+
+def _compare_steps(args: argparse.Namespace) -> int:
     from o2a_jax.convert.formats import load_state_dict
     from o2a_jax.parity.batch_file import load_batch, to_pair_batch
 
-    args = _parse(argv)
     config = load_model_config(args.config)
     state_dict = {k: np.asarray(v) for k, v in load_state_dict(args.weights).items()}
     official = load_batch(args.batch)
@@ -358,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
     ok = all(r["ok"] for r in rows)
     print("PASS" if ok else "FAIL")
     print(json.dumps({"reference": source, "steps": rows, "ok": ok}))
-    return 0 if ok else EXIT_FAIL
+    return EXIT_OK if ok else EXIT_FAIL
 
 
 if __name__ == "__main__":

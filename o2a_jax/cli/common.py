@@ -1,0 +1,45 @@
+"""What every command line shares: logging, the error line and exit statuses, the entry point.
+
+Each command module has `main(argv=None) -> int` (parses, sets up logging, runs; bad input is
+one `error: ...` line on stderr and `EXIT_BAD_INPUT`, never a traceback) and `entry_point()`
+(`run_main(main)`), the function `[project.scripts]` names.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from collections.abc import Callable
+from typing import NoReturn
+
+EXIT_OK = 0
+EXIT_MISMATCH = 1
+"""A comparison command (o2a-compare) ran and the numbers differ beyond its tolerance."""
+EXIT_BAD_INPUT = 2
+LOG_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+
+def setup_logging(level: str | int = "INFO") -> None:
+    """Root logging at `level` on stderr. `force`: importing orbax installs absl's root handler
+    (at WARNING), which would otherwise swallow the INFO progress lines; absl's own loggers
+    (orbax's per-save lines) stay at WARNING or above."""
+    logging.basicConfig(level=level, format=LOG_FORMAT, force=True)
+    numeric = level if isinstance(level, int) else logging.getLevelName(level)
+    logging.getLogger("absl").setLevel(max(logging.WARNING, numeric))
+
+
+def bad_input(err: BaseException, label: str = "error") -> int:
+    """Print `label: err` on stderr; the exit status of a run refused for its input."""
+    print(f"{label}: {err}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+def run_main(main: Callable[[], int], *, huge_pages: bool = False) -> NoReturn:
+    """Exit with `main()`'s status. `huge_pages`: first re-exec with transparent huge pages on
+    the CPU backend (`host_memory.reexec_with_huge_pages`, before any XLA buffer exists), for
+    the commands that run the full model."""
+    if huge_pages:
+        from o2a_jax import host_memory
+
+        host_memory.reexec_with_huge_pages()
+    sys.exit(main())
