@@ -26,9 +26,9 @@ DEFAULT_RELATIVE_THRESHOLD = 0.1
 source points, or `scale_reference`): 1 cm for a 10 cm object. Residual norms of good
 correspondences follow a Maxwell law with the per-axis noise sigma (depth noise and ROC-prediction
 error, 2-3 mm): 1 cm is 3.3 sigma at 3 mm and keeps ~97 % of them, so the refit averages over
-almost all good points without bias, while gross outliers (background, wrong part) fall outside.
-Measured on a 10 x 8 x 6 cm box at 0.8 m, 3 mm noise, 30 % outliers: median rotation error 0.26
-deg at 0.1 vs 0.55 deg at 0.05 and 1.4 deg at 0.03 (a tight threshold keeps a biased subset)."""
+almost all good points without bias, while gross outliers (background, wrong part) fall outside;
+a tighter threshold keeps a biased subset (benchmarks/README.md, "Figures behind library
+choices")."""
 
 THRESHOLD_MODES = ("relative", "absolute")
 
@@ -155,9 +155,8 @@ def _coefficients(linear, trans, scale_sq):
 
 SCORE_CHUNK = 512
 """Points per block when scoring hypotheses: the (K, 512) residual block stays in cache between
-the product and its two reductions instead of a (K, N) array going through memory. Measured on
-the shared 2-core CPU (K = 100, N = 5000, batch 64, CPU time per sample): vmap 2.2-2.8 ms with
-blocks vs 5.1 ms without; the per-sample program (lax.map) ~1.3 ms either way."""
+the product and its two reductions instead of a (K, N) array going through memory
+(benchmarks/README.md, "RANSAC on CPU")."""
 
 
 def _hypothesis_residuals(features, const, linear, trans, scale_sq):

@@ -26,10 +26,9 @@ class GroupNorm(nn.Module):
 
     Statistics per (image, group) over every position and the group's C / num_groups
     channels. Each pass sums over the positions per channel first ((B, ..., C) -> (B, C)) and
-    then over the group's channels: on XLA:CPU that is 2.5x faster at 4 x 192 x 192 x 128 than
-    one reduction over the grouped (B, H, W, G, C/G) view (34 vs 86 ms with the SiLU after
-    it), and with shorter float32 sums its error against float64 is lower (8e-7 vs 2.6e-5
-    max abs for inputs of mean 3, std 2).
+    then over the group's channels: faster on XLA:CPU than one reduction over the grouped
+    (B, H, W, G, C/G) view, and the shorter float32 sums are closer to float64
+    (benchmarks/README.md, "Figures behind library choices").
     """
 
     num_groups: int

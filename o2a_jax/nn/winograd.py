@@ -53,8 +53,8 @@ from jax import lax
 TILES = (2, 4)
 KERNEL_LAYOUTS = ("HWIO", "OHWI")
 # Finite interpolation points (plus infinity). For F(4) the point 1/2 in place of Lavin & Gray's
-# 2 gives a 1.5x smaller float32 error (measured: 2.1e-6 vs 3.2e-6 relative L2 at 48 x 48,
-# 256 -> 64) at the same speed; Barabasz et al. (2020) study such choices.
+# 2 gives a smaller float32 error at the same speed (benchmarks/README.md, "Figures behind
+# library choices"); Barabasz et al. (2020) study such choices.
 _POINTS = {2: (0, 1, -1), 4: (0, 1, -1, Fraction(1, 2), -2)}
 CHUNK_BYTES = 4 << 20  # transformed input per chunk, unless the transformed kernel is larger:
 KERNEL_REUSE = 2  # then this many times the transformed kernel's bytes
