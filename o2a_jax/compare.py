@@ -10,8 +10,9 @@ converted strictly by `torch_state_dict_to_flax`. Inputs and 4-D reference array
 
 Prints one row per array present in both the reference and the model outputs (max-abs error,
 relative error = max-abs / max |ref|), then a JSON object keyed by array name as the last line.
-Exit status: 0 when pred_nocs' max-abs error is within --tolerance, 2 when it is not (the other
-arrays are reported, not judged: their scales differ; see the fixture README for their bounds).
+Exit status: 0 when pred_nocs' max-abs error is within --tolerance, 1 when it is not (the other
+arrays are reported, not judged: their scales differ; see the fixture README for their bounds),
+2 on input it cannot read.
 
     python -m o2a_jax.compare --train-step --config CONFIG --weights STATE_DICT --batch B.npz
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import logging
 import sys
 import tomllib
 from pathlib import Path
@@ -72,6 +73,7 @@ NAMED = {
 @pytest.mark.parametrize("name", COMMANDS)
 def test_each_command_refuses_bad_input_with_one_error_line(name, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(logging.root, "handlers", list(logging.root.handlers))  # main replaces them
     module = importlib.import_module(SCRIPTS[name].partition(":")[0])
     assert module.main(BAD_INPUT[name]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -198,6 +198,8 @@ def test_train_cli_reports_a_bad_init_from_path_before_compiling(tmp_path):
         text=True,
         timeout=300,
     )
-    assert out.returncode != 0
-    assert "missing.safetensors" in out.stderr
+    assert out.returncode == 2, out.stderr[-2000:]  # bad input: one error line, no traceback
+    errors = [line for line in out.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "missing.safetensors" in errors[0]
+    assert "Traceback" not in out.stderr
     assert "Finished XLA compilation of jit(train_step" not in out.stderr

@@ -1,9 +1,11 @@
 """Training and evaluation cut their records from one `ViewSource` (issue 18).
 
-Protects: a reader's and the synthetic generator's `view_pair(i)` are the views behind
-`source[i]` (the generator's retried views included), and an evaluation source over the same
-reader, with the same record settings, yields the training record, the full query view and the
-pair's ids; different eval settings re-cut the same views. The BOP folder is test_readers'.
+Protects: an evaluation source over a BOP reader yields, per evaluated pair, the record cut from
+that pair's reference and query instances (read here with `reader.view`, not through
+`view_pair`), which is also the training record; the full query view and the pair's ids; other
+eval settings re-cut the same views. The synthetic generator's `view_pair(i)` are the views its
+record `source[i]` was cut from, and its eval source re-cuts those with the protocol's settings.
+The BOP folder is test_readers'.
 """
 
 from __future__ import annotations
@@ -42,8 +44,15 @@ def test_bop_eval_source_wraps_the_training_views(bop_reader):
     assert len(source) == 3  # the three pairs whose query is not the reference image
     for i, index in enumerate(source.indices):
         ref, query = bop_reader.pair_instances(index)
+        want = make_pair_record(
+            bop_reader.view(ref),
+            bop_reader.view(query),
+            bop_reader.object_info(query.obj_id),
+            PAIR_KW,
+        )
         pair = source[i]
-        _assert_same_record(pair.record, bop_reader[index])
+        _assert_same_record(pair.record, want)
+        _assert_same_record(bop_reader[index], want)
         np.testing.assert_array_equal(pair.query_view.depth, bop_reader.view(query).depth)
         np.testing.assert_array_equal(pair.query_view.mask, bop_reader.view(query).mask)
         assert (pair.meta.obj_id, pair.meta.im_id, pair.meta.ref_im_id) == (
@@ -55,8 +64,10 @@ def test_eval_settings_recut_the_same_views(bop_reader):
     other = dataclasses.replace(PAIR_KW, crop_size=24)
     source = BopEvalSource(bop_reader, reference_query=True, tracking=False)
     source.settings = other
-    views = bop_reader.view_pair(1)
-    want = make_pair_record(views.ref, views.query, views.obj, other)
+    ref, query = bop_reader.pair_instances(1)
+    want = make_pair_record(
+        bop_reader.view(ref), bop_reader.view(query), bop_reader.object_info(query.obj_id), other
+    )
     got = source[1].record
     assert got["query_rgb"].shape[:2] == (24, 24)
     _assert_same_record(got, want)

@@ -1,8 +1,9 @@
 """What every command line shares: logging, the error line and exit statuses, the entry point.
 
-Each command module has `main(argv=None) -> int` (parses, sets up logging, runs; bad input is
-one `error: ...` line on stderr and `EXIT_BAD_INPUT`, never a traceback) and `entry_point()`
-(`run_main(main)`), the function `[project.scripts]` names.
+Each command module has `main(argv=None) -> int` (parses, sets up logging, runs; input it
+cannot use - a missing file, a malformed dataset, checkpoint or config - is one `error: ...`
+line on stderr and `EXIT_BAD_INPUT`, not a traceback) and `entry_point()` (`run_main(main)`),
+the function `[project.scripts]` names.
 """
 
 from __future__ import annotations
@@ -29,7 +30,9 @@ def setup_logging(level: str | int = "INFO") -> None:
 
 
 def bad_input(err: BaseException, label: str = "error") -> int:
-    """Print `label: err` on stderr; the exit status of a run refused for its input."""
+    """Print `label: err` on stderr; the exit status of a run refused for its input. The
+    traceback goes to the log at DEBUG (`--log-level DEBUG` where a command has it)."""
+    logging.getLogger(__name__).debug("%s: %r", label, err, exc_info=err)
     print(f"{label}: {err}", file=sys.stderr)
     return EXIT_BAD_INPUT
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 
+from o2a_jax.checkpoint import CheckpointError
 from o2a_jax.cli.common import EXIT_OK, bad_input, run_main, setup_logging
 from o2a_jax.eval.failures import UNSCORABLE_POLICIES
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
@@ -86,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
             else SolverSettings(official=args.solver == "official"),
         )
         summary = evaluate(request, config=config)
-    except (FileNotFoundError, ValueError) as err:
+    except (FileNotFoundError, ValueError, CheckpointError) as err:
         return bad_input(err)
     print(open(f"{request.workdir}/report.md").read())
     print(f"reports written to {request.workdir}: {len(summary['files'])} files")

@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from o2a_jax import host_memory
+from o2a_jax.checkpoint import CheckpointError
 from o2a_jax.cli.common import EXIT_OK, bad_input, run_main, setup_logging
 from o2a_jax.config import ConfigError, add_override_flag, apply_overrides
 from o2a_jax.experiment import load_experiment
@@ -148,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     except TrainingDiverged as err:
         print(f"training stopped: {err}", file=sys.stderr)
         return 3
+    except (FileNotFoundError, ValueError, CheckpointError) as err:  # data, init, checkpoint
+        return bad_input(err)
     logging.info("done: step %d (%s) in %s", summary["final_step"], summary["origin"], workdir)
     return EXIT_OK
 

@@ -2,8 +2,8 @@
 
 Every dataset reader and the synthetic generator is a `ViewSource`. Training reads pair
 records from it (`source[i]`: the views cut by `make_pair_record` with the source's record
-settings); evaluation wraps the same views (`eval.sources.ViewEvalSource`), cutting them with
-its protocol's settings and keeping the full query view as the VSD test depth.
+settings); evaluation wraps the same views (`eval.view_eval_source.ViewEvalSource`), cutting
+them with its protocol's settings and keeping the full query view as the VSD test depth.
 """
 
 from __future__ import annotations

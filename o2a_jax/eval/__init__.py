@@ -12,6 +12,7 @@ The model, predictors, solver and pose step come from `o2a_jax.inference`. Modul
   scoring         per-pair errors (o2a_jax.metrics + VSD) and the summary tables
   vsd             Visible Surface Discrepancy with the project renderer
   reports         results.json, report.md, BOP CSV, curves, histograms, pose overlays
+  view_eval_source  `ViewEvalSource`: ids + records + query view over a data ViewSource
   sources         dataset readers as evaluation sources; synthetic_source: held-out objects
   pipeline        `evaluate(EvalRequest)`: everything above, behind eval.py
 """

@@ -42,9 +42,10 @@ class SyntheticEvalSource(ViewEvalSource):
         self.crop_size = made.crop_size
 
     def meta(self, index: int) -> PairMeta:
-        """The ids of pair `index` (nothing is rendered)."""
-        obj_id = self.generator.object_id_of(index)
-        return PairMeta(scene_id=0, im_id=index, obj_id=obj_id, ref_scene_id=0, ref_im_id=index)
+        """The ids of pair `index` (nothing is rendered): im_id is the generator's pair index."""
+        i = self.indices[index]
+        obj_id = self.generator.object_id_of(i)
+        return PairMeta(scene_id=0, im_id=i, obj_id=obj_id, ref_scene_id=0, ref_im_id=i)
 
     def object_models(self) -> dict[int, ObjectModel]:
         out = {}

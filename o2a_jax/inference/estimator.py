@@ -133,7 +133,7 @@ class PoseEstimator:
       batch_size: largest batch of one jitted call.
       seed: solver RNG seed.
       predictor: replaces the model's ROC prediction in `estimate` (e.g.
-        `eval.predictors.oracle_predictor`, which returns the GT ROC of `query_poses`).
+        `inference.predictors.oracle_predictor`, which returns the GT ROC of `query_poses`).
     """
 
     def __init__(

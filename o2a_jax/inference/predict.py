@@ -25,6 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from o2a_jax.checkpoint import CheckpointError
 from o2a_jax.cli.common import EXIT_OK, bad_input, run_main, setup_logging
 
 from . import drawing
@@ -216,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging()
     try:
         doc = run(argv)
-    except (FileNotFoundError, ValueError) as err:
+    except (FileNotFoundError, ValueError, CheckpointError) as err:
         return bad_input(err)
     print(json.dumps(doc, indent=1))
     return EXIT_OK

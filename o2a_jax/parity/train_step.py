@@ -16,7 +16,8 @@ The other side is the eager-torch port trained by `o2a_jax.parity.torch_train`, 
 key in torch layout. `--write-reference DIR` saves the port's figures in that layout.
 
 Prints per step the loss of both sides, the worst per-leaf gradient error and the parameter
-error after the update, then one JSON line; exits 2 when a bound is exceeded:
+error after the update, then one JSON line; exits 1 when a bound is exceeded (2 on input it
+cannot read):
 - loss: relative error <= 2e-6; the chosen symmetry candidate per sample equal;
 - gradients (step 1): per leaf max |g - g_ref| <= 1e-3 max |g_ref|, except leaves whose true
   gradient is zero (biases and embeddings feeding a norm that removes them: float32 noise,

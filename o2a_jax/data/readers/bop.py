@@ -415,7 +415,8 @@ class BopReader(PairReader):
 
     def _view_pair(self, pair) -> ViewPair:
         ref, query = self.instances[pair[0]], self.instances[pair[1]]
-        return ViewPair(self.view(ref), self.view(query), self.object_info(query.obj_id))
+        query_view = self.view(query)  # first: a broken query is the reason a target fails
+        return ViewPair(self.view(ref), query_view, self.object_info(query.obj_id))
 
     def model_points(self, obj_id: int) -> np.ndarray:
         if obj_id not in self._points:

@@ -205,8 +205,8 @@ class Real275Reader(PairReader):
         return None
 
     def _view_pair(self, pair: Real275Pair) -> ViewPair:
+        query = self.view(*pair.query, pair.model, pair.class_id)  # first, as for BOP
         ref = self.view(*pair.ref, pair.model, pair.class_id)
-        query = self.view(*pair.query, pair.model, pair.class_id)
         return ViewPair(ref, query, self.object_info(pair.model))
 
     def model_points(self, obj_id: int) -> np.ndarray:
