@@ -22,6 +22,8 @@ from o2a_jax.cli.common import EXIT_OK, bad_input, run_main, setup_logging
 from o2a_jax.config import ConfigError, add_override_flag, apply_overrides
 from o2a_jax.experiment import load_experiment
 
+log = logging.getLogger("o2a_jax.train")
+
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -118,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         return bad_input(err, "config error")
 
-    logging.info("%s", host_memory.describe())
+    log.info("%s", host_memory.describe())
     import jax  # after flags: distributed init must precede any device query
 
     if args.coordinator or args.num_processes:
@@ -151,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         return 3
     except (FileNotFoundError, ValueError, CheckpointError) as err:  # data, init, checkpoint
         return bad_input(err)
-    logging.info("done: step %d (%s) in %s", summary["final_step"], summary["origin"], workdir)
+    log.info("done: step %d (%s) in %s", summary["final_step"], summary["origin"], workdir)
     return EXIT_OK
 
 
