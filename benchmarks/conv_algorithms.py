@@ -101,7 +101,12 @@ def main() -> None:
     p.add_argument("--shapes", nargs="+", default=list(SHAPES), choices=list(SHAPES))
     p.add_argument("--algorithms", nargs="+", default=list(ALGORITHMS), choices=list(ALGORITHMS))
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument(
+        "--quick", action="store_true", help="smoke run: two UNet shapes, batch 1, one repeat"
+    )
     args = p.parse_args()
+    if args.quick:
+        args.batches, args.repeats, args.shapes = [1], 1, ["unet_24", "unet_12"]
     if args.repeats < 1:
         raise ValueError(f"--repeats: expected >= 1, got {args.repeats}")
     rng = np.random.default_rng(0)

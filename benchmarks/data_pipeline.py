@@ -128,7 +128,10 @@ def main() -> None:
     parser.add_argument("--num-objects", type=int, default=32)
     parser.add_argument("--warmup", type=int, default=10)
     parser.add_argument("--sphere-repeats", type=int, default=10)
+    parser.add_argument("--quick", action="store_true", help="smoke run: 10 pairs, 128 px")
     args = parser.parse_args()
+    if args.quick:
+        args.pairs, args.image_sizes, args.warmup, args.sphere_repeats = 10, [128], 2, 2
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 

@@ -18,10 +18,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 
+import common
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -163,13 +162,14 @@ def main():
         f"jax accuracy: median rotation error {np.median(rot_err):.3f} deg, "
         f"median translation error {np.median(trans_err) * 1e3:.3f} mm"
     )
-    device = jax.devices()[0]
+    machine = common.machine()
     print(
-        f"machine: {platform.platform()}, {os.cpu_count()} CPUs, jax {jax.__version__}, "
-        f"device {device.platform}:{device.device_kind}, load average {os.getloadavg()[0]:.1f}"
+        f"machine: {machine['cpu_model']} ({machine['cpu_count']} CPUs), {machine['platform']}, "
+        f"jax {machine['jax']}, device {machine['device']}, load average {machine['load_avg']}"
     )
     result = {
         "benchmark": "pose_solver",
+        "machine": machine,
         "quick": args.quick,
         "num_points": n,
         "numpy_ms_per_sample": numpy_ms,
@@ -182,13 +182,8 @@ def main():
         "official_ms_per_sample": OFFICIAL_MS,
         "compile_s": {str(b): s for b, s in compile_s.items()},
         "max_rotation_difference_deg": float(np.max(diff)),
-        "load_average_1min": os.getloadavg()[0],
         "median_rotation_error_deg": float(np.median(rot_err)),
         "median_translation_error_mm": float(np.median(trans_err) * 1e3),
-        "platform": platform.platform(),
-        "cpu_count": os.cpu_count(),
-        "jax_version": jax.__version__,
-        "device": f"{device.platform}:{device.device_kind}",
     }
     print(json.dumps(result))
 
