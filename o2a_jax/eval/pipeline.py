@@ -137,7 +137,8 @@ def evaluate(
             predictor = model_predictor(loaded.model)
     experiment = config if config is not None else (loaded.experiment if loaded else None)
     if source is None:
-        source, models, crop_size = _open_source(protocol, request, experiment, synthetic_data)
+        source, models = _open_source(protocol, request, experiment, synthetic_data)
+        crop_size = source.settings.crop_size
     else:
         source, models = source
         crop_size = int(source[0].record["query_rgb"].shape[0]) if len(source) else 0
@@ -211,16 +212,14 @@ def _open_source(protocol: EvalProtocol, request: EvalRequest, experiment, synth
         data = synthetic_data
         if data is None and experiment is not None:
             data = experiment.data
-        source, models = open_synthetic_source(protocol, data)
-        return source, models, source.crop_size
+        return open_synthetic_source(protocol, data)
     if not request.data_root:
         raise ValueError(f"--data-root: required for dataset {protocol.name!r}")
     crop = experiment.data.crop_size if experiment is not None else 192
-    source, models = open_dataset_source(
+    return open_dataset_source(
         protocol,
         Path(request.data_root),
         settings=protocol.record_settings(crop_size=crop),
         all_targets=request.all_targets,
         metrics_mode=request.metrics_mode,
     )
-    return source, models, crop

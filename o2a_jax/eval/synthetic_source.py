@@ -39,7 +39,6 @@ class SyntheticEvalSource(ViewEvalSource):
             ),
         )
         self.generator = generator
-        self.crop_size = made.crop_size
 
     def meta(self, index: int) -> PairMeta:
         """The ids of pair `index` (nothing is rendered): im_id is the generator's pair index."""

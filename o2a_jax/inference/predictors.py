@@ -3,7 +3,8 @@
 A *predictor* is a pure function `predict(variables, batch) -> roc` that JAX can trace:
 `variables` is a pytree (the model's {"params", "batch_stats"}, or None), `batch` a mapping of
 pair-record fields with a leading batch axis (`o2a_jax.data.record`), `roc` the predicted query
-ROC map (B, H, W, 3) float32 (the pose step clips it to [0, 1], whatever the predictor).
+ROC map (B, H, W, 3), any float dtype (the pose step casts it to float32 and clips it to [0, 1],
+whatever the predictor).
 Variables are an argument, not a closure, so `jit` does not embed the weights as constants.
 
 The model predictor factories are cached on the (hashable, config-equal) module, so equal models
@@ -35,7 +36,7 @@ def model_predictor(model) -> Predictor:
     """Predictor running `model` (a One2Any-like Linen module) in inference mode.
 
     The module is called as `model.apply(variables, query_rgb, ref_cond, train=False)` and must
-    return a mapping with "pred_nocs" (B, H, W, 3), as float32.
+    return a mapping with "pred_nocs" (B, H, W, 3).
     """
 
     def predict(variables, batch):
@@ -43,7 +44,7 @@ def model_predictor(model) -> Predictor:
         out = model.apply(
             variables, jnp.asarray(batch["query_rgb"], jnp.float32), ref_cond, train=False
         )
-        return out["pred_nocs"].astype(jnp.float32)
+        return out["pred_nocs"]
 
     return predict
 
@@ -61,7 +62,7 @@ def model_tokens_predictor(model) -> Predictor:
         tokens = jnp.asarray(batch["ref_tokens"])
         tokens = jnp.broadcast_to(tokens, (query.shape[0],) + tokens.shape[1:])
         out = model.apply(variables, query, tokens, train=False, method="predict_from_tokens")
-        return out["pred_nocs"].astype(jnp.float32)
+        return out["pred_nocs"]
 
     return predict
 
