@@ -1,20 +1,12 @@
 """benchmarks/bench_data_shards.py's TPU-demand arithmetic, against hand-derived numbers.
 
-The benchmark is a script, not package code, so it is loaded from its file path (with its
-folder on sys.path, as when it runs, for its `common` module).
+The benchmark is a script, not package code: loaded by `benchmark_module.load_benchmark`.
 """
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
+from benchmark_module import load_benchmark
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_data_shards.py"
-sys.path.insert(0, str(_PATH.parent))
-_spec = importlib.util.spec_from_file_location("bench_data_shards", _PATH)
-bench = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bench)
+bench = load_benchmark("bench_data_shards")
 
 
 def test_measured_sd15_v5e_step_at_the_roofline_and_at_40_percent():

@@ -5,24 +5,17 @@ Protects: the grouped-view GroupNorm equals `nn.norm.GroupNorm` + SiLU and both 
 float64 reference written in the benchmark (itself checked against a hand-derived case: a
 constant group normalises to 0); Winograd F(4) with Lavin & Gray's points is still a correct
 correlation and the library's points are restored afterwards; the RANSAC problems have 30 %
-outliers and inliers on the box surface. Loaded from its file path like the other benchmarks.
+outliers and inliers on the box surface.
 """
-
-import importlib.util
-import sys
-from pathlib import Path
 
 import jax
 import numpy as np
+from benchmark_module import load_benchmark
 
 from o2a_jax.nn import winograd
 from o2a_jax.nn.norm import GroupNorm
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "library_choices.py"
-sys.path.insert(0, str(_PATH.parent))
-_spec = importlib.util.spec_from_file_location("library_choices", _PATH)
-bench = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(bench)
+bench = load_benchmark("library_choices")
 
 
 def test_both_group_norms_compute_the_float64_reference():

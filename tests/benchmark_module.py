@@ -1,0 +1,23 @@
+"""Load a benchmark script as a module for its tests.
+
+The benchmarks are scripts, not package code: `load_benchmark("name")` executes
+`benchmarks/name.py` with the benchmarks folder on sys.path, as when the script runs (for its
+`common` module).
+"""
+
+import importlib.util
+import sys
+from pathlib import Path
+from types import ModuleType
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def load_benchmark(name: str) -> ModuleType:
+    """The module of `benchmarks/<name>.py`."""
+    if str(BENCHMARKS) not in sys.path:
+        sys.path.insert(0, str(BENCHMARKS))
+    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
