@@ -215,13 +215,11 @@ def test_worker_processes_read_the_latent_sidecars_as_the_thread_loader(shard_di
     worker process re-opens its sidecar, so the workers' batches equal the thread loader's."""
     import pickle
 
-    from o2a_jax.data import worker_pickle
     from o2a_jax.data.worker_loader import ProcessPairLoader
 
     folder, _ = shard_dir
     write_query_latents(_readers(folder), _Encoder(), _info())
     source = ShardedPairSource(folder, query_input="latents")
-    worker_pickle.register()
     copy = pickle.loads(pickle.dumps(source.shards[1]))
     assert copy.latents is not None and copy.latents.path == source.shards[1].latents.path
     np.testing.assert_array_equal(copy[2][QUERY_LATENT], source.shards[1][2][QUERY_LATENT])

@@ -22,7 +22,6 @@ import pytest
 from test_shards_loader import _real_record, _tiny_record
 
 from o2a_jax.config import ConfigError
-from o2a_jax.data import worker_pickle
 from o2a_jax.data.augment import Augmenter
 from o2a_jax.data.config import AugmentConfig, DataConfig
 from o2a_jax.data.loader import PairLoader, loader_from_config
@@ -197,7 +196,6 @@ def test_workers_exit_when_the_main_process_is_sigkilled(tmp_path):
 
 # ------------------------------------------------------------------ no worker processes started
 def test_shard_readers_travel_by_path_and_unknown_reader_state_is_refused(shard_source):
-    worker_pickle.register()
     reader = shard_source.shards.shards[0]
     copy = pickle.loads(pickle.dumps(reader))
     assert copy.path == reader.path and copy._mm is not reader._mm

@@ -39,11 +39,15 @@ class SampleSkipped(Exception):
 
 
 class SkipCounter:
-    """Thread-safe tally of skip reasons (JSON-able via `as_dict`)."""
+    """Thread-safe tally of skip reasons (JSON-able via `as_dict`; pickled as its counts)."""
 
     def __init__(self, counts: Mapping[str, int] | None = None) -> None:
         self._lock = threading.Lock()
         self._counts: Counter[str] = Counter(dict(counts or {}))
+
+    def __reduce__(self) -> tuple:
+        """(class, (counts,)): the lock is not picklable, a copy gets its own."""
+        return type(self), (self.as_dict(),)
 
     def add(self, reason: str, detail: str = "", count: int = 1) -> None:
         """Count `count` skips for `reason`; the first of each reason is logged with `detail`."""

@@ -31,7 +31,6 @@ import threading
 import time
 from typing import Any
 
-from . import worker_pickle
 from .batch_slots import SlotReader, SlotRef, SlotWriter
 from .pair_loader import PairBatcher, PairLoader, PairSource, Record
 
@@ -107,7 +106,7 @@ class ProcessPairLoader(PairLoader):
     `prefetch` is the batches each worker keeps ready (at least 1); each worker holds 2 x
     prefetch + 2 host-local batches in shared memory (sd15, 96 pairs per host at prefetch 2:
     ~1.5 GiB per worker). The source travels to the workers by pickle (shard readers re-open
-    their files there, o2a_jax.data.worker_pickle); one that cannot is refused here with a
+    their files there, `ShardReader.__reduce__`); one that cannot is refused here with a
     TypeError naming it.
     """
 
@@ -123,7 +122,6 @@ class ProcessPairLoader(PairLoader):
         self.worker_processes = worker_processes
         self._iterator = None
         self._slots = SlotReader()
-        worker_pickle.register()
         self._check_picklable()
 
     def _check_picklable(self) -> None:

@@ -39,12 +39,20 @@ class ShardReader:
     `query_input`: "rgb" (records as written) or "latents" (records with `query_latent` from
     the complete sidecar `latents.sidecar_path(path)`, no `query_rgb`; LatentSidecarError
     naming the shard and the command that writes it when there is none).
+    Pickled (worker processes, o2a_jax.data.worker_loader) as its path and query input, and
+    re-opened, its header and sidecar checked again, where it is unpickled.
     """
+
+    _REOPENED = frozenset(
+        {"path", "query_input", "_mm", "header", "_offsets", "crop_size", "max_symmetries",
+         "latents"}
+    )  # fmt: skip
+    """The attributes `__init__` re-creates from (path, query_input); any other must be None."""
 
     def __init__(self, path: str | Path, query_input: str = "rgb") -> None:
         if query_input not in QUERY_INPUTS:
             raise ValueError(f"query_input: expected one of {QUERY_INPUTS}, got {query_input!r}")
-        self.path = Path(path)
+        self.path, self.query_input = Path(path), query_input
         if not self.path.is_file():
             raise ShardFormatError(f"{self.path}: missing; expected a pair shard file")
         with open(self.path, "rb") as f:
@@ -77,6 +85,19 @@ class ShardReader:
                 f"{self.latents.path}: crop_size {self.latents.header.crop_size}, the shard's is "
                 f"{self.crop_size}"
             )
+
+    def __reduce__(self) -> tuple:
+        """(class, (path, query_input)); TypeError naming any state a re-opened reader lacks
+        rather than sending the reader without it."""
+        unknown = sorted(
+            k for k, v in vars(self).items() if k not in self._REOPENED and v is not None
+        )
+        if unknown:
+            raise TypeError(
+                f"{self.path}: ShardReader state {unknown} cannot be sent to worker processes "
+                "(a reader is re-opened from its path and query input only)"
+            )
+        return type(self), (str(self.path), self.query_input)
 
     def __len__(self) -> int:
         return len(self._offsets) - 1
