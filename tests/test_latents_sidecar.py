@@ -160,6 +160,18 @@ def test_other_weights_are_refused_for_partial_and_complete_sidecars(shard_dir):
         check_latent_weights(source.sidecars, "sha256:aaa", {**dtypes, "activation_dtype": "bf16"})
 
 
+def test_sidecars_of_one_source_written_with_other_weights_are_refused(shard_dir):
+    folder, _ = shard_dir
+    first, second = _readers(folder)
+    write_query_latents([first], _Encoder(), _info("sha256:aaa"))
+    write_query_latents([second], _Encoder(), _info("sha256:bbb"))
+    with pytest.raises(LatentSidecarError) as err:
+        ShardedPairSource(folder, query_input="latents")
+    assert str(err.value).startswith(f"{sidecar_path(second.path)}: query latents written with")
+    assert f"the VAE of {sidecar_path(first.path)} is sha256:aaa" in str(err.value)
+    assert LATENTS_COMMAND in str(err.value)
+
+
 def test_shards_without_sidecars_are_refused_with_the_command(shard_dir):
     folder, _ = shard_dir
     cfg = DataConfig(

@@ -312,14 +312,20 @@ def _log_progress(number, count, reader, done, seen, total, t0) -> None:
     )  # fmt: skip
 
 
-def check_latent_weights(sidecars: Sequence[LatentSidecar], fingerprint: str, dtypes: dict) -> None:
+def check_latent_weights(
+    sidecars: Sequence[LatentSidecar],
+    fingerprint: str,
+    dtypes: dict,
+    whose: str = "this run's VAE",
+) -> None:
     """Raise LatentSidecarError naming the first sidecar whose VAE fingerprint or encoder
-    dtypes differ from the run's (`fingerprint`, `dtypes`), and the command that rewrites it."""
+    dtypes differ from `whose` (`fingerprint`, `dtypes`: the run's, or another sidecar's), and
+    the command that rewrites it."""
     for sidecar in sidecars:
         header = sidecar.header
         if header.vae_fingerprint != fingerprint or header.encoder != dict(dtypes):
             raise LatentSidecarError(
                 f"{sidecar.path}: query latents written with VAE {header.vae_fingerprint} "
-                f"({header.encoder}), this run's VAE is {fingerprint} ({dict(dtypes)}); delete "
-                f"the sidecars and rerun `{LATENTS_COMMAND}` with this run's --init-from weights"
+                f"({header.encoder}), {whose} is {fingerprint} ({dict(dtypes)}); delete the "
+                f"sidecars and rerun `{LATENTS_COMMAND}` with this run's --init-from weights"
             )

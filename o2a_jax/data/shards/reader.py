@@ -27,7 +27,7 @@ from .format import (
     decode_record,
     shard_prefix,
 )
-from .latents import LatentSidecar, LatentSidecarError
+from .latents import LatentSidecar, LatentSidecarError, check_latent_weights
 
 QUERY_INPUTS = ("rgb", "latents")
 _RGB_ONLY = frozenset(PAIR_FIELDS) - {"query_rgb"}
@@ -205,13 +205,11 @@ def _open_with_latents(files: Sequence[Path]) -> list[ShardReader]:
             + "; ".join(problems[:3])
             + more
         )
-    first = readers[0].latents.header
-    for reader in readers[1:]:
-        header = reader.latents.header
-        if (header.vae_fingerprint, header.encoder) != (first.vae_fingerprint, first.encoder):
-            raise LatentSidecarError(
-                f"{reader.latents.path}: VAE {header.vae_fingerprint} ({header.encoder}) differs "
-                f"from {readers[0].latents.path} ({first.vae_fingerprint}, {first.encoder}); "
-                "the sidecars of one run must come from one set of weights"
-            )
+    first = readers[0].latents
+    check_latent_weights(
+        [r.latents for r in readers[1:]],
+        first.header.vae_fingerprint,
+        first.header.encoder,
+        whose=f"the VAE of {first.path}",
+    )
     return readers
