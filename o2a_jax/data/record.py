@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from o2a_jax.models.inputs import QUERY_LATENT
+
 
 @dataclass(frozen=True)
 class FieldSpec:
@@ -59,10 +61,6 @@ PAIR_FIELDS: dict[str, FieldSpec] = {
     "obj_id": FieldSpec((), np.dtype(np.int32), "object id within its dataset"),
     "diameter": FieldSpec((), _F32, "object diameter, m (0 when unknown)"),
 }
-
-
-QUERY_LATENT = "query_latent"
-"""The optional field replacing `query_rgb` in latent records (see the module docstring)."""
 
 
 def unit_rgb(rgb: np.ndarray) -> np.ndarray:

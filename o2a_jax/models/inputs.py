@@ -23,8 +23,9 @@ def reference_condition(ref_rgb, ref_roc, ref_mask) -> jax.Array:
 
 
 QUERY_LATENT = "query_latent"
-"""The batch field holding the query's VAE latent in place of `query_rgb`
-(`data.query_input = "latents"`)."""
+"""The field of a latent pair record / batch holding the query's VAE latent in place of
+`query_rgb` (`data.query_input = "latents"`; o2a_jax.data.record imports it from here, as the
+model may not import the data package)."""
 
 
 def model_inputs(batch: Mapping[str, Any]) -> tuple[jax.Array, jax.Array]:
