@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from o2a_jax.config import ConfigError
+from o2a_jax.data.record import QUERY_INPUTS
 from o2a_jax.data.record_settings import RecordSettings
 from o2a_jax.data.synthetic.config import SyntheticConfig, check_symmetry_capacity
 
@@ -187,7 +188,7 @@ class DataConfig(SourceSelection, RecordSettings):
                     self.worker_processes == 0 or self.workers == 1,
                     "1 when worker_processes > 0 (each worker process decodes with one thread)",
                 ),
-                ("query_input", self.query_input in ("rgb", "latents"), "'rgb' or 'latents'"),
+                ("query_input", self.query_input in QUERY_INPUTS, f"one of {QUERY_INPUTS}"),
             ],
             self,
         )

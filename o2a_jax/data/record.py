@@ -35,6 +35,10 @@ class FieldSpec:
 
 _F32 = np.dtype(np.float32)
 
+QUERY_INPUTS = ("rgb", "latents")
+"""The values of `data.query_input`: records with `query_rgb`, or with `QUERY_LATENT` in its
+place (module doc)."""
+
 MAX_SYMMETRIES = 128
 """Default length of the padded symmetry axis S: every object's set fits at step 0.05 up to one
 discrete and one continuous symmetry (2 x 63 = 126, T-LESS objects 1-4)."""

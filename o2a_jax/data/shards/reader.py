@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..record import PAIR_FIELDS, QUERY_LATENT
+from ..record import PAIR_FIELDS, QUERY_INPUTS, QUERY_LATENT
 from .format import (
     FORMAT_VERSION,
     INDEX_MAGIC,
@@ -29,7 +29,6 @@ from .format import (
 )
 from .latents import LatentSidecar, LatentSidecarError, check_latent_weights
 
-QUERY_INPUTS = ("rgb", "latents")
 _RGB_ONLY = frozenset(PAIR_FIELDS) - {"query_rgb"}
 
 
