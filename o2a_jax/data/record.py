@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from o2a_jax.models.inputs import QUERY_LATENT
+
 
 @dataclass(frozen=True)
 class FieldSpec:
@@ -32,6 +34,10 @@ class FieldSpec:
 
 
 _F32 = np.dtype(np.float32)
+
+QUERY_INPUTS = ("rgb", "latents")
+"""The values of `data.query_input`: records with `query_rgb`, or with `QUERY_LATENT` in its
+place (module doc)."""
 
 MAX_SYMMETRIES = 128
 """Default length of the padded symmetry axis S: every object's set fits at step 0.05 up to one
@@ -61,8 +67,12 @@ PAIR_FIELDS: dict[str, FieldSpec] = {
 }
 
 
-QUERY_LATENT = "query_latent"
-"""The optional field replacing `query_rgb` in latent records (see the module docstring)."""
+def unit_rgb(rgb: np.ndarray) -> np.ndarray:
+    """uint8 RGB (..., 3) -> float32 in [0, 1] (`float32(v) / 255`): the one conversion of the
+    record's RGB crops, so the pair builder and the shard decoder give bit-identical values."""
+    out = rgb.astype(np.float32)
+    out /= np.float32(255)
+    return out
 
 
 def field_shape(spec: FieldSpec, crop_size: int, max_symmetries: int) -> tuple[int, ...]:

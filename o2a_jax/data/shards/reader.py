@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..record import PAIR_FIELDS, QUERY_LATENT
+from ..record import PAIR_FIELDS, QUERY_INPUTS, QUERY_LATENT
 from .format import (
     FORMAT_VERSION,
     INDEX_MAGIC,
@@ -27,9 +27,8 @@ from .format import (
     decode_record,
     shard_prefix,
 )
-from .latents import LatentSidecar, LatentSidecarError
+from .latents import LatentSidecar, LatentSidecarError, check_latent_weights
 
-QUERY_INPUTS = ("rgb", "latents")
 _RGB_ONLY = frozenset(PAIR_FIELDS) - {"query_rgb"}
 
 
@@ -39,12 +38,20 @@ class ShardReader:
     `query_input`: "rgb" (records as written) or "latents" (records with `query_latent` from
     the complete sidecar `latents.sidecar_path(path)`, no `query_rgb`; LatentSidecarError
     naming the shard and the command that writes it when there is none).
+    Pickled (worker processes, o2a_jax.data.worker_loader) as its path and query input, and
+    re-opened, its header and sidecar checked again, where it is unpickled.
     """
+
+    _REOPENED = frozenset(
+        {"path", "query_input", "_mm", "header", "_offsets", "crop_size", "max_symmetries",
+         "latents"}
+    )  # fmt: skip
+    """The attributes `__init__` re-creates from (path, query_input); any other must be None."""
 
     def __init__(self, path: str | Path, query_input: str = "rgb") -> None:
         if query_input not in QUERY_INPUTS:
             raise ValueError(f"query_input: expected one of {QUERY_INPUTS}, got {query_input!r}")
-        self.path = Path(path)
+        self.path, self.query_input = Path(path), query_input
         if not self.path.is_file():
             raise ShardFormatError(f"{self.path}: missing; expected a pair shard file")
         with open(self.path, "rb") as f:
@@ -77,6 +84,19 @@ class ShardReader:
                 f"{self.latents.path}: crop_size {self.latents.header.crop_size}, the shard's is "
                 f"{self.crop_size}"
             )
+
+    def __reduce__(self) -> tuple:
+        """(class, (path, query_input)); TypeError naming any state a re-opened reader lacks
+        rather than sending the reader without it."""
+        unknown = sorted(
+            k for k, v in vars(self).items() if k not in self._REOPENED and v is not None
+        )
+        if unknown:
+            raise TypeError(
+                f"{self.path}: ShardReader state {unknown} cannot be sent to worker processes "
+                "(a reader is re-opened from its path and query input only)"
+            )
+        return type(self), (str(self.path), self.query_input)
 
     def __len__(self) -> int:
         return len(self._offsets) - 1
@@ -184,13 +204,11 @@ def _open_with_latents(files: Sequence[Path]) -> list[ShardReader]:
             + "; ".join(problems[:3])
             + more
         )
-    first = readers[0].latents.header
-    for reader in readers[1:]:
-        header = reader.latents.header
-        if (header.vae_fingerprint, header.encoder) != (first.vae_fingerprint, first.encoder):
-            raise LatentSidecarError(
-                f"{reader.latents.path}: VAE {header.vae_fingerprint} ({header.encoder}) differs "
-                f"from {readers[0].latents.path} ({first.vae_fingerprint}, {first.encoder}); "
-                "the sidecars of one run must come from one set of weights"
-            )
+    first = readers[0].latents
+    check_latent_weights(
+        [r.latents for r in readers[1:]],
+        first.header.vae_fingerprint,
+        first.header.encoder,
+        whose=f"the VAE of {first.path}",
+    )
     return readers
