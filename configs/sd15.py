@@ -7,12 +7,14 @@ Against the official scripts (`train.sh`, `train.py`), line by line:
 - length: 20 epochs (`train.sh`; `test.sh` evaluates epoch 18). The paper says 15; the scripts
   are what produced the released model, so 20. Steps = epochs x (pairs // 96), resolved at start
   from the training source and logged (`TrainConfig.for_dataset`).
-- batch: 96 pairs per step (8 GPUs x 12).
+- batch: 96 pairs per step (8 GPUs x 12). BatchNorm statistics and the per-device losses are
+  over each GPU's 12 pairs: on another device count (v4:2x2x1: 24 per chip) the step differs,
+  and the start of the run logs how (`TrainConfig.recipe_notes`).
 - optimizer: AdamW lr 1e-4, weight decay 0.05, betas (0.9, 0.999), eps 1e-8; the UNet's group
   at 0.01 x lr; no decay on biases, norm parameters and 1-D parameters.
 - schedule: the official poly decay lr = max - (max - min) (i / T)^0.9, i = 1, 2, ... (the
   counter is incremented before the lr is computed), T = (epochs // 2) epochs, then min.
-  min_lr 1e-6 is this project's choice: the reference material does not state the official one.
+  min_lr 1e-6 (the official `train.sh`).
 - loss: smooth-L1 (beta 0.1) on masked pixels, minimum over symmetries, each device's mean over
   its own pixels averaged over devices (`train.loss_normalization="official"`, DDP's per-GPU
   losses); BatchNorm statistics per device (DDP without SyncBatchNorm).
@@ -31,6 +33,7 @@ from o2a_jax.train.config import TrainConfig
 
 EPOCHS = 20
 GLOBAL_BATCH = 96
+OFFICIAL_PER_GPU_BATCH = 12
 
 
 def get_config() -> ExperimentConfig:
@@ -45,6 +48,7 @@ def get_config() -> ExperimentConfig:
             weight_decay=0.05,
             unet_lr_scale=0.01,
             loss_normalization="official",
+            recipe_device_batch=OFFICIAL_PER_GPU_BATCH,
             log_every=50,
             checkpoint_every=2_000,
             max_to_keep=3,

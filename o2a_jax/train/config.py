@@ -67,6 +67,10 @@ class TrainConfig:
     # BatchNorm batch statistics: per device (the original, DDP without SyncBatchNorm) or over
     # the whole `data` axis. Running statistics are averaged over devices either way.
     bn_stats: Literal["per_device", "global"] = "per_device"
+    # The per-device batch of the recipe this config reproduces (the official one: 12 per GPU);
+    # 0 = none. BatchNorm statistics and the "official" loss are per device (micro-batch), so
+    # another per-device batch trains another step: `recipe_notes` says how, logged at start.
+    recipe_device_batch: int = 0
     # ZeRO stage 2: gradients reduce-scattered and the AdamW moments split over the `data` axis
     # (each device stores and updates 1 / N of them; the parameter update is all-gathered).
     # Same numbers as replicated state up to float rounding (the reduce-scatter sums the
@@ -129,6 +133,7 @@ class TrainConfig:
             ("profile_steps", self.profile_steps >= 0, ">= 0"),
             ("max_train_seconds", self.max_train_seconds >= 0, ">= 0 (0 = no budget)"),
             ("device_prefetch", self.device_prefetch >= 1, ">= 1"),
+            ("recipe_device_batch", self.recipe_device_batch >= 0, ">= 0 (0 = no recipe)"),
         ]
         for key, ok, want in checks:
             if not ok:
@@ -167,6 +172,35 @@ class TrainConfig:
                 f"config key 'train.accumulation_steps': the per-device batch {per_device} is not "
                 f"divisible by {self.accumulation_steps}"
             )
+
+    def recipe_notes(self, num_devices: int) -> list[str]:
+        """How this step differs from the recipe's (`recipe_device_batch` pairs per device,
+        BatchNorm statistics per device): the pairs each BatchNorm statistic and, under the
+        "official" normalisation, each loss mean are taken over. Empty when they match."""
+        recipe = self.recipe_device_batch
+        if not recipe:
+            return []
+        micro = self.global_batch_size // num_devices // self.accumulation_steps
+        split = (
+            f"{self.global_batch_size} pairs per step over {num_devices} devices x "
+            f"{self.accumulation_steps} micro-batches = {micro} per device and micro-batch "
+            f"(the recipe: {recipe} per device, BatchNorm per device)"
+        )
+        effect = "the normalised activations, loss, gradients and running statistics change"
+        notes = []
+        if self.bn_stats == "global":
+            notes.append(f"{split}: BatchNorm statistics pooled over the data axis; {effect}")
+        elif micro != recipe:
+            notes.append(
+                f"{split}: BatchNorm statistics over {micro} pairs, not {recipe}; {effect}"
+            )
+        if self.loss_normalization == "official" and micro != recipe:
+            notes.append(
+                f"{split}: the 'official' loss averages {num_devices * self.accumulation_steps} "
+                f"means over {micro} pairs each, not {self.global_batch_size // recipe} over "
+                f"{recipe}: pairs weigh by their masked pixels within other groups"
+            )
+        return notes
 
     @property
     def frozen_groups(self) -> tuple[str, ...]:

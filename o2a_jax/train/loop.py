@@ -108,6 +108,8 @@ def train(
     setup_compilation_cache(cfg.train.compile_cache_dir or files.compile_cache)
     mesh = sharding.make_mesh(shape=cfg.parallel.resolve(jax.device_count()))
     cfg.train.check_devices(mesh.size)
+    for note in cfg.train.recipe_notes(mesh.size):
+        log.warning("not the recipe's step: %s", note)
     log.info("mesh: %s over %d processes", dict(mesh.shape), jax.process_count())
     cfg, source = _resolve_length(cfg, source)
     loader = make_loader(cfg, source)
