@@ -40,7 +40,11 @@ def bad_input(err: BaseException, label: str = "error") -> int:
 def run_main(main: Callable[[], int], *, huge_pages: bool = False) -> NoReturn:
     """Exit with `main()`'s status. `huge_pages`: first re-exec with transparent huge pages on
     the CPU backend (`host_memory.reexec_with_huge_pages`, before any XLA buffer exists), for
-    the commands that run the full model."""
+    the commands that run the full model. Before either, JAX's platforms are chosen so a host
+    without a TPU starts no TPU runtime (`platforms.choose_quiet_platforms`)."""
+    from o2a_jax.cli.platforms import choose_quiet_platforms
+
+    choose_quiet_platforms()
     if huge_pages:
         from o2a_jax import host_memory
 
