@@ -163,6 +163,20 @@ def checkpoints_dir(path: str | Path) -> Path | None:
     return None
 
 
+def _complete_step(folder: Path, step: int | None) -> int:
+    """`step`, or the latest complete step under `folder` (CheckpointError when none)."""
+    manager = ocp.CheckpointManager(folder.absolute(), item_names=(STATE, CONFIG))
+    try:
+        steps = manager.all_steps()
+    finally:
+        manager.close()
+    if not steps:
+        raise CheckpointError(f"checkpoint: no complete training step under {folder}")
+    if step is not None and step not in steps:
+        raise CheckpointError(f"checkpoint: no step {step} under {folder} (steps: {sorted(steps)})")
+    return max(steps) if step is None else step
+
+
 def restore_variables(path: str | Path, step: int | None = None) -> SavedVariables:
     """Params and batch_stats of `step` (default: the latest complete one) of the run at `path`
     (`checkpoints_dir`), on this process's first device whatever mesh saved them.
@@ -173,39 +187,30 @@ def restore_variables(path: str | Path, step: int | None = None) -> SavedVariabl
     folder = checkpoints_dir(path)
     if folder is None:
         raise CheckpointError(f"checkpoint: {path} holds no {CHECKPOINTS_DIR}/ folder")
-    manager = ocp.CheckpointManager(
-        folder.absolute(),
-        item_names=(STATE, CONFIG),
-        item_handlers={STATE: ocp.PyTreeCheckpointHandler(), CONFIG: ocp.JsonCheckpointHandler()},
-    )
-    try:
-        step = manager.latest_step() if step is None else step
-        if step is None:
-            raise CheckpointError(f"checkpoint: no complete training step under {folder}")
-        saved = manager.item_metadata(step)[STATE]
+    step = _complete_step(folder, step)
+    step_dir = folder.absolute() / str(step)
+    # Each item read by its own handler: a CheckpointManager restore of some items logs every
+    # item it was not asked for ('data') as "found but could not be restored".
+    with ocp.Checkpointer(ocp.PyTreeCheckpointHandler()) as reader:
+        saved = reader.metadata(step_dir / STATE)
+        saved = getattr(saved, "item_metadata", saved)
         saved = getattr(saved, "tree", saved)[TRAIN]
         wanted = {TRAIN: {k: saved[k] for k in ("params", "batch_stats") if saved.get(k)}}
         device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
         target = jax.tree.map(
             lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), wanted
         )
-        out = manager.restore(
-            step,
-            args=ocp.args.Composite(
-                **{
-                    STATE: ocp.args.PyTreeRestore(
-                        item=target,
-                        restore_args=jax.tree.map(
-                            lambda _: ocp.ArrayRestoreArgs(sharding=device), target
-                        ),
-                        partial_restore=True,
-                    ),
-                    CONFIG: ocp.args.JsonRestore(),
-                }
+        state = reader.restore(
+            step_dir / STATE,
+            args=ocp.args.PyTreeRestore(
+                item=target,
+                restore_args=jax.tree.map(lambda _: ocp.ArrayRestoreArgs(sharding=device), target),
+                partial_restore=True,
             ),
         )
-    finally:
-        manager.close()
+    with ocp.Checkpointer(ocp.JsonCheckpointHandler()) as reader:
+        config = reader.restore(step_dir / CONFIG, args=ocp.args.JsonRestore())
+    out = {STATE: state, CONFIG: config}
     train_state = out[STATE][TRAIN]
     variables = {
         "params": jax.tree.map(np.asarray, train_state["params"]),
