@@ -54,8 +54,9 @@ CONFIGS_DIR = Path(__file__).resolve().parents[1] / "configs"
 
 
 def load_experiment(spec: str) -> tuple[str, ExperimentConfig]:
-    """(name, config) from `spec`: a config module path (with or without `.py`), a name in
-    `configs/` (the module's `get_config()` builds it), or a JSON file of `to_dict(config)`
+    """(name, config) from `spec`: a config module path (with or without `.py`; a relative one
+    also from the repository root), a name in `configs/` (the module's `get_config()` builds
+    it), or a JSON file of `to_dict(config)`
     (e.g. a run's resolved `config.json`). Raises ConfigError naming what was tried."""
     path = Path(spec)
     if path.suffix == ".json":
@@ -63,6 +64,8 @@ def load_experiment(spec: str) -> tuple[str, ExperimentConfig]:
             raise ConfigError(f"--config: no JSON file at {spec!r}")
         return path.stem, experiment_from_dict(json.loads(path.read_text()))
     candidates = [path, path.with_suffix(".py"), CONFIGS_DIR / f"{spec}.py"]
+    if not path.is_absolute():  # "configs/NAME" from outside the repository
+        candidates.append(CONFIGS_DIR.parent / path.with_suffix(".py"))
     for candidate in candidates:
         if candidate.is_file():
             module_spec = importlib.util.spec_from_file_location(candidate.stem, candidate)

@@ -37,3 +37,11 @@ def test_learn_config_trains_everything_from_scratch_on_roll_only_pairs():
     assert tc.frozen_groups == () and tc.unet_lr_scale == 1.0 and tc.schedule == "constant"
     assert (syn.view_angle_min_deg, syn.view_angle_max_deg, syn.inplane_max_deg) == (0, 0, 45)
     assert syn.symmetric_fraction == 0 and syn.num_distractors == 0 and not syn.occluders
+
+
+def test_the_default_config_path_loads_from_outside_the_repository(tmp_path, monkeypatch):
+    """`python /path/to/train.py` from another folder: "configs/tiny" is the repository's."""
+    monkeypatch.chdir(tmp_path)
+    name, cfg = load_experiment("configs/tiny")
+    assert name == "tiny" and cfg == load_experiment("tiny")[1]
+    assert load_experiment("configs/tiny.py")[1] == cfg
