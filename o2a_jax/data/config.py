@@ -7,6 +7,7 @@ ConfigError naming the key. Lengths in metres, image sizes in pixels.
 from __future__ import annotations
 
 import dataclasses
+import os
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -18,6 +19,8 @@ from o2a_jax.data.synthetic.config import SyntheticConfig, check_symmetry_capaci
 READER_NAMES = ("bop", "foundationpose", "real275")
 """Dataset readers (o2a_jax.data.readers registry)."""
 SOURCES = ("synthetic", "shards", *READER_NAMES)
+REFERENCE_POOLS = ("filtered", "all_views")
+"""`random_in_scene` reference pools (o2a_jax.data.readers.bop)."""
 
 
 def _check(owner: str, checks: list[tuple[str, bool, str]], obj: object) -> None:
@@ -87,6 +90,24 @@ class SourceSelection:
     max_pairs: int = 0
     single_object_only: bool = False
     min_bbox_visib: int = 0
+    reference_pool: Literal["filtered", "all_views"] = "filtered"
+    models_info: str = ""
+
+
+def _selection_checks(sel: SourceSelection) -> list[tuple[str, bool, str]]:
+    """The checks of the BOP-only selection keys (`_check` rows), for a config or a member."""
+    pool_ok = sel.reference_pool == "filtered" or (
+        sel.source == "bop" and sel.pairing == "random_in_scene"
+    )
+    info = sel.models_info
+    info_ok = not info or (
+        sel.source == "bop" and info.endswith(".json") and not os.path.isabs(info)
+    )
+    return [
+        ("reference_pool", sel.reference_pool in REFERENCE_POOLS, f"one of {REFERENCE_POOLS}"),
+        ("reference_pool", pool_ok, "'filtered' unless source 'bop' with 'random_in_scene'"),
+        ("models_info", info_ok, "'' or a .json path relative to a 'bop' source's root"),
+    ]
 
 
 @dataclass(frozen=True)
@@ -95,7 +116,8 @@ class SourceConfig(SourceSelection):
     and a `name` for the log (default "SOURCE:ROOT-FOLDER"). The record settings (crop, ROC
     rule, symmetries, pixel minimums) are the enclosing DataConfig's, shared by every member.
     The official OO3D-9D training filters are `single_object_only=true, min_bbox_visib=50`
-    with `pairing="random_in_scene"`.
+    with `pairing="random_in_scene"`, `reference_pool="all_views"` and
+    `models_info="models_info_with_symmetry.json"` (configs/sd15_official.py).
     """
 
     name: str = ""
@@ -124,6 +146,13 @@ class DataConfig(SourceSelection, RecordSettings):
     models_dir: BOP model folder used for model points ("models_eval" or "models").
     single_object_only, min_bbox_visib: BOP reader query filters (frames showing one object;
       a visible bbox side of at least this many pixels), the official OO3D-9D training rules.
+    reference_pool: where "random_in_scene" draws a query's reference from: "filtered" (the
+      instances of the object in the scene folder that pass the query filters) or
+      "all_views" (every view of the scene folder annotating the object, before the query
+      filters: the official OO3D-9D rule).
+    models_info: BOP reader: the models_info JSON (diameters, symmetries), relative to `root`
+      (official OO3D-9D: "models_info_with_symmetry.json"); "" = `<models_dir>/models_info.json`,
+      else `models_info_with_symmetry.json`, else `models_info.json` in `root`.
     sources: a combined source (the official training set: OO3D-9D + GSO + Objaverse): the
       members (`SourceConfig`) are opened with this config's record settings, concatenated
       in order and shuffled together by the loader; `source` / `root` / ... here are then
@@ -189,6 +218,7 @@ class DataConfig(SourceSelection, RecordSettings):
                     "1 when worker_processes > 0 (each worker process decodes with one thread)",
                 ),
                 ("query_input", self.query_input in QUERY_INPUTS, f"one of {QUERY_INPUTS}"),
+                *_selection_checks(self),
             ],
             self,
         )
@@ -206,6 +236,7 @@ class DataConfig(SourceSelection, RecordSettings):
                 raise ConfigError(f"{where}.source: {member.source!r} is not one of {SOURCES}")
             if member.source != "synthetic" and not member.root:
                 raise ConfigError(f"{where}.root: a dataset / shard folder for {member.source!r}")
+            _check(where, _selection_checks(member), member)
         labels = [m.label for m in self.sources]
         if len(set(labels)) != len(labels):
             raise ConfigError(f"DataConfig.sources: member names {labels} repeat; set 'name'")

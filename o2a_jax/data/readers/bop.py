@@ -11,7 +11,9 @@ Pairing (docs/evaluation.md §7):
   key order is the reference; every instance of that object in the scene, the reference
   included, is a query.
 * "random_in_scene" (OO3D-9D): each instance is a query with a reference drawn uniformly from
-  the instances of the same object in the same scene folder, fixed by `seed`.
+  the instances of the same object in the same scene folder, fixed by `seed`: those passing the
+  query filters (reference pool "filtered"), or every one of them before the query filters
+  (`single_object_only`, `min_bbox_visib`; pool "all_views", the official OO3D-9D rule).
 * "pair_list" (Oryon TYO-L `instance_list.txt`: `test, <scene_a> <img_a>, <scene_q> <img_q>,
   <obj_id>`).
 A broken camera entry leaves its frame out of the index, a broken annotation only its instance
@@ -35,6 +37,7 @@ import numpy as np
 from o2a_jax.geometry.camera import validate_intrinsics
 
 from .. import skips
+from ..config import REFERENCE_POOLS
 from ..pairs import ObjectInfo, View
 from ..record_settings import RecordSettings
 from ..skips import SampleSkipped
@@ -67,9 +70,10 @@ PAIRINGS = ("first_view", "random_in_scene", "pair_list")
 
 @dataclass(frozen=True, eq=False)
 class BopInstance:
-    """One annotated object instance: scene folder, image id, index k in scene_gt, pose (m).
+    """One annotated object instance: scene folder, image id, index k in scene_gt, pose (m);
+    `frame_objects`: the number of annotations of its image in scene_gt.json.
 
-    Equality is by `key` (scene folder, image id, k); the array fields take no part.
+    Equality is by `key` (scene folder, image id, k); the other fields take no part.
     """
 
     scene_dir: Path
@@ -81,6 +85,7 @@ class BopInstance:
     pose: np.ndarray
     bbox_visib: tuple[int, int, int, int] | None
     visib_fract: float | None = None
+    frame_objects: int = 1
 
     @property
     def key(self) -> tuple[Path, int, int]:
@@ -175,17 +180,22 @@ class BopReader(PairReader):
       split: split folder name ("test", "train", "test_primesense"...).
       pairing: one of PAIRINGS. pair_list: path of the Oryon pair list (pairing "pair_list").
       models_dir: "models_eval" (metrics, docs/evaluation.md §1.5) or "models".
-      models_info_path: explicit models_info JSON (OO3D: models_info_with_symmetry.json);
-        default: `<models_dir>/models_info.json`, else `<root>/models_info_with_symmetry.json`,
-        else `<root>/models_info.json`.
+      models_info_path: explicit models_info JSON (OO3D: models_info_with_symmetry.json), a
+        DatasetLayoutError naming it when missing; default: `<models_dir>/models_info.json`,
+        else `<root>/models_info_with_symmetry.json`, else `<root>/models_info.json`.
       mask_dir: "mask_visib" (default, official) or "mask".
       obj_ids: keep only these objects (empty = all).
       single_object_only: keep only frames with one annotated object (OO3D official).
       min_bbox_visib: keep instances whose visible bbox w and h are >= this (OO3D: 50).
+      reference_pool: one of REFERENCE_POOLS ("random_in_scene" only for "all_views"): the
+        instances a reference is drawn from (module doc).
       seed: pairing seed ("random_in_scene").
       accept_unit_mismatch: read a depth PNG that is not 16-bit as it is (else the view is a
         `SampleSkipped` DEPTH_NOT_16_BIT naming the file).
       settings: the `RecordSettings` of the records. max_pairs: first N pairs (0 = all).
+
+    `instances`: every instance pairs are made of (queries and the reference pool);
+    `queries`: those of them that pass the query filters.
     """
 
     name = "bop"
@@ -203,6 +213,7 @@ class BopReader(PairReader):
         obj_ids: Sequence[int] = (),
         single_object_only: bool = False,
         min_bbox_visib: int = 0,
+        reference_pool: str = "filtered",
         seed: int = 0,
         accept_unit_mismatch: bool = False,
         settings: RecordSettings | None = None,
@@ -213,6 +224,13 @@ class BopReader(PairReader):
         )
         if pairing not in PAIRINGS:
             raise ValueError(f"pairing: expected one of {PAIRINGS}, got {pairing!r}")
+        if reference_pool not in REFERENCE_POOLS or (
+            reference_pool != "filtered" and pairing != "random_in_scene"
+        ):
+            raise ValueError(
+                f"reference_pool: expected one of {REFERENCE_POOLS} ('filtered' unless pairing "
+                f"'random_in_scene'), got {reference_pool!r} with pairing {pairing!r}"
+            )
         self.root = require_dir(Path(root), "a BOP dataset folder")
         self.split_dir = require_dir(self.root / split, f"the BOP split folder '{split}'")
         self.models_dir = self.root / models_dir
@@ -224,11 +242,18 @@ class BopReader(PairReader):
         self.dropped_pairs: list[DroppedTarget] = []
         self.behind_camera: list[BopInstance] = []
         wanted = set(obj_ids)
-        self.instances = [
+        indexed = [
             inst
-            for inst in self._index(single_object_only)
-            if (not wanted or inst.obj_id in wanted) and self._big_enough(inst, min_bbox_visib)
+            for inst in self._index(single_object_only and reference_pool == "filtered")
+            if not wanted or inst.obj_id in wanted
         ]
+        self.queries = {
+            inst
+            for inst in indexed
+            if (not single_object_only or inst.frame_objects == 1)
+            and self._big_enough(inst, min_bbox_visib)
+        }
+        self.instances = self._reference_pool(indexed, reference_pool)
         self.dropped = [d for d in self.dropped if not wanted or d.obj_id in wanted]
         self._check_objects()
         self.instances = [inst for inst in self.instances if self._in_front(inst)]
@@ -254,12 +279,16 @@ class BopReader(PairReader):
             obj_ids=cfg.obj_ids,
             single_object_only=cfg.single_object_only,
             min_bbox_visib=cfg.min_bbox_visib,
+            reference_pool=cfg.reference_pool,
+            models_info_path=Path(cfg.root) / cfg.models_info if cfg.models_info else None,
             seed=cfg.seed,
             **cls._common(cfg),
         )
 
     # -- index -------------------------------------------------------------------------------
     def _load_models_info(self, explicit) -> dict[int, dict]:
+        if explicit and not Path(explicit).is_file():
+            raise DatasetLayoutError(f"{explicit}: no such models_info JSON (named explicitly)")
         candidates = (
             [Path(explicit)]
             if explicit
@@ -332,7 +361,9 @@ class BopReader(PairReader):
                     try:
                         inst = _parse_instance(scene_dir, int(im_key), k, K, depth_scale, gt, info)
                         where = f"{info_path} image {im_key} annotation {k}"
-                        inst = dataclasses.replace(inst, visib_fract=_visib_fract(info))
+                        inst = dataclasses.replace(
+                            inst, visib_fract=_visib_fract(info), frame_objects=len(gts[im_key])
+                        )
                     except (KeyError, TypeError, ValueError) as err:
                         self.skips.add(skips.ANNOTATION_INVALID, f"{where}: {err}")
                         self._drop_frame(scene_dir, im_key, [gt], f"{where}: {err}", [info])
@@ -409,6 +440,14 @@ class BopReader(PairReader):
             return False
         return True
 
+    def _reference_pool(self, indexed: list[BopInstance], pool: str) -> list[BopInstance]:
+        """The instances pairs are made of: the queries ("filtered"), or ("all_views") every
+        indexed instance of a (scene folder, object) that has a query."""
+        if pool == "filtered":
+            return [inst for inst in indexed if inst in self.queries]
+        groups = {(q.scene_dir, q.obj_id) for q in self.queries}
+        return [inst for inst in indexed if (inst.scene_dir, inst.obj_id) in groups]
+
     @staticmethod
     def _big_enough(inst: BopInstance, min_bbox: int) -> bool:
         if min_bbox <= 0:
@@ -428,9 +467,10 @@ class BopReader(PairReader):
             if pairing == "first_view":
                 pairs.extend((members[0], q) for q in members)
             else:
+                queries = [q for q in members if self.instances[q] in self.queries]
                 rng = np.random.default_rng([seed, g])
-                refs = rng.integers(0, len(members), size=len(members))
-                pairs.extend((members[r], q) for r, q in zip(refs, members, strict=True))
+                refs = rng.integers(0, len(members), size=len(queries))
+                pairs.extend((members[r], q) for r, q in zip(refs, queries, strict=True))
         return pairs
 
     def _listed_pairs(self, path: Path) -> list[tuple[int, int]]:

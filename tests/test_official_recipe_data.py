@@ -1,0 +1,115 @@
+"""The official OO3D-9D data as `data.*` keys (issue 26 point 2), on BOP folders written here in
+the documented layout.
+
+Protects: `reference_pool="all_views"` draws an OO3D-9D reference from every view of the scene
+folder annotating the object, before the query filters, and leaves the queries (the pair count)
+as they are; `models_info` names the symmetry / diameter file read, a missing one is a
+DatasetLayoutError naming its path; both keys are refused by name where they cannot apply,
+members included.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from test_readers import _write_bop
+
+from o2a_jax.config import ConfigError, apply_overrides
+from o2a_jax.data.config import DataConfig
+from o2a_jax.data.readers import DatasetLayoutError, open_reader
+
+RECORD = ["crop_size=16", "max_symmetries=64", "roc_rule=clip", "min_query_pixels=10"]
+OO3D = ["source=bop", "split=test", "pairing=random_in_scene", "single_object_only=true"]
+FLIP_Z = [-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]  # 180 degrees about z, mm
+SYMMETRY_FILE = {  # the official file's symmetries: object 1 discrete, object 2 none
+    "1": {"diameter": 120.0, "symmetries_discrete": [FLIP_Z]},
+    "2": {"diameter": 80.0},
+}
+
+
+def _oo3d(root, big=((1, 7), (2, 1), (2, 2))):
+    """`_write_bop` (scene 1: image 0 object 1, image 3 objects 2 and 1, image 7 object 1;
+    scene 2: images 1, 2 object 2) with a 60 x 60 visible box on the (scene, image) in `big`
+    and the official symmetry file beside the BOP one."""
+    _write_bop(root, broken_frame=False)
+    for scene in (1, 2):
+        path = root / "test" / f"{scene:06d}" / "scene_gt_info.json"
+        infos = json.loads(path.read_text())
+        for im, entries in infos.items():
+            if (scene, int(im)) in big:
+                for entry in entries:
+                    entry["bbox_visib"] = [0, 0, 60, 60]
+        path.write_text(json.dumps(infos))
+    (root / "models_info_with_symmetry.json").write_text(json.dumps(SYMMETRY_FILE))
+    return root
+
+
+def _reader(root, *overrides):
+    return open_reader(apply_overrides(DataConfig(), [*RECORD, *OO3D, f"root={root}", *overrides]))
+
+
+def _views(reader, j):
+    """((scene, image, k) of the reference, of the query) of pair j."""
+    return tuple((i.scene_dir.name, i.im_id, i.k) for i in reader.pair_instances(j))
+
+
+def test_all_views_pool_draws_from_every_view_of_the_scene_folder(tmp_path):
+    root = _oo3d(tmp_path / "ov9d")
+    filters = ["min_bbox_visib=50"]
+    filtered = _reader(root, *filters)
+    s1, s2 = "000001", "000002"
+    queries = [(s1, 7, 0), (s2, 1, 0), (s2, 2, 0)]
+    assert [_views(filtered, j)[1] for j in range(len(filtered))] == queries
+    assert len(filtered.instances) == 3  # the pool is the queries
+    pools = {}
+    for seed in range(12):
+        reader = _reader(root, *filters, "reference_pool=all_views", f"seed={seed}")
+        assert [_views(reader, j)[1] for j in range(len(reader))] == queries  # same N
+        for j in range(len(reader)):
+            ref, query = reader.pair_instances(j)
+            assert (ref.scene_dir, ref.obj_id) == (query.scene_dir, query.obj_id)
+            pools.setdefault(query.scene_dir.name, set()).add(_views(reader, j)[0])
+    # scene 1, object 1: image 0 (a 20 x 25 box) and image 3 (two objects; k = 1) join the
+    # pool though no filter passes them; object 2 of image 3 has no query and stays out
+    assert len(reader.instances) == 5
+    assert pools == {s1: {(s1, 0, 0), (s1, 3, 1), (s1, 7, 0)}, s2: {(s2, 1, 0), (s2, 2, 0)}}
+    assert _views(filtered, 0)[0] == (s1, 7, 0)  # the only filtered view of object 1
+
+
+def test_models_info_key_names_the_symmetry_file(tmp_path):
+    root = _oo3d(tmp_path / "ov9d")
+    default, official = _reader(root), _reader(root, "models_info=models_info_with_symmetry.json")
+    # scene 1 image 7 (object 1), scene 2 image 1 (object 2) are pairs 1 and 2 of both
+    assert [default[j]["sym_count"] for j in (1, 2)] == [1, 63]  # models_eval/models_info.json
+    assert [official[j]["sym_count"] for j in (1, 2)] == [2, 1]
+    assert official.models_info() == {int(k): v for k, v in SYMMETRY_FILE.items()}
+    with pytest.raises(DatasetLayoutError, match=r"ov9d/nowhere\.json"):
+        _reader(root, "models_info=nowhere.json")
+
+
+@pytest.mark.parametrize(
+    ("overrides", "key"),
+    [
+        (["reference_pool=scene"], "config key 'reference_pool'"),
+        (["reference_pool=all_views", "pairing=first_view"], "DataConfig.reference_pool"),
+        (["models_info=/abs/models_info.json"], "DataConfig.models_info"),
+        (["models_info=models_info.txt"], "DataConfig.models_info"),
+    ],
+)
+def test_the_keys_are_refused_by_name(tmp_path, overrides, key):
+    with pytest.raises(ConfigError, match=key):
+        apply_overrides(DataConfig(), [*OO3D, f"root={tmp_path}", *overrides])
+
+
+@pytest.mark.parametrize(
+    ("member", "key"),
+    [
+        ({"reference_pool": "all_views"}, r"sources\[0\]\.reference_pool"),
+        ({"models_info": "models_info.json"}, r"sources\[0\]\.models_info"),
+    ],
+)
+def test_a_foundationpose_member_refuses_the_bop_keys(member, key):
+    members = json.dumps([{"source": "foundationpose", "root": "fp", **member}])
+    with pytest.raises(ConfigError, match=key):
+        apply_overrides(DataConfig(), [f"sources={members}"])
