@@ -1,11 +1,11 @@
-"""The official OO3D-9D data as `data.*` keys (issue 26 point 2), on BOP folders written here in
-the documented layout.
+"""The official training data as `data.*` keys and the `configs/sd15_official` preset (issue 26
+point 2), on BOP and FoundationPose folders written here in the documented layouts.
 
 Protects: `reference_pool="all_views"` draws an OO3D-9D reference from every view of the scene
 folder annotating the object, before the query filters, and leaves the queries (the pair count)
 as they are; `models_info` names the symmetry / diameter file read, a missing one is a
 DatasetLayoutError naming its path; both keys are refused by name where they cannot apply,
-members included.
+members included; the preset opens its members under one `data.root`.
 """
 
 from __future__ import annotations
@@ -13,11 +13,15 @@ from __future__ import annotations
 import json
 
 import pytest
-from test_readers import _write_bop
+from test_readers import _write_bop, _write_fp
 
 from o2a_jax.config import ConfigError, apply_overrides
+from o2a_jax.data import skips
 from o2a_jax.data.config import DataConfig
 from o2a_jax.data.readers import DatasetLayoutError, open_reader
+from o2a_jax.data.skips import SampleSkipped
+from o2a_jax.data.source_factory import open_source
+from o2a_jax.experiment import load_experiment
 
 RECORD = ["crop_size=16", "max_symmetries=64", "roc_rule=clip", "min_query_pixels=10"]
 OO3D = ["source=bop", "split=test", "pairing=random_in_scene", "single_object_only=true"]
@@ -113,3 +117,31 @@ def test_a_foundationpose_member_refuses_the_bop_keys(member, key):
     members = json.dumps([{"source": "foundationpose", "root": "fp", **member}])
     with pytest.raises(ConfigError, match=key):
         apply_overrides(DataConfig(), [f"sources={members}"])
+
+
+# ---------------------------------------------------------------------------------- preset
+def test_the_official_preset_opens_its_mix_under_one_data_root(tmp_path):
+    data = tmp_path / "data"
+    oo3d = _oo3d(data / "ov9d")
+    (oo3d / "test").rename(oo3d / "train")
+    _write_fp(data)
+    _, cfg = load_experiment("sd15_official")
+    members = [(m.source, m.root, m.name) for m in cfg.data.sources]
+    assert members == [("bop", "ov9d", "oo3d-9d"), ("foundationpose", ".", "gso+objaverse")]
+    oo3d_member = cfg.data.sources[0]
+    assert (oo3d_member.split, oo3d_member.pairing, oo3d_member.reference_pool) == (
+        "train",
+        "random_in_scene",
+        "all_views",
+    )
+    assert (oo3d_member.single_object_only, oo3d_member.min_bbox_visib) == (True, 50)
+    assert oo3d_member.models_info == "models_info_with_symmetry.json"
+    with pytest.raises(DatasetLayoutError, match="folder holding ov9d"):
+        open_source(cfg.data)  # the placeholder root, named
+    source = open_source(apply_overrides(cfg, [f"data.root={data}"]).data)
+    assert source.counts == {"oo3d-9d": 3, "gso+objaverse": 2}
+    # scene 1 image 7 (object 1: the official file's flip), scene 2 image 1 (object 2: none)
+    assert [source[j]["sym_count"] for j in (0, 1)] == [2, 1]
+    assert source[0]["query_rgb"].shape == (192, 192, 3)
+    with pytest.raises(SampleSkipped, match=skips.OCCLUDED):
+        source[3]  # gso box, occluded in the reference view

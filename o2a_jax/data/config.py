@@ -155,8 +155,9 @@ class DataConfig(SourceSelection, RecordSettings):
       else `models_info_with_symmetry.json`, else `models_info.json` in `root`.
     sources: a combined source (the official training set: OO3D-9D + GSO + Objaverse): the
       members (`SourceConfig`) are opened with this config's record settings, concatenated
-      in order and shuffled together by the loader; `source` / `root` / ... here are then
-      unused. Per-member pair counts are logged at start.
+      in order and shuffled together by the loader; `source` / `split` / ... here are then
+      unused, and `root` (when set) is the folder a member's relative root is read under.
+      Per-member pair counts are logged at start.
     obj_ids: restrict to these object ids (empty = all). max_pairs: use only the first
       `max_pairs` pairs (0 = all).
     seed, shuffle, prefetch: loader settings (prefetch = batches queued by the background
@@ -244,7 +245,11 @@ class DataConfig(SourceSelection, RecordSettings):
             check_symmetry_capacity(self.synthetic, self)
 
     def member(self, index: int) -> DataConfig:
-        """This config with `sources[index]`'s selection in place of its own (no members)."""
+        """This config with `sources[index]`'s selection in place of its own (no members), the
+        member's root read under this config's `root` when that is set (an absolute member
+        root stays as it is)."""
         chosen = self.sources[index]
         fields = {f.name: getattr(chosen, f.name) for f in dataclasses.fields(SourceSelection)}
+        if self.root and chosen.root:
+            fields["root"] = os.path.join(self.root, chosen.root)
         return dataclasses.replace(self, sources=(), **fields)
