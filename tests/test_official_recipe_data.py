@@ -5,20 +5,38 @@ Protects: `reference_pool="all_views"` draws an OO3D-9D reference from every vie
 folder annotating the object, before the query filters, and leaves the queries (the pair count)
 as they are; `models_info` names the symmetry / diameter file read, a missing one is a
 DatasetLayoutError naming its path; both keys are refused by name where they cannot apply,
-members included; the preset opens its members under one `data.root`.
+members included; the FoundationPose occlusion filter's differences from the official loader
+on a folder with each case (the sizes docs/official_recipe.md quotes); the preset opens its
+members under one `data.root`.
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 
+import numpy as np
 import pytest
-from test_readers import _write_bop, _write_fp
+from test_readers import (
+    PAIR_KW,
+    H,
+    W,
+    _cv_cam_in_world,
+    _fp_ob_in_world,
+    _write_bop,
+    _write_fp,
+    _write_fp_product,
+)
 
 from o2a_jax.config import ConfigError, apply_overrides
 from o2a_jax.data import skips
 from o2a_jax.data.config import DataConfig
 from o2a_jax.data.readers import DatasetLayoutError, open_reader
+from o2a_jax.data.readers.foundationpose import (
+    QUERY_PRODUCT,
+    REF_PRODUCT,
+    FoundationPoseReader,
+)
 from o2a_jax.data.skips import SampleSkipped
 from o2a_jax.data.source_factory import open_source
 from o2a_jax.experiment import load_experiment
@@ -117,6 +135,68 @@ def test_a_foundationpose_member_refuses_the_bop_keys(member, key):
     members = json.dumps([{"source": "foundationpose", "root": "fp", **member}])
     with pytest.raises(ConfigError, match=key):
         apply_overrides(DataConfig(), [f"sources={members}"])
+
+
+# ------------------------------------------------------------------------ FoundationPose
+# frame -> {object: (query ratio, reference ratio)}, None = no row for it in that product's
+# box table; "jar"'s frame has no bounding_box_2d_loose files at all
+FP_FRAMES = {
+    "000000": {"box": (0.2, 0.8), "mug": (0.1, 0.3)},
+    "000001": {"can": (0.9, 0.1), "can_lid": (0.1, 0.1)},
+    "000002": {"cup": (0.2, None)},
+    "000003": {"jar": (0.1, 0.1)},
+}
+REGIONS = ((slice(5, 30), slice(10, 40)), (slice(30, 45), slice(40, 60)))
+OURS_SKIP = {"box": skips.OCCLUDED, "can": skips.OCCLUDED,
+             "cup": skips.OBJECT_NOT_VISIBLE, "jar": skips.ANNOTATION_INVALID}  # fmt: skip
+# The official loader (dataset/combined_dataset.py, load_dataset) on the same folder: it reads
+# the ratios at index time, matches a name as a substring of exactly one prim path ("can" is
+# in "gso_can" and "gso_can_lid": no ratio) and keeps a pair unless both views have a ratio
+# and one exceeds 0.5: it leaves out box and trains on the other five.
+OFFICIAL_PAIRS = ["can", "can_lid", "cup", "jar", "mug"]
+
+
+def _fp_cases(root):
+    sub = root / "gso" / "scene_0" / "0"
+    sub.mkdir(parents=True)
+    ob = _fp_ob_in_world().T.reshape(-1).tolist()
+    names = sorted(n for objs in FP_FRAMES.values() for n in objs)
+    states = {"objects": {n: {"transform_matrix_world": ob, "scale": [0.5] * 3} for n in names}}
+    (sub / "states.json").write_text(json.dumps(states))
+    cams = {
+        QUERY_PRODUCT: _cv_cam_in_world((0.2, 0.1, 3.0), (0.3, 0.1, -1.2)),
+        REF_PRODUCT: _cv_cam_in_world((-0.3, 0.2, 0.5), (-0.4, 0.2, -1.0)),
+    }
+    for frame, objects in FP_FRAMES.items():
+        ids = np.zeros((H, W), np.int64)
+        mapping = {"0": "BACKGROUND", "1": "UNLABELLED"}
+        for i, (name, region) in enumerate(zip(objects, REGIONS, strict=False)):
+            ids[region] = i + 2
+            mapping[str(i + 2)] = f"/World/objects/gso_{name}/mesh"
+        for view, product in enumerate((QUERY_PRODUCT, REF_PRODUCT)):
+            ratios = {n: r[view] for n, r in objects.items() if r[view] is not None}
+            _write_fp_product(sub / frame / product, cams[product], ids, mapping, ratios)
+    for product in (QUERY_PRODUCT, REF_PRODUCT):
+        shutil.rmtree(sub / "000003" / product / "bounding_box_2d_loose")
+    return root
+
+
+def test_foundationpose_occlusion_filter_against_the_official_loader(tmp_path):
+    reader = FoundationPoseReader(_fp_cases(tmp_path / "fp"), settings=PAIR_KW)
+    names = [p.name for p in reader._pairs]
+    assert names == ["box", "mug", "can", "can_lid", "cup", "jar"]
+    trained, skipped = [], {}
+    for j, name in enumerate(names):
+        try:
+            reader[j]
+            trained.append(name)
+        except SampleSkipped as err:
+            skipped[name] = err.reason
+    assert skipped == OURS_SKIP and trained == ["mug", "can_lid"]
+    # the sizes docs/official_recipe.md states: N counts one pair more (box, skipped at read
+    # time), and three pairs the official loader trains on are skipped here
+    assert len(reader) - len(OFFICIAL_PAIRS) == 1
+    assert sorted(set(OFFICIAL_PAIRS) - set(trained)) == ["can", "cup", "jar"]
 
 
 # ---------------------------------------------------------------------------------- preset

@@ -14,8 +14,10 @@ One pair per (frame, object) labelled in both products, in sorted order.
   `cam_in_world = inv(world_in_glcam) diag(1,-1,-1,1)`, `world_in_cam = inv(cam_in_world)`.
 * Object pose `world_in_cam @ ob_in_world` (`states.json` `transform_matrix_world`, column-major);
   it includes the object scale, which cancels in T_rel.
-* Occlusion: a pair is skipped when either view's `bounding_box_2d_loose` occlusion ratio (last
-  field) for the object exceeds `max_occlusion` (0.5).
+* Occlusion: a pair is skipped when it is read and either view's `bounding_box_2d_loose`
+  occlusion ratio (last field) for the object exceeds `max_occlusion` (0.5), or that view has no
+  box row (prim path naming exactly the object) or no box files: stricter than the official
+  loader, which filters at index time and keeps pairs without a ratio (docs/official_recipe.md).
 * Depth: `distance_to_image_plane` metres, +-inf (background) -> 0.
 These renders carry no CAD models or symmetries: `models_info()` is empty.
 """
