@@ -1,9 +1,9 @@
 """Shard files of pair records: an indexed, memory-mapped, random-access container.
 
-`format` (file layout, codecs, record bytes), `writer` (`ShardWriter`, `write_shards`),
-`reader` (`ShardReader`, `ShardedPairSource`). The command line is `o2a_jax.data.shards_cli`
-(`python -m o2a_jax.data.shards_cli write --source NAME --out DIR --num-shards N ...`, or
-`o2a-shards write ...`).
+`format` (file layout, codecs, record bytes), `writer` (`ShardWriter`; `write_shards`, resumable
+and run one shard range per process), `reader` (`ShardReader`, `ShardedPairSource`). The command
+line is `o2a_jax.data.shards_cli` (`python -m o2a_jax.data.shards_cli write --source NAME --out
+DIR --num-shards N [--shards START:STOP] ...`, or `o2a-shards write ...`).
 """
 
 from .format import (
@@ -18,9 +18,10 @@ from .format import (
     shard_prefix,
 )
 from .reader import ShardedPairSource, ShardReader
-from .writer import ShardWriter, write_shards
+from .writer import ConversionRefused, ShardWriter, check_shard_range, write_shards
 
 __all__ = [
+    "ConversionRefused",
     "FORMAT_VERSION",
     "RGB_CODECS",
     "SUFFIX",
@@ -28,6 +29,7 @@ __all__ = [
     "ShardReader",
     "ShardWriter",
     "ShardedPairSource",
+    "check_shard_range",
     "decode_record",
     "encode_record",
     "field_codecs",
