@@ -98,6 +98,8 @@ class PoseResult:
     valid: the solver succeeded. num_points: query pixels used.
     roc: (S, S, 3) predicted ROC map of the query crop; roc_mask (S, S) its object pixels.
     ref_roc, ref_mask: the reference crop's ROC map and mask (for pictures).
+    query_rgb: (S, S, 3) float [0, 1] query crop the model saw; roc_scale: (4, 4) the
+      reference's ROC scale matrix S (for point clouds in metres, `point_cloud_export`).
     """
 
     rel_pose: np.ndarray
@@ -109,6 +111,8 @@ class PoseResult:
     roc_mask: np.ndarray
     ref_roc: np.ndarray
     ref_mask: np.ndarray
+    query_rgb: np.ndarray
+    roc_scale: np.ndarray
 
 
 def _bucket(n: int, limit: int) -> int:
@@ -263,6 +267,8 @@ class PoseEstimator:
                 roc_mask=rec["query_mask"],
                 ref_roc=rec["ref_roc"],
                 ref_mask=rec["ref_mask"],
+                query_rgb=rec["query_rgb"],
+                roc_scale=rec["roc_scale"],
             ))  # fmt: skip
         return results
 

@@ -217,7 +217,7 @@ def run(argv: list[str] | None = None) -> dict:
         "frames": "rel_pose: reference camera -> query camera; pose: object -> query camera (m)",
     }
     if args.export_ply:
-        doc["point_clouds"] = _export_clouds(args, estimator, reference, query, result)
+        doc["point_clouds"] = _export_clouds(args, result)
     (out / "pose.json").write_text(json.dumps(doc, indent=1) + "\n")
     points = object_box_points(reference, ref_pose)
     corners = drawing.box_corners(points.min(0), points.max(0))
@@ -225,21 +225,10 @@ def run(argv: list[str] | None = None) -> dict:
     return doc
 
 
-def _export_clouds(args, estimator, reference, query, result: PoseResult) -> dict:
-    """PLY clouds of `result`'s predicted ROC map into --export-ply; {path: vertex count}.
-
-    The query crop's RGB and S are not part of `PoseResult`: the host preprocessing is run
-    again (deterministic, the same crop the model saw).
-    """
-    gt = read_pose(args.query_pose, "--query-pose")
-    [record], _ = estimator.prepare(
-        reference,
-        [query],
-        read_pose(args.ref_pose, "--ref-pose"),
-        None if gt is None else [gt],
-    )
+def _export_clouds(args, result: PoseResult) -> dict:
+    """PLY clouds of `result`'s predicted ROC map into --export-ply; {path: vertex count}."""
     counts = export_roc_clouds(
-        args.export_ply, result.roc, result.roc_mask, record["query_rgb"], record["roc_scale"],
+        args.export_ply, result.roc, result.roc_mask, result.query_rgb, result.roc_scale,
         binary=not args.ply_ascii,
     )  # fmt: skip
     return {str(Path(args.export_ply) / name): n for name, n in counts.items()}
