@@ -1,12 +1,13 @@
 """PLY export of predicted ROC maps (o2a_jax.inference.point_cloud_export, predict --export-ply).
 
 Protects: the clouds read back by an independent parser (numpy, below) hold exactly the object
-pixels' predicted ROC values (frame "roc") or S^-1 (ROC - 0.5) in metres (frame "reference",
-checked against a float64 hand inversion of S = [[s I, -s c], [0, 1]]), coloured by the query
-RGB, with the header's vertex count, in binary little-endian and in ASCII; an empty mask writes
-a valid empty cloud; non-finite predictions and mismatched shapes are refused with the field
-named. `predict --export-ply DIR` writes both clouds with one vertex per object pixel of the
-crop the model saw, coloured by that crop, the metric cloud S^-1 of the ROC cloud under the
+pixels' predicted ROC values (`pred_roc.ply`) or S^-1 (ROC - 0.5) in metres
+(`pred_points_ref_camera.ply`, checked against a float64 hand inversion of
+S = [[s I, -s c], [0, 1]]), coloured by the query RGB, with the header's vertex count, in binary
+little-endian and in ASCII; an empty mask writes valid empty clouds; non-finite predictions, a
+missing S, non-uint8 colours and mismatched shapes are refused with the field named.
+`predict --export-ply DIR` writes both clouds with one vertex per object pixel of the crop the
+model saw, coloured by that crop, the metric cloud S^-1 of the ROC cloud under the
 reference's S, and lists them in pose.json.
 """
 
@@ -18,9 +19,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from o2a_jax.data.readers.ply import write_ply
 from o2a_jax.inference import predict
 from o2a_jax.inference.estimator import Frame, PoseEstimator
-from o2a_jax.inference.point_cloud_export import export_roc_clouds, roc_point_cloud, write_ply
+from o2a_jax.inference.point_cloud_export import export_roc_clouds, roc_point_cloud
 from tests.test_predict import (  # noqa: F401 (checkpoint, views: fixtures)
     DEPTH_SCALE,
     _argv,
@@ -95,24 +97,26 @@ def test_float_rgb_is_scaled_to_bytes_and_an_empty_mask_is_an_empty_cloud(tmp_pa
     rgb[..., 0], rgb[..., 1], rgb[..., 2] = 1.0, 0.5, 1.2  # 1.2: clipped to 255
     _, colours = roc_point_cloud(roc, mask, rgb)
     assert colours.dtype == np.uint8 and (colours == [255, 128, 255]).all()
-    points, colours = roc_point_cloud(roc, np.zeros_like(mask), rgb, scale, frame="reference")
-    write_ply(tmp_path / "empty.ply", points, colours)
-    header, read_points, _ = read_ply(tmp_path / "empty.ply")
-    assert header["count"] == 0 and read_points.shape == (0, 3)
+    counts = export_roc_clouds(tmp_path, roc, np.zeros_like(mask), rgb, scale)
+    assert counts == {"pred_roc.ply": 0, "pred_points_ref_camera.ply": 0}
+    for name in counts:
+        header, read_points, _ = read_ply(tmp_path / name)
+        assert header["count"] == 0 and read_points.shape == (0, 3)
 
 
-def test_bad_predictions_and_shapes_are_refused_with_the_field_named():
-    roc, mask, rgb, scale, _, _ = _prediction(2)
+def test_bad_predictions_and_shapes_are_refused_with_the_field_named(tmp_path):
+    roc, mask, rgb, _, _, _ = _prediction(2)
     bad = roc.copy()
     bad[mask] = np.nan
     with pytest.raises(ValueError, match=r"roc: \d+ of \d+ object pixels are not finite"):
         roc_point_cloud(bad, mask, rgb)
     with pytest.raises(ValueError, match=r"mask \(5, 6\) and rgb"):
         roc_point_cloud(roc, mask.T, rgb)
-    with pytest.raises(ValueError, match="roc_scale: frame 'reference' needs"):
-        roc_point_cloud(roc, mask, rgb, None, frame="reference")
-    with pytest.raises(ValueError, match="frame: expected one of"):
-        roc_point_cloud(roc, mask, rgb, scale, frame="query")
+    with pytest.raises(ValueError, match=r"S: expected shape \(\.\.\., 4, 4\)"):
+        export_roc_clouds(tmp_path / "no_S", roc, mask, rgb, None)
+    assert not (tmp_path / "no_S").exists()  # nothing written before the refusal
+    with pytest.raises(ValueError, match=r"colors: expected \(N, 3\) uint8"):
+        write_ply(tmp_path / "c.ply", roc[mask], colors=rgb[mask].astype(np.float32))
 
 
 def test_predict_export_ply_writes_the_reported_prediction(tmp_path, views, checkpoint):  # noqa: F811

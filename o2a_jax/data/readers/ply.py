@@ -185,37 +185,62 @@ def _collect(el, scalars, lists, vertex, faces):
     return vertex, faces
 
 
-def write_ply(path: str | Path, vertices, faces=None, *, binary: bool = True) -> None:
-    """Write vertices (N, 3) (float32) and optional triangle faces (F, 3) as a PLY file."""
+def write_ply(path: str | Path, vertices, faces=None, *, colors=None, binary: bool = True) -> None:
+    """Write vertices (N, 3) (float32), optional triangle faces (F, 3) and optional per-vertex
+    colors (N, 3) uint8 (uchar red, green, blue) as a PLY file."""
     vertices = np.asarray(vertices, dtype=np.float32)
     if vertices.ndim != 2 or vertices.shape[1] != 3:
         raise ValueError(f"vertices: expected (N, 3), got {vertices.shape}")
     faces = None if faces is None else np.asarray(faces, dtype=np.int32)
     if faces is not None and (faces.ndim != 2 or faces.shape[1] != 3):
         raise ValueError(f"faces: expected (F, 3), got {faces.shape}")
+    colors = None if colors is None else np.asarray(colors)
+    if colors is not None and (colors.shape != vertices.shape or colors.dtype != np.uint8):
+        raise ValueError(
+            f"colors: expected (N, 3) uint8 like vertices {vertices.shape}, "
+            f"got {colors.dtype} {colors.shape}"
+        )
     n_faces = 0 if faces is None else len(faces)
-    header = [
-        "ply",
-        f"format {'binary_little_endian' if binary else 'ascii'} 1.0",
-        f"element vertex {len(vertices)}",
-        "property float x",
-        "property float y",
-        "property float z",
-    ]
-    if n_faces:
-        header += [f"element face {n_faces}", "property list uchar int vertex_indices"]
-    header.append("end_header")
     with open(path, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(_header(len(vertices), n_faces, colors is not None, binary))
         if binary:
-            f.write(vertices.astype("<f4").tobytes())
+            f.write(_vertex_table(vertices, colors).tobytes())
             if n_faces:
                 row = np.dtype([("n", "u1"), ("v", "<i4", (3,))])
                 table = np.zeros(n_faces, row)
                 table["n"], table["v"] = 3, faces
                 f.write(table.tobytes())
         else:
-            for v in vertices:
-                f.write(f"{v[0]:.9g} {v[1]:.9g} {v[2]:.9g}\n".encode())
+            for i, v in enumerate(vertices):
+                rgb = "" if colors is None else " {} {} {}".format(*colors[i])
+                f.write(f"{v[0]:.9g} {v[1]:.9g} {v[2]:.9g}{rgb}\n".encode())
             for tri in faces if n_faces else ():
                 f.write(f"3 {tri[0]} {tri[1]} {tri[2]}\n".encode())
+
+
+def _header(n_vertices: int, n_faces: int, colored: bool, binary: bool) -> bytes:
+    """PLY 1.0 header of `write_ply`: float x y z [uchar red green blue] [triangle faces]."""
+    lines = [
+        "ply",
+        f"format {'binary_little_endian' if binary else 'ascii'} 1.0",
+        f"element vertex {n_vertices}",
+        "property float x",
+        "property float y",
+        "property float z",
+    ]
+    if colored:
+        lines += ["property uchar red", "property uchar green", "property uchar blue"]
+    if n_faces:
+        lines += [f"element face {n_faces}", "property list uchar int vertex_indices"]
+    lines.append("end_header")
+    return ("\n".join(lines) + "\n").encode("ascii")
+
+
+def _vertex_table(vertices: np.ndarray, colors: np.ndarray | None) -> np.ndarray:
+    """Binary little-endian vertex rows: x y z float32, then red green blue uint8 if given."""
+    fields = [("xyz", "<f4", (3,))] + ([] if colors is None else [("rgb", "u1", (3,))])
+    table = np.zeros(len(vertices), np.dtype(fields))
+    table["xyz"] = vertices
+    if colors is not None:
+        table["rgb"] = colors
+    return table
