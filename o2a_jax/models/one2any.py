@@ -24,13 +24,19 @@ from o2a_jax.nn.kernel_policy import ConvPolicy
 IMAGE_MULTIPLE = 64
 
 
+def _check_floating(name: str, x: Any, values: str = "") -> None:
+    """ValueError naming `name` unless x has a floating dtype (bfloat16 included); `values`
+    follows "expected a floating dtype" in the message (e.g. the value range)."""
+    dtype = np.dtype(x.dtype) if hasattr(x, "dtype") else np.asarray(x).dtype
+    if not np.issubdtype(dtype, np.floating) and dtype != jnp.bfloat16:
+        raise ValueError(f"{name}: expected a floating dtype{values}, got {dtype}")
+
+
 def _check_image(name: str, x: Any, channels: int) -> None:
     shape = tuple(np.shape(x))
     if len(shape) != 4 or shape[-1] != channels:
         raise ValueError(f"{name}: expected shape (B, H, W, {channels}) NHWC, got {shape}")
-    dtype = np.dtype(x.dtype) if hasattr(x, "dtype") else np.asarray(x).dtype
-    if not np.issubdtype(dtype, np.floating) and dtype != jnp.bfloat16:
-        raise ValueError(f"{name}: expected a floating dtype with values in [0, 1], got {dtype}")
+    _check_floating(name, x, " with values in [0, 1]")
     _, h, w, _ = shape
     if h % IMAGE_MULTIPLE or w % IMAGE_MULTIPLE or h == 0 or w == 0:
         raise ValueError(
@@ -75,9 +81,7 @@ def check_latents(query_latent: Any, ref_cond: Any, config: ModelConfig) -> None
             f"query_latent: expected shape {want} (the VAE latent of ref_cond's {h}x{h} "
             f"crops), got {shape}"
         )
-    dtype = np.dtype(query_latent.dtype)
-    if not np.issubdtype(dtype, np.floating) and dtype != jnp.bfloat16:
-        raise ValueError(f"query_latent: expected a floating dtype, got {dtype}")
+    _check_floating("query_latent", query_latent)
 
 
 def check_tokens(ref_tokens: Any, batch: int, config: ModelConfig) -> None:
