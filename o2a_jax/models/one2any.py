@@ -152,11 +152,11 @@ class One2Any(nn.Module):
         return_intermediates: bool = False,
     ) -> dict[str, jax.Array]:
         """Query image + precomputed reference tokens -> outputs dict (see class docstring)."""
-        check_inputs(query_rgb)
-        check_tokens(ref_tokens, query_rgb.shape[0], self.config)
-        latents = self.encode_query(query_rgb)
         return self.predict_from_latents(
-            latents, ref_tokens, train=train, return_intermediates=return_intermediates
+            self.encode_query(query_rgb),
+            ref_tokens,
+            train=train,
+            return_intermediates=return_intermediates,
         )
 
     def predict_from_latents(
@@ -201,12 +201,10 @@ class One2Any(nn.Module):
         (B,H/8,W/8,vae_embed_dim)), ref_cond (B,H,W,7) -> outputs dict."""
         if query_is_latent:
             check_latents(query, ref_cond, self.config)
-            tokens = self.encode_reference(ref_cond, train=train)
-            return self.predict_from_latents(
-                query, tokens, train=train, return_intermediates=return_intermediates
-            )
-        check_inputs(query, ref_cond)
+        else:
+            check_inputs(query, ref_cond)
         tokens = self.encode_reference(ref_cond, train=train)
-        return self.predict_from_tokens(
-            query, tokens, train=train, return_intermediates=return_intermediates
+        latents = query if query_is_latent else self.encode_query(query)
+        return self.predict_from_latents(
+            latents, tokens, train=train, return_intermediates=return_intermediates
         )
