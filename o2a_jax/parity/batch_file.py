@@ -56,19 +56,17 @@ def load_batch(path: str | Path) -> dict[str, np.ndarray]:
     if b is None or batch["image"].shape[1] != 3:
         raise ValueError(f"{path}: image: expected (B, 3, H, W), got {batch['image'].shape}")
     _check_point_map(path, batch[POINT_MAP].shape, (b, h, w, 3))
-    slots = batch["dis_sym"].shape[1] if batch["dis_sym"].ndim == 4 else 0
-    slots = slots if slots in DISCRETE_SLOTS else DISCRETE_SLOTS[0]  # else refused below
+    _check_discrete(path, batch["dis_sym"].shape, b)
     want = {k: (b, 3, h, w) for k in IMAGES}
     want.update({k: (b, 4, 4) for k in POSES})
-    want.update({"dis_sym": (b, slots, 4, 4), "con_sym": (b, 3, 6)})
+    want["con_sym"] = (b, 3, 6)
     for key in MASKS:
         if batch[key].shape == (b, 1, h, w):
             batch[key] = batch[key][:, 0]
         want[key] = (b, h, w)
     for key, shape in want.items():
         if batch[key].shape != shape:
-            hint = " (S = 3 or 8)" if key == "dis_sym" else ""
-            raise ValueError(f"{path}: {key}: expected shape {shape}{hint}, got {batch[key].shape}")
+            raise ValueError(f"{path}: {key}: expected shape {shape}, got {batch[key].shape}")
     return batch
 
 
@@ -82,6 +80,15 @@ def _check_point_map(path, shape: tuple, want: tuple) -> None:
             " last: np.moveaxis(roi_pcl, 1, -1)"
         )
     raise ValueError(f"{path}: {POINT_MAP}: expected shape {want} (B, H, W, 3), got {shape}{hint}")
+
+
+def _check_discrete(path, shape: tuple, batch: int) -> None:
+    """dis_sym must be (batch, S, 4, 4) with S one of DISCRETE_SLOTS."""
+    if shape in [(batch, s, 4, 4) for s in DISCRETE_SLOTS]:
+        return
+    slots = " or ".join(str(s) for s in DISCRETE_SLOTS)
+    want = (batch, DISCRETE_SLOTS[0], 4, 4)
+    raise ValueError(f"{path}: dis_sym: expected shape {want} (S = {slots}), got {shape}")
 
 
 def _model_info(dis_sym: np.ndarray, con_sym: np.ndarray) -> dict:
