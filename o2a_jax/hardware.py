@@ -7,14 +7,17 @@ finds the entry of a `jax.Device.device_kind` (matched case-insensitively as a w
 first match wins) or returns None for a kind not in the table (CPU, other GPUs, H200 NVL):
 never a guessed peak. TPUs report "TPU v4", "TPU v5 lite" (v5e), "TPU v5" (v5p, some runtimes
 "TPU v5p"), "TPU v6 lite" (v6e); NVIDIA GPUs the CUDA name, e.g. "NVIDIA H100 80GB HBM3".
-`tpu_generation("v5e:2x2")` gives a TPU topology's entry. Units are bytes throughout; the
-publishers' units are kept visible: Google lists HBM in GiB, NVIDIA in GB (1e9 bytes).
+`tpu_generation("v5e:2x2")` gives a TPU topology's entry. `cost_figures` reads a program's FLOPs
+and bytes from XLA's cost analysis, `roofline` turns them into a step time on one entry. Units
+are bytes throughout; the publishers' units are kept visible: Google lists HBM in GiB, NVIDIA
+in GB (1e9 bytes).
 Sources: Google Cloud TPU system-architecture pages; NVIDIA A100, H100, H200 and GH200
 datasheets (dense figures, without sparsity).
 """
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 
@@ -103,3 +106,31 @@ def memory_figures(compiled) -> dict[str, int]:
         out["argument_bytes"] + out["temp_bytes"] + out["output_bytes"] - out["alias_bytes"]
     )
     return out
+
+
+def cost_figures(program) -> tuple[float, float]:
+    """(FLOPs, bytes accessed) of XLA's `program.cost_analysis()` (a lowered or compiled
+    program; some jax versions wrap the one program's dict in a list), NaN for a figure XLA
+    does not report."""
+    cost = program.cost_analysis()
+    cost = (cost[0] if isinstance(cost, list | tuple) else cost) or {}
+    return float(cost.get("flops", math.nan)), float(cost.get("bytes accessed", math.nan))
+
+
+def roofline(
+    flops: float, traffic_bytes: float, peak: DevicePeak, pairs: int, peak_bytes: int,
+    capacity_bytes: int,
+) -> dict[str, float | bool]:  # fmt: skip
+    """A step's roofline on one device of `peak`: FLOP-bound and memory-bound seconds, their
+    max (`roofline_seconds`), `pairs` per step over that time, and its memory peak
+    (`peak_bytes`) in GiB and whether it fits in `capacity_bytes`."""
+    flop_s, memory_s = flops / peak.bf16_flops, traffic_bytes / peak.hbm_bytes_per_s
+    step_s = max(flop_s, memory_s)
+    return {
+        "flop_seconds": flop_s,
+        "memory_seconds": memory_s,
+        "roofline_seconds": step_s,
+        "pairs_per_s": pairs / step_s if step_s > 0 else math.nan,
+        "peak_gib": peak_bytes / GIB,
+        "fits": peak_bytes <= capacity_bytes,
+    }

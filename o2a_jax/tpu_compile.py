@@ -32,7 +32,7 @@ from jax.sharding import PartitionSpec as P
 
 from o2a_jax.data.record import PAIR_FIELDS, QUERY_LATENT, field_shape
 from o2a_jax.experiment import ExperimentConfig
-from o2a_jax.hardware import GIB, DevicePeak, memory_figures
+from o2a_jax.hardware import GIB, DevicePeak, cost_figures, memory_figures, roofline
 from o2a_jax.inference.pose_step import make_pose_step
 from o2a_jax.inference.predictors import model_predictor
 from o2a_jax.inference.solver import make_solver
@@ -169,7 +169,7 @@ class HloTraffic:
     hbm_bytes: float
     on_chip_bytes: float
     by_scope: dict[str, tuple[float, float]]
-    by_kind: dict[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
+    by_kind: dict[str, tuple[float, float]]
 
 
 def _instruction_traffic(
@@ -323,22 +323,13 @@ def compile_and_analyse(
     start = time.perf_counter()
     compiled = lowered.compile()
     seconds = time.perf_counter() - start
-    cost = compiled.cost_analysis()
-    cost = cost[0] if isinstance(cost, list | tuple) else cost
     out = memory_figures(compiled)
-    flops, traffic = float(cost.get("flops", 0.0)), float(cost.get("bytes accessed", 0.0))
-    flop_s, memory_s = flops / chip.bf16_flops, traffic / chip.hbm_bytes_per_s
-    step_s = max(flop_s, memory_s)
+    flops, traffic = cost_figures(compiled)
     out.update(
         flops=flops,
         bytes_accessed=traffic,
-        flop_seconds=flop_s,
-        memory_seconds=memory_s,
-        roofline_seconds=step_s,
-        pairs_per_s=pairs_per_chip / step_s if step_s > 0 else float("nan"),
-        peak_gib=out["peak_bytes"] / GIB,
+        **roofline(flops, traffic, chip, pairs_per_chip, out["peak_bytes"], chip.hbm_bytes),
         hbm_gib=chip.hbm_bytes / GIB,
-        fits=out["peak_bytes"] <= chip.hbm_bytes,
         compile_seconds=seconds,
     )
     return compiled, out

@@ -14,7 +14,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from o2a_jax.hardware import GIB, DevicePeak, device_memory_bytes, device_peak, memory_figures
+from o2a_jax.hardware import (
+    GIB,
+    DevicePeak,
+    cost_figures,
+    device_memory_bytes,
+    device_peak,
+    memory_figures,
+)
 
 
 @dataclass(frozen=True)
@@ -33,9 +40,7 @@ class StepCost:
 
     @classmethod
     def of(cls, compiled, device) -> StepCost:
-        cost = compiled.cost_analysis()
-        cost = cost[0] if isinstance(cost, list | tuple) else cost
-        flops = float((cost or {}).get("flops", math.nan))
+        flops, _ = cost_figures(compiled)
         kind = device.device_kind
         peak = device_peak(kind)
         device_bytes, source = device_memory_bytes(device, peak)
