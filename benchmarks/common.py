@@ -6,12 +6,22 @@ the first JAX device unless given (e.g. "none (TPU compile only)"); `with_jax=Fa
 out (a benchmark that never imports it reports "jax": None, "device": None). `cpu_model()` and
 `machine_busy_s()` (CPU seconds of all processes since boot, to tell a loaded host) serve the
 benchmarks that time CPU work. Benchmarks import it as `common` (their folder is sys.path[0]).
+
+The compile benchmarks (tpu_compile, gpu_compile) and train_step share the rest: one row per
+subprocess (`run_worker`, the script's `--worker` flag: `dispatch_worker`), the compile CLI
+(`compile_parser`) and the legend of the devices' published figures (`print_peaks`).
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
 import platform
+import subprocess
+import sys
+from collections.abc import Callable, Iterable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -57,3 +67,59 @@ def machine(*, with_jax: bool = True, device: str | None = None, **extra: Any) -
     }
     out.update(extra)
     return out
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_worker(script: str, spec: dict, env: dict, timeout: int) -> dict:
+    """`python script --worker JSON(spec)` in the repository root under `env`: `{**spec, **its
+    last stdout line (JSON)}`, or `{**spec, "error": ...}` on a timeout or a failure (the last
+    stderr line naming an Error, else its last line), so a failed row does not end the table."""
+    cmd = [sys.executable, script, "--worker", json.dumps(spec)]
+    try:
+        res = subprocess.run(
+            cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=timeout
+        )
+    except subprocess.TimeoutExpired:
+        return {**spec, "error": f"timeout after {timeout} s"}
+    if res.returncode != 0:
+        lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
+        errors = [ln for ln in lines if "Error" in ln]
+        return {**spec, "error": (errors or lines or [f"exit {res.returncode}"])[-1]}
+    return {**spec, **json.loads(res.stdout.strip().splitlines()[-1])}
+
+
+def dispatch_worker(args: argparse.Namespace, worker: Callable[[dict], dict]) -> bool:
+    """In a `run_worker` subprocess (`args.worker` set): print `worker(spec)` as the JSON line
+    `run_worker` reads and return True; else False."""
+    if not args.worker:
+        return False
+    print(json.dumps(worker(json.loads(args.worker))))
+    return True
+
+
+def compile_parser(doc: str, *, quick: str, batches: str, timeout: int) -> argparse.ArgumentParser:
+    """The compile benchmarks' shared flags: --quick (help `quick`), --config, --batches
+    (default `batches`), --set, --timeout (default `timeout` s per compile), hidden --worker."""
+    p = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help=quick)
+    p.add_argument("--config", default="sd15", help="configs/<name> (default sd15)")
+    p.add_argument("--batches", default=batches, help="per-device batch sizes, comma list")
+    p.add_argument("--set", action="append", default=[], help="config override KEY=VALUE")
+    p.add_argument("--timeout", type=int, default=timeout, help="seconds per compile")
+    p.add_argument("--worker", help=argparse.SUPPRESS)
+    return p
+
+
+def print_peaks(devices: Iterable[tuple[str, int, Any]]) -> None:
+    """The roofline legend: per (name, memory bytes, o2a_jax.hardware.DevicePeak) one line of
+    memory, dense bf16 peak and HBM bandwidth."""
+    from o2a_jax.hardware import GIB
+
+    print("roofline = max(FLOPs / dense bf16 peak, HBM bytes / HBM bandwidth), per device:")
+    for name, memory_bytes, peak in devices:
+        print(
+            f"  {name}: {memory_bytes / GIB:.1f} GiB, {peak.bf16_flops / 1e12:g} TFLOP/s, "
+            f"{peak.hbm_bytes_per_s / 1e9:g} GB/s"
+        )

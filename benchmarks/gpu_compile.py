@@ -19,27 +19,33 @@ Each row compiles in its own subprocess (a compile that fails loses one row, not
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import common
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-from o2a_jax.hardware import GIB, DevicePeak, device_peak, memory_figures  # noqa: E402
+from o2a_jax.hardware import (  # noqa: E402
+    GIB,
+    DevicePeak,
+    cost_figures,
+    device_peak,
+    memory_figures,
+    roofline,
+)
 
 
 @dataclass(frozen=True)
 class Gpu:
     """What XLA's GPU compiler is told of one GPU (its device description: memory in bytes as
     the CUDA runtime reports it, cores, caches); its dense bf16 peak and HBM bandwidth are the
-    `o2a_jax.hardware` entry of `description` (`peak`)."""
+    `o2a_jax.hardware` entry of `description` (`peak`, resolved here: an entry missing from the
+    table fails at import)."""
 
     name: str
     memory_bytes: int
@@ -50,39 +56,42 @@ class Gpu:
     shared_per_core: int
     shared_per_block_optin: int
     description: str
+    peak: DevicePeak = field(init=False)
 
-    @property
-    def peak(self) -> DevicePeak:
+    def __post_init__(self) -> None:
         found = device_peak(self.description)
         if found is None:
             raise KeyError(f"{self.description!r}: not in o2a_jax.hardware's table")
-        return found
+        object.__setattr__(self, "peak", found)  # frozen: set once, here
 
 
 # The CUDA runtime's device properties of the SXM parts (XLA's gpu_specs list the same fields).
 GPUS = {
-    "h100": Gpu(
-        name="h100",
-        memory_bytes=84_978_434_048,
-        core_count=132,
-        compute_capability=(9, 0),
-        clock_ghz=1.98,
-        l2_bytes=52_428_800,
-        shared_per_core=233_472,
-        shared_per_block_optin=232_448,
-        description="NVIDIA H100 80GB HBM3",
-    ),
-    "a100": Gpu(
-        name="a100",
-        memory_bytes=85_899_345_920,
-        core_count=108,
-        compute_capability=(8, 0),
-        clock_ghz=1.41,
-        l2_bytes=41_943_040,
-        shared_per_core=167_936,
-        shared_per_block_optin=166_912,
-        description="NVIDIA A100-SXM4-80GB",
-    ),
+    gpu.name: gpu
+    for gpu in (
+        Gpu(
+            name="h100",
+            memory_bytes=84_978_434_048,
+            core_count=132,
+            compute_capability=(9, 0),
+            clock_ghz=1.98,
+            l2_bytes=52_428_800,
+            shared_per_core=233_472,
+            shared_per_block_optin=232_448,
+            description="NVIDIA H100 80GB HBM3",
+        ),
+        Gpu(
+            name="a100",
+            memory_bytes=85_899_345_920,
+            core_count=108,
+            compute_capability=(8, 0),
+            clock_ghz=1.41,
+            l2_bytes=41_943_040,
+            shared_per_core=167_936,
+            shared_per_block_optin=166_912,
+            description="NVIDIA A100-SXM4-80GB",
+        ),
+    )
 }
 
 
@@ -137,9 +146,7 @@ def step_flops(cfg, batch: int) -> float:
 
     cfg = dataclasses.replace(cfg, model=cfg.model.replace(conv_impl="xla"))
     lowered, _ = tc.train_step_program(cfg, jax.devices("cpu")[:1], batch)
-    cost = lowered.cost_analysis()
-    cost = cost[0] if isinstance(cost, list | tuple) else cost
-    return float(cost.get("flops", 0.0))
+    return cost_figures(lowered)[0]
 
 
 def worker(spec: dict) -> dict:
@@ -162,18 +169,12 @@ def worker(spec: dict) -> dict:
     out = memory_figures(compiled)
     optimized = compiled.as_text()
     flops, traffic = step_flops(cfg, spec["batch"]), tc.hlo_traffic(optimized).hbm_bytes
-    flop_s, memory_s = flops / gpu.peak.bf16_flops, traffic / gpu.peak.hbm_bytes_per_s
-    step_s = max(flop_s, memory_s)
     out.update(
         device_kind=devices[0].device_kind,
         flops=flops,
         hbm_bytes=traffic,
-        flop_seconds=flop_s,
-        memory_seconds=memory_s,
-        pairs_per_s=spec["batch"] / step_s if step_s > 0 else float("nan"),
-        peak_gib=out["peak_bytes"] / GIB,
+        **roofline(flops, traffic, gpu.peak, spec["batch"], out["peak_bytes"], gpu.memory_bytes),
         memory_gib=gpu.memory_bytes / GIB,
-        fits=out["peak_bytes"] <= gpu.memory_bytes,
         lower_seconds=lower_s,
         compile_seconds=compile_s,
         custom_calls=optimized.count('custom_call_target="__cudnn'),
@@ -188,18 +189,7 @@ def _run(spec: dict, timeout: int) -> dict:
     # Without a device the Triton GEMM emitter cannot pick tile sizes for the attention
     # projections ("Couldn't find output tile sizes that satisfy hlo: dot"): cuBLAS GEMMs instead.
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_gpu_enable_triton_gemm=false").strip()
-    cmd = [sys.executable, __file__, "--worker", json.dumps(spec)]
-    try:
-        res = subprocess.run(
-            cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=timeout
-        )
-    except subprocess.TimeoutExpired:
-        return {**spec, "error": f"timeout after {timeout} s"}
-    if res.returncode != 0:
-        lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
-        errors = [ln for ln in lines if "Error" in ln]
-        return {**spec, "error": (errors or lines or [f"exit {res.returncode}"])[-1]}
-    return {**spec, **json.loads(res.stdout.strip().splitlines()[-1])}
+    return common.run_worker(__file__, spec, env, timeout)
 
 
 def _table(rows: list[dict]) -> None:
@@ -223,26 +213,14 @@ def _table(rows: list[dict]) -> None:
     print("GiB per GPU: the GPU compiler's memory_analysis(); FLOPs per step: HLO cost analysis")
     print("of the same step lowered for one CPU device with XLA convolutions; HBM GB: operands")
     print("and outputs of the GPU program's optimized HLO (o2a_jax.tpu_compile.hlo_traffic);")
-    print("roofline = max(FLOPs / dense bf16 peak, HBM bytes / HBM bandwidth):")
-    for gpu in GPUS.values():
-        print(
-            f"  {gpu.name}: {gpu.memory_bytes / GIB:.1f} GiB, "
-            f"{gpu.peak.bf16_flops / 1e12:g} TFLOP/s, {gpu.peak.hbm_bytes_per_s / 1e9:g} GB/s"
-        )
+    common.print_peaks((gpu.name, gpu.memory_bytes, gpu.peak) for gpu in GPUS.values())
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--quick", action="store_true", help="tiny at batch 4")
-    p.add_argument("--config", default="sd15", help="configs/<name> (default sd15)")
+    p = common.compile_parser(__doc__, quick="tiny at batch 4", batches="12", timeout=3 * 3600)
     p.add_argument("--gpu", default="h100", choices=sorted(GPUS))
-    p.add_argument("--batches", default="12", help="per-GPU batch sizes, comma list")
-    p.add_argument("--set", action="append", default=[], help="config override KEY=VALUE")
-    p.add_argument("--timeout", type=int, default=3 * 3600, help="seconds per compile")
-    p.add_argument("--worker", help=argparse.SUPPRESS)
     args = p.parse_args()
-    if args.worker:
-        print(json.dumps(worker(json.loads(args.worker))))
+    if common.dispatch_worker(args, worker):
         return 0
     if args.quick:
         args.config, args.batches = "tiny", "4"

@@ -21,10 +21,8 @@ out of host memory loses one row, not the table).
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -89,17 +87,7 @@ def worker(spec: dict) -> dict:
 
 def _run(spec: dict, timeout: int) -> dict:
     env = dict(os.environ, JAX_PLATFORMS="cpu", ALLOW_MULTIPLE_LIBTPU_LOAD="1")
-    cmd = [sys.executable, __file__, "--worker", json.dumps(spec)]
-    try:
-        res = subprocess.run(
-            cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=timeout
-        )
-    except subprocess.TimeoutExpired:
-        return {**spec, "error": f"timeout after {timeout} s"}
-    if res.returncode != 0:
-        lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
-        return {**spec, "error": lines[-1] if lines else f"exit {res.returncode}"}
-    return {**spec, **json.loads(res.stdout.strip().splitlines()[-1])}
+    return common.run_worker(__file__, spec, env, timeout)
 
 
 def _machine() -> dict:
@@ -131,9 +119,8 @@ def _table(rows: list[dict]) -> None:
         if "error" in r:
             print(f"{head} error: {r['error']}")
             continue
-        gib = 1024**3
         print(
-            f"{head} {r['argument_bytes'] / gib:6.2f} {r['temp_bytes'] / gib:6.2f} "
+            f"{head} {r['argument_bytes'] / GIB:6.2f} {r['temp_bytes'] / GIB:6.2f} "
             f"{r['peak_gib']:6.2f} {r['hbm_gib']:4.0f} {'yes' if r['fits'] else 'NO':>4s} "
             f"{r['flops'] / 1e12:7.3f} {r['bytes_accessed'] / 1e9:7.2f} "
             f"{1e3 * r['flop_seconds']:8.2f} {1e3 * r['memory_seconds']:8.2f} "
@@ -147,34 +134,24 @@ def _table(rows: list[dict]) -> None:
         "HBM GB: the optimized HLO's operands and outputs in HBM only (o2a_jax.tpu_compile."
         "hlo_traffic, an estimate);\n  'GB acc' also counts on-chip (VMEM) accesses"
     )
-    print("roofline = max(FLOPs / peak bf16 FLOP/s, bytes / HBM bandwidth), per chip:")
-    for chip in TPU_GENERATIONS.values():
-        print(
-            f"  {chip.name}: {chip.hbm_bytes / GIB:g} GiB HBM, {chip.bf16_flops / 1e12:g} TFLOP/s, "
-            f"{chip.hbm_bytes_per_s / 1e9:g} GB/s"
-        )
+    common.print_peaks((chip.name, chip.hbm_bytes, chip) for chip in TPU_GENERATIONS.values())
 
 
 def main() -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--quick", action="store_true", help="tiny on v5e:2x2, train + eval")
-    p.add_argument("--config", default="sd15", help="configs/<name> (default sd15)")
+    p = common.compile_parser(
+        __doc__, quick="tiny on v5e:2x2, train + eval", batches="12,24", timeout=4 * 3600
+    )
     p.add_argument("--topologies", default="v5e:2x4", help="comma list, e.g. v5e:2x4,v4:2x2x1")
     p.add_argument("--programs", default="train,eval", help="comma list of train,eval,forward")
-    p.add_argument("--batches", default="12,24", help="per-chip batch sizes, comma list")
     p.add_argument("--conv-impls", default="auto", help="comma list of auto,xla,cpu_tuned")
-    p.add_argument("--set", action="append", default=[], help="config override KEY=VALUE")
-    p.add_argument("--timeout", type=int, default=4 * 3600, help="seconds per compile")
     p.add_argument(
         "--cache-dir",
         default=str(Path(tempfile.gettempdir()) / "o2a_tpu_compile_cache"),
         help="persistent compilation cache",
     )
     p.add_argument("--dump-hlo", default=None, help="folder for each program's optimized HLO")
-    p.add_argument("--worker", help=argparse.SUPPRESS)
     args = p.parse_args()
-    if args.worker:
-        print(json.dumps(worker(json.loads(args.worker))))
+    if common.dispatch_worker(args, worker):
         return 0
     if args.quick:
         args.config, args.topologies, args.batches = "tiny", "v5e:2x2", "8"

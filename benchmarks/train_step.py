@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -150,7 +149,11 @@ def worker_memory(spec: dict) -> dict:
     return out
 
 
+WORKERS = {"throughput": worker_throughput, "memory": worker_memory}
+
+
 def _run_worker(kind: str, spec: dict, devices: int, timeout: int, cache: str) -> dict:
+    """`WORKERS[kind](spec)` in a subprocess on `devices` simulated CPU devices."""
     flags = f"--xla_force_host_platform_device_count={devices} {spec.get('xla_flags', '')}"
     env = dict(
         os.environ,
@@ -159,16 +162,7 @@ def _run_worker(kind: str, spec: dict, devices: int, timeout: int, cache: str) -
         JAX_COMPILATION_CACHE_DIR=cache,
         JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
     )
-    cmd = [sys.executable, __file__, "--worker", kind, json.dumps(spec)]
-    try:
-        res = subprocess.run(
-            cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=timeout
-        )
-    except subprocess.TimeoutExpired:
-        return {"error": f"timeout after {timeout} s", **spec}
-    if res.returncode != 0:
-        return {"error": res.stderr.strip().splitlines()[-1] if res.stderr else "failed", **spec}
-    return json.loads(res.stdout.strip().splitlines()[-1])
+    return common.run_worker(__file__, {**spec, "kind": kind}, env, timeout)
 
 
 def main() -> int:
@@ -186,12 +180,9 @@ def main() -> int:
         default=str(Path(tempfile.gettempdir()) / "o2a_bench_jax_cache"),
         help="persistent compilation cache shared by the measurement subprocesses",
     )
-    p.add_argument("--worker", nargs=2, help=argparse.SUPPRESS)
+    p.add_argument("--worker", help=argparse.SUPPRESS)
     args = p.parse_args()
-    if args.worker:
-        kind, spec = args.worker[0], json.loads(args.worker[1])
-        fn = {"throughput": worker_throughput, "memory": worker_memory}[kind]
-        print(json.dumps(fn(spec)))
+    if common.dispatch_worker(args, lambda spec: WORKERS[spec["kind"]](spec)):
         return 0
 
     parts = args.parts or ("throughput,data" if args.quick else "throughput,data,sd15")

@@ -30,3 +30,30 @@ def test_machine_busy_seconds_count_this_process_work():
             total += i
         spent = time.process_time() - own
     assert common.machine_busy_s() - before >= spent - 0.02
+
+
+def _script(tmp_path, body: str) -> str:
+    path = tmp_path / "worker.py"
+    path.write_text("import json, sys, time\nspec = json.loads(sys.argv[2])\n" + body)
+    return str(path)
+
+
+def test_run_worker_merges_the_last_json_line_over_the_spec(tmp_path):
+    script = _script(tmp_path, 'print("noise")\nprint(json.dumps({"out": spec["x"] + 1, "x": 5}))')
+    assert common.run_worker(script, {"x": 1, "k": "a"}, {}, 60) == {"x": 5, "k": "a", "out": 2}
+
+
+def test_run_worker_reports_the_last_error_line_else_the_last_line_and_a_timeout(tmp_path):
+    failing = _script(
+        tmp_path,
+        'print("ValueError: bad", file=sys.stderr)\nprint("end", file=sys.stderr)\nsys.exit(3)',
+    )
+    assert common.run_worker(failing, {"x": 1}, {}, 60) == {"x": 1, "error": "ValueError: bad"}
+    plain = _script(
+        tmp_path, 'print("first", file=sys.stderr)\nprint("last", file=sys.stderr)\nsys.exit(1)'
+    )
+    assert common.run_worker(plain, {}, {}, 60) == {"error": "last"}
+    silent = _script(tmp_path, "sys.exit(4)")
+    assert common.run_worker(silent, {}, {}, 60) == {"error": "exit 4"}
+    slow = _script(tmp_path, "time.sleep(30)")
+    assert common.run_worker(slow, {}, {}, 1) == {"error": "timeout after 1 s"}
