@@ -234,7 +234,8 @@ class _Steps:
         )
         run.summary["compile_seconds"] = seconds
         log.info("train step compiled in %.1f s", seconds)
-        self.cost = StepCost.of(compiled, _local_device(run.mesh))
+        # a device this process drives: another process's device has no memory stats here
+        self.cost = StepCost.of(compiled, run.mesh.local_devices[0])
         run.summary["step_cost"] = self.cost
         log.info("%s", self.cost.memory_line(_per_device_bytes(self.feed.peek(), run.mesh)))
         return compiled
@@ -296,12 +297,6 @@ class _Steps:
     def close(self) -> None:
         if self._profiling_until is not None and self._profiling_until >= 0:
             jax.profiler.stop_trace()
-
-
-def _local_device(mesh) -> jax.Device:
-    """The first device of `mesh` this process drives (another process's device has no
-    memory stats to read here)."""
-    return next(d for d in mesh.devices.flat if d.process_index == jax.process_index())
 
 
 def _per_device_bytes(batch, mesh) -> int:
