@@ -112,24 +112,6 @@ def tpu_demand(
 
 
 # -- records and formats ---------------------------------------------------------------------
-def _records(data_cfg: DataConfig, n_unique: int) -> list[dict]:
-    source = open_source(dataclasses.replace(data_cfg, source="synthetic"))
-    return [source[i] for i in range(n_unique)]
-
-
-class _Cycle:
-    """`count` records cycled from a list (a PairSource for `shards.write_shards`)."""
-
-    def __init__(self, records: list[dict], count: int) -> None:
-        self.records, self.count = records, count
-
-    def __len__(self) -> int:
-        return self.count
-
-    def __getitem__(self, index: int) -> dict:
-        return self.records[index % len(self.records)]
-
-
 def _npz_bytes(record: dict) -> bytes:
     buf = io.BytesIO()
     np.savez_compressed(buf, **record)
@@ -154,7 +136,7 @@ def _time_reads(fetch, decode, n: int, reads: int, seed: int = 0) -> tuple[float
 
 def bench_formats(unique: list[dict], n_records: int, reads: int, tmp: Path) -> tuple[list, str]:
     """Rows (name, bytes/record, write ms, fetch us, decode ms) and the ArrayRecord status."""
-    records = [unique[i % len(unique)] for i in range(n_records)]
+    records = common.cycled(unique, n_records)
     rows = []
     crop, nsym = records[0]["ref_rgb"].shape[0], unique[0]["sym_transforms"].shape[0]
 
@@ -511,7 +493,7 @@ def main() -> None:
     _, exp = load_experiment(args.config)
     data_cfg = exp.data
     t0 = time.perf_counter()
-    unique = _records(data_cfg, args.unique)
+    unique = common.synthetic_records(data_cfg, args.unique)
     gen_ms = (time.perf_counter() - t0) / args.unique * 1e3
     raw_bytes = sum(np.asarray(v).nbytes for v in unique[0].values())
     maps_stored, maps_raw = map_bytes(unique)
@@ -521,7 +503,7 @@ def main() -> None:
         rows, array_record = bench_formats(unique, args.records, args.reads, tmp)
         root = tmp / "shards"
         shards.write_shards(
-            _Cycle(unique, args.loader_records), root, args.num_shards,
+            common.cycled(unique, args.loader_records), root, args.num_shards,
             crop_size=data_cfg.crop_size, max_symmetries=data_cfg.max_symmetries,
         )  # fmt: skip
         profile, faults = decode_profile(shards.ShardedPairSource(root), args.reads)

@@ -29,22 +29,8 @@ import numpy as np
 
 from o2a_jax.data.shards import ShardedPairSource, write_shards
 from o2a_jax.data.shards.latents import EncoderInfo, write_query_latents
-from o2a_jax.data.source_factory import open_source
 from o2a_jax.experiment import load_experiment
 from o2a_jax.models.one2any import query_latent_shape
-
-
-class _Cycle:
-    """`count` records cycled from a list (a pair source for `write_shards`)."""
-
-    def __init__(self, records: list[dict], count: int) -> None:
-        self.records, self.count = records, count
-
-    def __len__(self) -> int:
-        return self.count
-
-    def __getitem__(self, index: int) -> dict:
-        return self.records[index % len(self.records)]
 
 
 def _pooled(shape):
@@ -79,14 +65,13 @@ def main() -> None:
     if args.quick:
         args.config, args.records, args.unique, args.rounds = "tiny", 16, 4, 1
     _, exp = load_experiment(args.config)
-    data = dataclasses.replace(exp.data, source="synthetic", sources=(), query_input="rgb")
-    generator = open_source(data)
-    records = [generator[i] for i in range(args.unique)]
+    data = dataclasses.replace(exp.data, query_input="rgb")
+    records = common.synthetic_records(data, args.unique)
     shape = query_latent_shape(exp.model, data.crop_size)
     rows = {"rgb": ([], []), "latents": ([], [])}
     with tempfile.TemporaryDirectory() as tmp:
         write_shards(
-            _Cycle(records, args.records), tmp, args.num_shards, crop_size=data.crop_size,
+            common.cycled(records, args.records), tmp, args.num_shards, crop_size=data.crop_size,
             max_symmetries=data.max_symmetries,
         )  # fmt: skip
         info = EncoderInfo("sha256:benchmark", {}, lambda crop: shape, batch_size=16)

@@ -10,11 +10,13 @@ benchmarks that time CPU work. Benchmarks import it as `common` (their folder is
 The compile benchmarks (tpu_compile, gpu_compile) and train_step share the rest: one row per
 subprocess (`run_worker`, the script's `--worker` flag: `dispatch_worker`), the compile CLI
 (`compile_parser`) and the legend of the devices' published figures (`print_peaks`).
+The data benchmarks write shards of `cycled(synthetic_records(...), count)`.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -123,3 +125,16 @@ def print_peaks(devices: Iterable[tuple[str, int, Any]]) -> None:
             f"  {name}: {memory_bytes / GIB:.1f} GiB, {peak.bf16_flops / 1e12:g} TFLOP/s, "
             f"{peak.hbm_bytes_per_s / 1e9:g} GB/s"
         )
+
+
+def synthetic_records(data_cfg, n: int) -> list[dict]:
+    """The first `n` pairs of the synthetic generator with `data_cfg`'s data settings."""
+    from o2a_jax.data.source_factory import open_source
+
+    source = open_source(dataclasses.replace(data_cfg, source="synthetic", sources=()))
+    return [source[i] for i in range(n)]
+
+
+def cycled(records: list[dict], count: int) -> list[dict]:
+    """`count` records cycled from `records` (a pair source for `write_shards`)."""
+    return [records[i % len(records)] for i in range(count)]
