@@ -10,7 +10,9 @@ benchmarks that time CPU work. Benchmarks import it as `common` (their folder is
 The compile benchmarks (tpu_compile, gpu_compile) and train_step share the rest: one row per
 subprocess (`run_worker`, the script's `--worker` flag: `dispatch_worker`), the compile CLI
 (`compile_parser`) and the legend of the devices' published figures (`print_peaks`).
-The data benchmarks write shards of `cycled(synthetic_records(...), count)`.
+train_step and train_loop build and time the train step the same way: `experiment`,
+`train_setup`, `first_step`, `fixed_batch_seconds`; the data benchmarks write shards of
+`cycled(synthetic_records(...), count)`.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import os
 import platform
 import subprocess
 import sys
+import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
@@ -125,6 +128,86 @@ def print_peaks(devices: Iterable[tuple[str, int, Any]]) -> None:
             f"  {name}: {memory_bytes / GIB:.1f} GiB, {peak.bf16_flops / 1e12:g} TFLOP/s, "
             f"{peak.hbm_bytes_per_s / 1e9:g} GB/s"
         )
+
+
+def experiment(name: str, overrides: Iterable[str] = ()):
+    """The ExperimentConfig of configs/<name> with the KEY=VALUE `overrides` applied."""
+    from o2a_jax.config import apply_overrides
+    from o2a_jax.experiment import load_experiment
+
+    return apply_overrides(load_experiment(name)[1], list(overrides))
+
+
+def train_setup(cfg) -> tuple[Any, Any]:
+    """(mesh over every device, TrainSetup) of `cfg`: what train.py builds (train.setup)."""
+    import jax
+
+    from o2a_jax.train import sharding
+    from o2a_jax.train.setup import setup
+
+    mesh = sharding.make_mesh(shape=cfg.parallel.resolve(jax.device_count()))
+    cfg.train.check_devices(mesh.size)
+    return mesh, setup(cfg, mesh)
+
+
+def rng_struct(mesh):
+    """The step's rng argument as a replicated ShapeDtypeStruct, to lower it on."""
+    import jax
+
+    from o2a_jax.train import sharding
+
+    return jax.ShapeDtypeStruct((2,), "uint32", sharding=sharding.replicated(mesh))
+
+
+@dataclasses.dataclass
+class FirstStep:
+    """A compiled train step after its first run: `state` is the state after that step (the
+    step donates its input), `batch` the placed first batch, `loader` the loader past it."""
+
+    mesh: Any
+    loader: Any
+    state: Any
+    rng: Any
+    batch: dict
+    compiled: Any
+    compile_s: float
+
+
+def first_step(cfg, source) -> FirstStep:
+    """`cfg`'s train step compiled on the first batch of `make_loader(cfg, source)` and run
+    once on it from a fresh jitted init (rng 0), so later timings exclude compile and warm-up."""
+    import jax
+
+    from o2a_jax.train import sharding
+    from o2a_jax.train.loop import make_loader
+    from o2a_jax.train.step import compile_step
+
+    mesh, built = train_setup(cfg)
+    loader = make_loader(cfg, source)
+    state = jax.jit(built.init_fn, out_shardings=built.shardings)(jax.random.PRNGKey(0))
+    rng = jax.device_put(jax.random.PRNGKey(0), sharding.replicated(mesh))
+    batch = sharding.host_to_global(next(loader), mesh)
+    compiled, compile_s = compile_step(
+        built.step,
+        built.abstract,
+        sharding.structs(batch, sharding.batch_sharding(mesh)),
+        rng_struct(mesh),
+    )
+    state, metrics = compiled(state, batch, rng)
+    jax.block_until_ready(metrics)
+    return FirstStep(mesh, loader, state, rng, batch, compiled, compile_s)
+
+
+def fixed_batch_seconds(run: FirstStep, repeats: int) -> float:
+    """Seconds per step of `run.compiled` on its one placed batch over `repeats` steps, no host
+    work; `run.state` becomes the state after them (the step donates its input)."""
+    import jax
+
+    start = time.perf_counter()
+    for _ in range(repeats):
+        run.state, metrics = run.compiled(run.state, run.batch, run.rng)
+    jax.block_until_ready(metrics)
+    return (time.perf_counter() - start) / repeats
 
 
 def synthetic_records(data_cfg, n: int) -> list[dict]:

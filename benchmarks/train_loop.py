@@ -33,8 +33,6 @@ import common
 
 from o2a_jax import host_memory
 
-REPO = Path(__file__).resolve().parents[1]
-
 
 class SleepySource:
     """`records` served from memory after sleeping `seconds` per pair (a slow host)."""
@@ -51,12 +49,8 @@ class SleepySource:
 
 
 def _config(steps: int):
-    sys.path.insert(0, str(REPO))
-    from configs.tiny import get_config
-    from o2a_jax.config import apply_overrides
-
-    return apply_overrides(
-        get_config(),
+    return common.experiment(
+        "tiny",
         [
             f"train.steps={steps}",
             f"train.log_every={max(steps // 4, 1)}",
@@ -73,31 +67,15 @@ def sync_loop(cfg, source, steps: int) -> dict:
     import jax
 
     from o2a_jax.train import sharding
-    from o2a_jax.train.loop import make_loader
-    from o2a_jax.train.setup import setup
-    from o2a_jax.train.step import compile_step
 
-    mesh = sharding.make_mesh(shape=cfg.parallel.resolve(jax.device_count()))
-    built = setup(cfg, mesh)
-    state = jax.jit(built.init_fn, out_shardings=built.shardings)(jax.random.PRNGKey(0))
-    rng = jax.device_put(jax.random.PRNGKey(0), sharding.replicated(mesh))
-    loader = make_loader(cfg, source)
-    first = sharding.host_to_global(next(loader), mesh)
-    compiled, _ = compile_step(
-        built.step,
-        built.abstract,
-        sharding.structs(first, sharding.batch_sharding(mesh)),
-        sharding.structs(rng, sharding.replicated(mesh)),
-    )
-    state, metrics = compiled(state, first, rng)
-    jax.device_get(metrics)
-    device_s, state = _fixed_batch_step(compiled, state, first, rng, steps)
+    run = common.first_step(cfg, source)
+    device_s = common.fixed_batch_seconds(run, steps)
     host_s, wait, start = 0.0, 0.0, time.perf_counter()
     for _ in range(steps):
         t = time.perf_counter()
-        batch = sharding.host_to_global(next(loader), mesh)
+        batch = sharding.host_to_global(next(run.loader), run.mesh)
         host_s += time.perf_counter() - t
-        state, metrics = compiled(state, batch, rng)
+        run.state, metrics = run.compiled(run.state, batch, run.rng)
         t = time.perf_counter()
         jax.device_get(metrics)
         wait += time.perf_counter() - t
@@ -109,19 +87,6 @@ def sync_loop(cfg, source, steps: int) -> dict:
         "data_share": host_s / total,
         "device_wait_share": wait / total,
     }
-
-
-def _fixed_batch_step(compiled, state, batch, rng, repeats: int):
-    """(seconds per step of the compiled step on one placed batch over `repeats` steps (as
-    many as the loops time), no host work; the state after those steps: the step donates its
-    input)."""
-    import jax
-
-    start = time.perf_counter()
-    for _ in range(repeats):
-        state, metrics = compiled(state, batch, rng)
-    jax.block_until_ready(metrics)
-    return (time.perf_counter() - start) / repeats, state
 
 
 def new_loop(cfg, source) -> dict:

@@ -32,7 +32,6 @@ import common
 
 from o2a_jax import host_memory
 
-REPO = Path(__file__).resolve().parents[1]
 GIB = 1024**3
 # XLA:CPU's default scheduler orders the step for thread concurrency and starts the
 # rematerialised recomputations of several UNet blocks early, so they are live at once (5.2 GB
@@ -41,46 +40,15 @@ GIB = 1024**3
 MEMORY_SCHEDULER = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 
 
-def _config(name: str, overrides: list[str]):
-    sys.path.insert(0, str(REPO))
-    from o2a_jax.config import apply_overrides
-    from o2a_jax.experiment import load_experiment
-
-    return apply_overrides(load_experiment(name)[1], overrides)
-
-
-def _setup(cfg):
-    """(jax, mesh, init_fn, step, abstract state, state shardings) of `cfg` on every device:
-    the TrainSetup train.py builds (o2a_jax.train.setup)."""
-    import jax
-
-    from o2a_jax.train import sharding
-    from o2a_jax.train.setup import setup
-
-    mesh = sharding.make_mesh(shape=cfg.parallel.resolve(jax.device_count()))
-    cfg.train.check_devices(mesh.size)
-    built = setup(cfg, mesh)
-    return jax, mesh, built.init_fn, built.step, built.abstract, built.shardings
-
-
-def _structs(jax, mesh, state, batch):
-    """(state, batch, rng) ShapeDtypeStructs to lower the step on; `batch`: global structs."""
-    from o2a_jax.train import sharding
-
-    rng = jax.ShapeDtypeStruct((2,), "uint32", sharding=sharding.replicated(mesh))
-    return state, batch, rng
-
-
 def worker_throughput(spec: dict) -> dict:
     """Compiled-step throughput on one fixed batch, then with the loader (data-wait share)."""
-    cfg = _config(spec["config"], spec.get("overrides", []))
-    jax, mesh, init, step, abstract, shardings = _setup(cfg)
+    import jax
+
     from o2a_jax.data.shards import ShardedPairSource, write_shards
     from o2a_jax.data.source_factory import open_source
     from o2a_jax.train import sharding
-    from o2a_jax.train.loop import make_loader
-    from o2a_jax.train.step import compile_step
 
+    cfg = common.experiment(spec["config"], spec.get("overrides", []))
     source = open_source(cfg.data)
     if spec.get("source") == "shards":
         folder = Path(tempfile.mkdtemp(prefix="o2a_bench_shards_"))
@@ -94,36 +62,22 @@ def worker_throughput(spec: dict) -> dict:
             max_pairs=n,
         )
         source = ShardedPairSource(folder)
-    loader = make_loader(cfg, source)
-    state = jax.jit(init, out_shardings=shardings)(jax.random.PRNGKey(0))
-    rng = jax.device_put(jax.random.PRNGKey(0), sharding.replicated(mesh))
-    first = sharding.host_to_global(next(loader), mesh)
-    batch_structs = {
-        k: jax.ShapeDtypeStruct(v.shape, v.dtype, sharding=v.sharding) for k, v in first.items()
-    }
-    structs = _structs(jax, mesh, abstract, batch_structs)
-    compiled, compile_s = compile_step(step, *structs)
-    state, m = compiled(state, first, rng)
-    jax.block_until_ready(m)
+    run = common.first_step(cfg, source)
     out = {
-        "compile_s": compile_s,
-        "devices": mesh.size,
+        "compile_s": run.compile_s,
+        "devices": run.mesh.size,
         "config": spec["config"],
         "source": spec.get("source", "synthetic"),
     }
     if spec.get("fixed", True):
-        t0 = time.perf_counter()
-        for _ in range(spec["steps"]):
-            state, m = compiled(state, first, rng)
-        jax.block_until_ready(m)
-        dt = (time.perf_counter() - t0) / spec["steps"]
+        dt = common.fixed_batch_seconds(run, spec["steps"])
         out.update(step_s=dt, steps_per_s=1 / dt, pairs_per_s=cfg.train.global_batch_size / dt)
     wait, t0 = 0.0, time.perf_counter()
     for _ in range(spec["steps"]):
         t = time.perf_counter()
-        batch = sharding.host_to_global(next(loader), mesh)
+        batch = sharding.host_to_global(next(run.loader), run.mesh)
         wait += time.perf_counter() - t
-        state, m = compiled(state, batch, rng)
+        run.state, m = run.compiled(run.state, batch, run.rng)
         jax.block_until_ready(m)
     total = time.perf_counter() - t0
     # no loader.close(): PairLoader.close() can deadlock when its prefetch queue is full
@@ -135,15 +89,15 @@ def worker_throughput(spec: dict) -> dict:
 def worker_memory(spec: dict) -> dict:
     """Compile (no execution) the sd15 step at batch 12 per device; XLA memory per device."""
     overrides = [f"train.global_batch_size={12 * spec['devices']}", *spec["overrides"]]
-    cfg = _config("sd15", overrides)
-    jax, mesh, init, step, abstract, shardings = _setup(cfg)
     from o2a_jax.hardware import memory_figures
     from o2a_jax.tpu_compile import batch_structs
     from o2a_jax.train import sharding
 
+    cfg = common.experiment("sd15", overrides)
+    mesh, built = common.train_setup(cfg)
     batch = batch_structs(cfg, cfg.train.global_batch_size, sharding.batch_sharding(mesh))
     t0 = time.perf_counter()
-    compiled = step.lower(*_structs(jax, mesh, abstract, batch)).compile()
+    compiled = built.step.lower(built.abstract, batch, common.rng_struct(mesh)).compile()
     out = memory_figures(compiled)
     out.update(compile_s=time.perf_counter() - t0, variant=spec["variant"], devices=mesh.size)
     return out
