@@ -30,9 +30,9 @@ from o2a_jax.experiment import ExperimentConfig
 from o2a_jax.models.config import ModelConfig, tiny
 from o2a_jax.models.structure import host_init
 from o2a_jax.train.config import TrainConfig
-from o2a_jax.train.optim import make_optimizer
+from o2a_jax.train.setup import setup
 from o2a_jax.train.sharding import make_mesh
-from o2a_jax.train.state import abstract_params, build_model, initial_state
+from o2a_jax.train.state import initial_state
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURE = FIXTURE_DIR
@@ -152,15 +152,12 @@ def test_initial_state_with_init_from_places_the_weights_and_fresh_moments(tmp_p
     path = tmp_path / "one2any.safetensors"
     formats.save_state_dict(path, state_dict)
     cfg = ExperimentConfig(model=config, data=DataConfig(crop_size=64), train=TrainConfig())
-    model = build_model(cfg)
-    optimizer = make_optimizer(cfg.train, abstract_params(model, 64), cfg.train.frozen_groups)
     mesh = make_mesh()
     ckpt = Checkpointer(tmp_path / "ckpts", max_to_keep=1, async_save=False)
     try:
         state, _, data_state, origin = initial_state(
             cfg=cfg,
-            model=model,
-            optimizer=optimizer,
+            built=setup(cfg, mesh),
             mesh=mesh,
             checkpointer=ckpt,
             resume=False,

@@ -122,8 +122,7 @@ def train(
     )
     state, rng, data_state, origin = initial_state(
         cfg=cfg,
-        model=built.model,
-        optimizer=built.optimizer,
+        built=built,
         mesh=mesh,
         checkpointer=checkpointer,
         resume=resume,

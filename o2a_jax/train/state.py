@@ -12,7 +12,7 @@ import dataclasses
 import logging
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import flax
 import flax.linen as nn
@@ -36,6 +36,9 @@ from o2a_jax.models.inputs import dummy_inputs
 from o2a_jax.models.one2any import One2Any
 from o2a_jax.models.structure import abstract_variables, host_init
 from o2a_jax.train import sharding
+
+if TYPE_CHECKING:  # setup.py builds on this module
+    from o2a_jax.train.setup import TrainSetup
 
 log = logging.getLogger(__name__)
 
@@ -169,8 +172,7 @@ def abstract_params(model: nn.Module, image_size: int) -> Any:
 def initial_state(
     *,
     cfg: ExperimentConfig,
-    model: nn.Module,
-    optimizer: optax.GradientTransformation,
+    built: TrainSetup,
     mesh: jax.sharding.Mesh,
     checkpointer: Checkpointer,
     resume: bool,
@@ -182,14 +184,12 @@ def initial_state(
     Own latest checkpoint in the workdir > `resume_from` checkpoint directory > `init_from`
     converted weights > fresh initialisation. `resume=True` without any checkpoint raises.
     Nothing here catches a restore error. The state comes laid out as `state_shardings` on
-    `mesh` whatever mesh a restored checkpoint was saved from.
+    `mesh` whatever mesh a restored checkpoint was saved from. `built` is `setup(cfg, mesh)`:
+    its abstract state and shardings are reused, so the model's init is traced once per run.
     """
-    image_size = cfg.data.crop_size
     replicated = sharding.replicated(mesh)
-    init_fn = make_init_fn(model, optimizer, image_size)
     base_rng = jax.random.PRNGKey(cfg.train.seed)
-    abstract, shardings = abstract_state(init_fn, mesh, cfg.train.shard_optimizer_state)
-    abstract_tree = run_tree(abstract, sharding.structs(base_rng, replicated))
+    abstract_tree = run_tree(built.abstract, sharding.structs(base_rng, replicated))
 
     def restored(ckpt: Checkpointer, origin: str):
         # orbax raises on any structure / shape / dtype difference from the abstract state
@@ -212,15 +212,16 @@ def initial_state(
         raise CheckpointError(
             f"--resume: no checkpoint under {checkpointer.directory} and no --resume PATH given"
         )
-    if isinstance(model, One2Any):
+    if isinstance(built.model, One2Any):
         state = host_initial_state(
-            model.config, cfg.train.seed, optimizer, mesh, cfg.train.shard_optimizer_state
-        )
-        _check_like(state, abstract)
+            built.model.config, cfg.train.seed, built.optimizer, mesh,
+            cfg.train.shard_optimizer_state,
+        )  # fmt: skip
+        _check_like(state, built.abstract)
     else:  # another module (tests' stand-ins): its own jitted init
-        state = jax.jit(init_fn, out_shardings=shardings)(base_rng)
+        state = jax.jit(built.init_fn, out_shardings=built.shardings)(base_rng)
     if init_from:  # the loaded weights come replicated: back to the state's layout
-        state = jax.device_put(_load_pretrained(state, cfg, init_from, mesh), shardings)
+        state = jax.device_put(_load_pretrained(state, cfg, init_from, mesh), built.shardings)
         return state, jax.device_put(base_rng, replicated), None, f"init from {init_from}"
     return state, jax.device_put(base_rng, replicated), None, "fresh initialisation"
 
