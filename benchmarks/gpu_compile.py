@@ -185,7 +185,7 @@ def worker(spec: dict) -> dict:
 
 def _run(spec: dict, timeout: int) -> dict:
     env = dict(os.environ, JAX_SKIP_CUDA_CONSTRAINTS_CHECK="1", CUDA_VISIBLE_DEVICES="-1")
-    env.setdefault("JAX_PLATFORMS", "cpu,cuda")
+    env["JAX_PLATFORMS"] = "cpu,cuda"  # the CUDA compiler without a device, whatever the host
     # Without a device the Triton GEMM emitter cannot pick tile sizes for the attention
     # projections ("Couldn't find output tile sizes that satisfy hlo: dot"): cuBLAS GEMMs instead.
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_gpu_enable_triton_gemm=false").strip()
