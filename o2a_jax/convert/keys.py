@@ -33,10 +33,14 @@ PREFIX_RULES: tuple[tuple[str, str], ...] = (
     ("text_adapter", "ref_encoder"),
     ("decoder", "decoder"),
     ("last_layer_nocs", "roc_head/layers"),
+    ("dino", "dino"),  # the DINOv2 ViT of query_features="vae+dinov2" (hub key names below)
 )
 
 # Present in the official state dict, unused by the forward.
-IGNORED_PREFIXES: tuple[str, ...] = ("encoder.encoder_vq.post_quant_conv.",)
+IGNORED_PREFIXES: tuple[str, ...] = (
+    "encoder.encoder_vq.post_quant_conv.",
+    "dino.mask_token",  # DINOv2's masked-token embedding, used in its own training only
+)
 # BatchNorm's step counter (unused with a fixed momentum).
 IGNORED_LEAVES: tuple[str, ...] = ("num_batches_tracked",)
 # Deterministic buffers: torch key -> description; checked against the model's own table.
@@ -120,7 +124,7 @@ def flax_module_to_torch(path: str) -> str:
 # order they were assigned in __init__). Only the relative order of siblings matters.
 TORCH_ORDER: tuple[str, ...] = (
     # One2Any, OV9DEncoder, AutoencoderKL, UNetWrapper / DiffusionWrapper
-    "encoder", "text_adapter", "decoder", "last_layer_nocs",
+    "encoder", "text_adapter", "decoder", "dino", "last_layer_nocs",
     "layer1", "layer2", "out_layer", "encoder_vq", "unet", "diffusion_model",
     "quant_conv", "post_quant_conv",
     # ldm Encoder and its blocks
@@ -137,9 +141,20 @@ TORCH_ORDER: tuple[str, ...] = (
     # tensors
     "weight", "bias", "running_mean", "running_var", "num_batches_tracked", "pe",
 )  # fmt: skip
+# The same below `dino` (the DINOv2 hub model: its parameters, then patch_embed, blocks, norm).
+DINOV2_ORDER: tuple[str, ...] = (
+    "cls_token", "pos_embed", "mask_token", "patch_embed", "blocks", "norm",
+    "norm1", "attn", "ls1", "norm2", "mlp", "ls2", "qkv", "proj", "fc1", "fc2",
+    "weight", "bias", "gamma",
+)  # fmt: skip
 _RANK = {name: i for i, name in enumerate(TORCH_ORDER)}
+_DINOV2_RANK = {name: i for i, name in enumerate(DINOV2_ORDER)}
 
 
 def official_order_key(key: str) -> tuple[tuple[int, int], ...]:
     """Sort key that reproduces the official state-dict order (KeyError on unknown names)."""
-    return tuple((0, int(t)) if t.isdigit() else (1, _RANK[t]) for t in key.split("."))
+    head, *rest = key.split(".")
+    ranks = _DINOV2_RANK if head == "dino" else _RANK
+    return ((1, _RANK[head]),) + tuple(
+        (0, int(t)) if t.isdigit() else (1, ranks[t]) for t in rest
+    )

@@ -136,19 +136,41 @@ def sd_partial_variables(
     exactly the model's VAE-encoder and UNet keys (`post_quant_conv` may be present or not; the
     model does not use it): any unknown, missing or mis-shaped key raises one `LayoutError`.
     """
-    reference = flax_to_torch_state_dict(fresh_variables, config)
-    ref_sd = sd_layouts.select_sd_keys(reference)
     given = {
         k: v
         for k, v in sd_state_dict.items()
         if not k.startswith(sd_layouts.ONE2ANY_OPTIONAL_PREFIXES)
     }
-    sd_layouts.check_against_reference(
-        given, {k: v.shape for k, v in ref_sd.items()}, what="SD weights vs the model"
+    return partial_variables(
+        given,
+        config,
+        fresh_variables,
+        sd_layouts.ONE2ANY_SD_PREFIXES,
+        SD_TOP_LEVEL,
+        what="SD weights vs the model",
     )
+
+
+def partial_variables(
+    given: Mapping[str, np.ndarray],
+    config: ModelConfig,
+    fresh_variables: Mapping[str, Any],
+    prefixes: tuple[str, ...],
+    top_level: Sequence[str],
+    *,
+    what: str,
+) -> dict[str, Any]:
+    """The `top_level` variable subtrees built from `given` (One2Any torch keys), which must
+    hold exactly the model's keys under `prefixes`, with their shapes (one `LayoutError`
+    listing every unknown, missing and mis-shaped key, headed by `what`); `fresh_variables`
+    supplies the expected keys and the other entries the converter needs to see a whole
+    model."""
+    reference = flax_to_torch_state_dict(fresh_variables, config)
+    wanted = {k: v.shape for k, v in reference.items() if k.startswith(prefixes)}
+    sd_layouts.check_against_reference(given, wanted, what=what)
     variables = torch_state_dict_to_flax({**reference, **given}, config)
     return {
-        collection: {k: tree[k] for k in SD_TOP_LEVEL if k in tree}
+        collection: {k: tree[k] for k in top_level if k in tree}
         for collection, tree in variables.items()
     }
 

@@ -11,6 +11,8 @@ is chosen by the Flax module type at the target path:
 | ConvTranspose2d | weight -> kernel | (I, O, kh, kw) -> (kh, kw, O, I) (transpose_kernel) |
 | GroupNorm, LayerNorm | weight -> scale, bias -> bias | identity |
 | BatchNorm | weight -> scale, bias -> bias, running_mean/var -> batch_stats mean/var | identity |
+| LayerScale | gamma -> scale | identity |
+| DINOv2 | cls_token, pos_embed (its own parameters) -> same names | identity |
 
 Strict: every Flax leaf is filled exactly once and every torch key is used, ignored by a rule of
 `keys.py`, or a verified constant buffer; shapes and dtypes are checked; all offenders are
@@ -33,6 +35,7 @@ from flax import traverse_util
 
 from o2a_jax.convert import keys
 from o2a_jax.models.config import ModelConfig
+from o2a_jax.models.dinov2 import DINOv2, LayerScale
 from o2a_jax.models.structure import model_structure
 from o2a_jax.nn.conv import Conv2d, ConvTranspose2d, Linear
 from o2a_jax.nn.embedding import position_table_tolerance, sinusoidal_position_table
@@ -70,6 +73,8 @@ LEAF_RULES: dict[type, dict[str, tuple[str, str, tuple[Transform, Transform]]]] 
         "running_mean": ("batch_stats", "mean", _IDENTITY),
         "running_var": ("batch_stats", "var", _IDENTITY),
     },
+    LayerScale: {"gamma": ("params", "scale", _IDENTITY)},
+    DINOv2: {leaf: ("params", leaf, _IDENTITY) for leaf in ("cls_token", "pos_embed")},
 }
 _ZERO_COUNTER_DTYPE = np.int64
 

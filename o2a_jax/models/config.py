@@ -74,6 +74,18 @@ class ModelConfig:
     decoder_num_deconv: int = 3
     decoder_num_filters: tuple[int, ...] = (32, 32, 32)
     decoder_deconv_kernels: tuple[int, ...] = (2, 2, 2)
+    # Query features (official `--dino` flag): "vae" = the SD VAE + UNet path only (official
+    # default); "vae+dinov2" also runs a frozen DINOv2 ViT (o2a_jax.models.dinov2) on the query
+    # RGB and concatenates its patch features, sampled on the fused map's 1/32 grid, after the
+    # fused features: the decoder then reads fusion_out_dim + dinov2_embed_dim channels.
+    query_features: Literal["vae", "vae+dinov2"] = "vae"
+    # DINOv2 ViT; defaults are the official torch.hub 'dinov2_vitl14' (ViT-L/14).
+    dinov2_embed_dim: int = 1024
+    dinov2_depth: int = 24
+    dinov2_num_heads: int = 16
+    dinov2_mlp_ratio: int = 4
+    dinov2_patch_size: int = 14
+    dinov2_pos_grid: int = 37  # side of the position table: hub img_size 518 / patch 14
     # Numerics.
     dtype: DTypeName = "float32"  # operands of every conv / matmul / attention
     param_dtype: DTypeName = "float32"
@@ -112,6 +124,10 @@ class ModelConfig:
         if self.unet_legacy:
             dim_head = channels // heads
         return heads, dim_head
+
+    @property
+    def uses_dinov2(self) -> bool:
+        return self.query_features == "vae+dinov2"
 
     @property
     def vae_latent_channels(self) -> int:
@@ -196,8 +212,23 @@ class ModelConfig:
             errors.append("timestep must be >= 0")
         if self.conv_impl not in CONV_IMPLS:
             errors.append(f"conv_impl {self.conv_impl!r} not in {CONV_IMPLS}")
+        errors += self._dinov2_errors()
         if errors:
             raise ConfigError("invalid ModelConfig: " + "; ".join(errors))
+
+    def _dinov2_errors(self) -> list[str]:
+        if self.query_features not in ("vae", "vae+dinov2"):
+            return [f"query_features {self.query_features!r} not in ('vae', 'vae+dinov2')"]
+        errors = []
+        for name in ("embed_dim", "depth", "num_heads", "mlp_ratio", "patch_size", "pos_grid"):
+            if getattr(self, f"dinov2_{name}") < 1:
+                errors.append(f"dinov2_{name} must be >= 1")
+        if self.dinov2_num_heads > 0 and self.dinov2_embed_dim % self.dinov2_num_heads:
+            errors.append(
+                f"dinov2_embed_dim {self.dinov2_embed_dim} does not split into "
+                f"{self.dinov2_num_heads} heads"
+            )
+        return errors
 
     def replace(self, **changes: Any) -> ModelConfig:
         return dataclasses.replace(self, **changes)
@@ -273,6 +304,8 @@ class ModelConfig:
         ):
             if src in dec:
                 out[dst] = dec[src]
+        if config.get("dino"):  # the official --dino flag
+            out["query_features"] = "vae+dinov2"
         out.update(overrides)
         return from_dict(cls, out)
 

@@ -1,7 +1,8 @@
 """The composed One2Any model: query RGB (or its VAE latent) + reference condition -> ROC map.
 
 Top-level modules (Flax variable tree): `vae` (frozen SD VAE encoder + quant_conv), `unet`,
-`fusion` (OV9DEncoder layers), `ref_encoder` (ROE / TextAdapterDepth), `decoder`, `roc_head`.
+`fusion` (OV9DEncoder layers), `ref_encoder` (ROE / TextAdapterDepth), `decoder`, `roc_head`,
+and with `query_features="vae+dinov2"` `dino` (frozen DINOv2 ViT, o2a_jax.models.dinov2).
 BatchNorm statistics live in `batch_stats` (ref_encoder and decoder).
 """
 
@@ -15,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from o2a_jax.models.config import ModelConfig
+from o2a_jax.models.dinov2 import DINOv2, dinov2_input, sample_features
 from o2a_jax.models.heads import Decoder, Fusion, ROCHead
 from o2a_jax.models.ref_encoder import ReferenceEncoder
 from o2a_jax.models.unet import UNet
@@ -106,7 +108,9 @@ class One2Any(nn.Module):
 
     With `query_is_latent=True` the first input is the query's VAE latent (`encode_query`'s
     output, e.g. precomputed once per pair by `o2a-shards latents`) and the VAE is not run;
-    the `vae` parameters stay in the variable tree, unused.
+    the `vae` parameters stay in the variable tree, unused. A `vae+dinov2` model needs the
+    query RGB (its DINOv2 reads the image), so it refuses a latent query; its intermediates
+    add dino_features (B,H/32,W/32,dinov2_embed_dim), concatenated after fused_features.
     """
 
     config: ModelConfig
@@ -126,12 +130,22 @@ class One2Any(nn.Module):
         self.ref_encoder = ReferenceEncoder(cfg, **kw)
         self.decoder = Decoder(cfg, **kw)
         self.roc_head = ROCHead(cfg, **kw)
+        if cfg.uses_dinov2:
+            self.dino = DINOv2(cfg, **kw)
 
     def encode_query(self, query_rgb: jax.Array) -> jax.Array:
         """query_rgb (B,H,W,3) in [0, 1] -> VAE latent mean (B, H/8, W/8, vae_embed_dim), in
         the activation dtype."""
         check_inputs(query_rgb)
         return self.vae((query_rgb * 2.0 - 1.0).astype(self.config.activations))
+
+    def encode_dinov2(self, query_rgb: jax.Array) -> jax.Array:
+        """query_rgb (B,H,W,3) in [0, 1] -> DINOv2 features on the fused map's grid
+        (B, H/32, W/32, dinov2_embed_dim) float32 (o2a_jax.models.dinov2)."""
+        _, h, w, _ = query_rgb.shape
+        patch = self.config.dinov2_patch_size
+        tokens = self.dino(dinov2_input(query_rgb, patch).astype(self.config.activations))
+        return sample_features(tokens, h, w, patch)
 
     def encode_reference(self, ref_cond: jax.Array, *, train: bool = False) -> jax.Array:
         """ref_cond (B,H,W,7) -> reference tokens (B, H/32 * W/32, roe_text_dim), in the
@@ -151,8 +165,13 @@ class One2Any(nn.Module):
         check_inputs(query_rgb)
         check_tokens(ref_tokens, query_rgb.shape[0], self.config)
         latents = self.encode_query(query_rgb)
+        dino = self.encode_dinov2(query_rgb) if self.config.uses_dinov2 else None
         return self.predict_from_latents(
-            latents, ref_tokens, train=train, return_intermediates=return_intermediates
+            latents,
+            ref_tokens,
+            train=train,
+            dino_features=dino,
+            return_intermediates=return_intermediates,
         )
 
     def predict_from_latents(
@@ -161,16 +180,26 @@ class One2Any(nn.Module):
         ref_tokens: jax.Array,
         *,
         train: bool,
+        dino_features: jax.Array | None = None,
         return_intermediates: bool = False,
     ) -> dict[str, jax.Array]:
-        """Query VAE latent (B, H/8, W/8, vae_embed_dim) + reference tokens -> outputs dict;
-        the latent is cast to the activation dtype (a float32 copy of `encode_query`'s
-        output gives the same forward)."""
+        """Query VAE latent (B, H/8, W/8, vae_embed_dim) + reference tokens (+ for a
+        `vae+dinov2` model `encode_dinov2`'s features, required) -> outputs dict; the latent
+        is cast to the activation dtype (a float32 copy of `encode_query`'s output gives the
+        same forward)."""
         check_tokens(ref_tokens, latents.shape[0], self.config)
+        if (dino_features is None) == self.config.uses_dinov2:
+            raise ValueError(
+                f"dino_features: query_features {self.config.query_features!r} "
+                + ("needs encode_dinov2's features" if dino_features is None else "takes none")
+            )
         latents = latents.astype(self.config.activations)
         hier = self.unet(latents, ref_tokens.astype(self.config.activations))
         fused, concat = self.fusion(hier)
-        dec = self.decoder(fused, train=train)
+        decoder_in = fused
+        if dino_features is not None:
+            decoder_in = jnp.concatenate([fused, dino_features.astype(fused.dtype)], axis=-1)
+        dec = self.decoder(decoder_in, train=train)
         preclip = self.roc_head(dec).astype(jnp.float32)
         out = {"pred_nocs": jnp.clip(preclip, 0.0, 1.0), "pred_nocs_preclip": preclip}
         if return_intermediates:
@@ -182,6 +211,8 @@ class One2Any(nn.Module):
                 decoder_out=dec,
                 **{f"unet_hier_{i}": h for i, h in enumerate(hier)},
             )
+            if dino_features is not None:
+                out["dino_features"] = dino_features
         return out
 
     def __call__(
@@ -196,6 +227,11 @@ class One2Any(nn.Module):
         """query (B,H,W,3) RGB in [0,1] (or, with `query_is_latent`, its VAE latent
         (B,H/8,W/8,vae_embed_dim)), ref_cond (B,H,W,7) -> outputs dict."""
         if query_is_latent:
+            if self.config.uses_dinov2:
+                raise ValueError(
+                    "query: query_features 'vae+dinov2' needs the query RGB (DINOv2 reads the "
+                    "image); a precomputed VAE latent cannot feed it"
+                )
             check_latents(query, ref_cond, self.config)
             tokens = self.encode_reference(ref_cond, train=train)
             return self.predict_from_latents(

@@ -5,7 +5,8 @@ compiled) and records the Flax module type owning each variable. `host_init(conf
 fills that structure with numpy draws from the same distributions as the modules' own
 initialisers (each Conv2d / ConvTranspose2d / Linear's `weight_init`: torch's default
 U(+-1/sqrt(fan_in)) kernels and biases, or the official heads' normal / truncated normal with
-zero bias; unit/zero norms, zero-mean unit-variance BatchNorm statistics); unlike a jitted
+zero bias; unit/zero norms and LayerScales, zero DINOv2 class token and position table,
+zero-mean unit-variance BatchNorm statistics); unlike a jitted
 `model.init` it needs no XLA compilation, which dominates init time on CPU.
 """
 
@@ -21,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from o2a_jax.models.config import ModelConfig
+from o2a_jax.models.dinov2 import DINOv2, LayerScale
 from o2a_jax.models.inputs import dummy_inputs
 from o2a_jax.models.one2any import One2Any
 from o2a_jax.nn.conv import Conv2d, ConvTranspose2d, Linear
@@ -28,7 +30,9 @@ from o2a_jax.nn.init import WeightInit
 from o2a_jax.nn.norm import BatchNorm, GroupNorm, LayerNorm
 
 SEP = "/"
-VARIABLE_MODULES = (Conv2d, ConvTranspose2d, Linear, GroupNorm, LayerNorm, BatchNorm)
+VARIABLE_MODULES = (
+    Conv2d, ConvTranspose2d, Linear, GroupNorm, LayerNorm, BatchNorm, LayerScale, DINOv2
+)  # fmt: skip
 
 
 def model_structure(config: ModelConfig) -> tuple[dict[str, jax.ShapeDtypeStruct], dict[str, type]]:
