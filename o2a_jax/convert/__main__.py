@@ -8,10 +8,13 @@ Into an orbax checkpoint directory (`o2a_jax.convert.checkpoint` layout):
     python -m o2a_jax.convert --from diffusers --input vae/diffusion_pytorch_model.safetensors \\
         --input-unet unet/diffusion_pytorch_model.safetensors --config sd15 --out sd15_init/
 
-`one2any` converts a whole official checkpoint (`{"model": ...}`, `module.` prefix stripped).
+`one2any` converts a whole official checkpoint (`{"model": ...}`, `module.` prefix stripped;
+one trained with `--dino` holds its DINOv2 under `dino.`).
 `compvis` / `diffusers` fill the VAE encoder and UNet of a freshly initialised model (`--seed`)
-from Stable Diffusion 1.5; every other part keeps its initialisation. `--ignore-prefix P`
-(repeatable) drops source keys starting with P; anything else unexpected is an error.
+from Stable Diffusion 1.5; every other part keeps its initialisation. A model with
+`--set query_features=vae+dinov2` also needs `--input-dinov2 dinov2_vitl14_pretrain.pth` (the
+DINOv2 hub weights, o2a_jax.convert.dinov2). `--ignore-prefix P` (repeatable) drops source keys
+starting with P; anything else unexpected is an error.
 
 Back to a torch-layout file (official One2Any key names; `.ckpt`/`.pth` need the torch extra):
 
@@ -32,7 +35,7 @@ from pathlib import Path
 
 from o2a_jax.cli.common import EXIT_OK, bad_input, run_main, setup_logging
 from o2a_jax.config import add_override_flag, apply_overrides, from_dict
-from o2a_jax.convert import checkpoint, formats, pipeline
+from o2a_jax.convert import checkpoint, dinov2, formats, pipeline
 from o2a_jax.models.config import PRESETS, ModelConfig, preset
 
 logger = logging.getLogger("o2a_jax.convert")
@@ -74,6 +77,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--input", required=True, help="source file (diffusers: the VAE file)")
     p.add_argument("--input-unet", help="diffusers only: the UNet file")
+    p.add_argument(
+        "--input-dinov2", help="compvis / diffusers: the DINOv2 hub weights (vae+dinov2 models)"
+    )
     p.add_argument("--out", required=True, help="new checkpoint directory, or a weight file")
     p.add_argument("--config", help="preset name or JSON file (required with --from)")
     add_override_flag(p, "unet_model_channels=64 (a model config field)")
@@ -89,11 +95,14 @@ def _to_orbax(args: argparse.Namespace) -> str:
     if args.input_unet is not None and args.source != "diffusers":
         raise ValueError("--input-unet: only used with --from diffusers")
     if args.source == "one2any":
+        if args.input_dinov2 is not None:
+            raise ValueError("--input-dinov2: an official checkpoint holds its DINOv2 already")
         sd = formats.load_state_dict(args.input, to_float32=True)
         variables, extras = pipeline.official_to_variables(
             sd, cfg, ignore_prefixes=args.ignore_prefix
         )
     else:
+        dinov2.check_needs(cfg, args.input_dinov2, "--input-dinov2")
         logger.info("initialising a fresh model (seed %d)", args.seed)
         fresh = pipeline.init_variables(cfg, args.seed)
         variables, extras = pipeline.load_sd_pretrained(
@@ -104,12 +113,14 @@ def _to_orbax(args: argparse.Namespace) -> str:
             unet_path=args.input_unet,
             ignore_prefixes=args.ignore_prefix,
         )
+        if args.input_dinov2 is not None:
+            variables = dinov2.load_dinov2_pretrained(variables, cfg, args.input_dinov2)
     checkpoint.save_converted(args.out, variables, cfg, torch_extras=extras)
     return f"{args.source} {args.input} -> orbax checkpoint {args.out}"
 
 
 def _to_torch(args: argparse.Namespace) -> str:
-    for name in ("config", "input_unet"):
+    for name in ("config", "input_unet", "input_dinov2"):
         if getattr(args, name) is not None:
             raise ValueError(f"--{name.replace('_', '-')}: not used with --to torch")
     if args.ignore_prefix or args.overrides:

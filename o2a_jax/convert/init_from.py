@@ -15,6 +15,10 @@
 A state-dict file is a CompVis SD checkpoint when any of its keys starts with one of
 `COMPVIS_MARKERS`, else an official One2Any one. Nothing is ever silently re-initialised: an
 unknown, missing or mis-shaped entry raises one error that lists them.
+
+A `query_features="vae+dinov2"` model takes a converted checkpoint (made with `--input-dinov2`)
+or an official One2Any checkpoint trained with `--dino`; an SD source or a DINOv2 hub file
+alone is refused (it would leave the frozen ViT, or everything else, at its initialisation).
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from o2a_jax.convert import checkpoint, formats, pipeline, sd_layouts
+from o2a_jax.convert import checkpoint, dinov2, formats, pipeline, sd_layouts
 from o2a_jax.models.config import ModelConfig
 
 COMPVIS_MARKERS: tuple[str, ...] = ("first_stage_model.", "model.diffusion_model.")
@@ -73,6 +77,7 @@ def load_init_weights(
             return {**fresh, **_host(loaded)}, f"converted checkpoint {path}"
         vae, unet = path / DIFFUSERS_VAE, path / DIFFUSERS_UNET
         if vae.is_file() and unet.is_file():
+            dinov2.check_needs(config, None, f"--init-from {path} (an SD-1.5 folder)")
             variables, _ = pipeline.load_sd_pretrained(
                 fresh, config, "diffusers", vae, unet_path=unet
             )
@@ -85,7 +90,13 @@ def load_init_weights(
     if not path.exists():
         raise FileNotFoundError(f"--init-from: no file or directory at {path}")
     state_dict = formats.load_state_dict(path, to_float32=True)
+    if dinov2.is_hub_state_dict(state_dict):
+        raise ValueError(
+            f"--init-from: {path} holds DINOv2 hub weights alone; convert them with the SD-1.5 "
+            "weights first (python -m o2a_jax.convert --from compvis ... --input-dinov2 PATH)"
+        )
     if any(k.startswith(COMPVIS_MARKERS) for k in state_dict):
+        dinov2.check_needs(config, None, f"--init-from {path} (an SD-1.5 file)")
         sd = sd_layouts.compvis_to_one2any(state_dict)
         partial = pipeline.sd_partial_variables(sd, config, fresh)
         variables = pipeline.merge_pretrained(fresh, partial)
