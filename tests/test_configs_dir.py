@@ -6,6 +6,7 @@ import pytest
 from o2a_jax.config import from_dict, to_dict
 from o2a_jax.experiment import CONFIGS_DIR, ExperimentConfig, load_experiment
 from o2a_jax.models.inputs import dummy_inputs
+from o2a_jax.train.config import ALWAYS_FROZEN_GROUPS
 from o2a_jax.train.state import build_model
 
 CONFIG_NAMES = sorted(p.stem for p in CONFIGS_DIR.glob("*.py") if p.stem != "__init__")
@@ -34,7 +35,8 @@ def test_learn_config_trains_everything_from_scratch_on_roll_only_pairs():
     """The settings benchmarks/learn_synthetic.py's measured numbers were taken with."""
     _, cfg = load_experiment("learn")
     syn, tc = cfg.data.synthetic, cfg.train
-    assert tc.frozen_groups == () and tc.unet_lr_scale == 1.0 and tc.schedule == "constant"
+    assert tc.frozen_groups == ALWAYS_FROZEN_GROUPS  # no VAE; the DINOv2 group (absent) only
+    assert tc.unet_lr_scale == 1.0 and tc.schedule == "constant"
     assert (syn.view_angle_min_deg, syn.view_angle_max_deg, syn.inplane_max_deg) == (0, 0, 45)
     assert syn.symmetric_fraction == 0 and syn.num_distractors == 0 and not syn.occluders
 

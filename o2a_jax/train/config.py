@@ -205,7 +205,7 @@ class TrainConfig:
     @property
     def frozen_groups(self) -> tuple[str, ...]:
         """Top-level parameter groups that get no gradient and no optimizer state."""
-        return DEFAULT_FROZEN_GROUPS if self.freeze_vae else ()
+        return DEFAULT_FROZEN_GROUPS if self.freeze_vae else ALWAYS_FROZEN_GROUPS
 
 
 DATA_AXIS = "data"
@@ -213,7 +213,10 @@ FSDP_AXIS = "fsdp"
 MESH_AXES = (DATA_AXIS, FSDP_AXIS)
 """The axes of the device mesh (o2a_jax.train.sharding.make_mesh), major to minor."""
 
-DEFAULT_FROZEN_GROUPS = ("vae",)
+ALWAYS_FROZEN_GROUPS = ("dino",)
+"""Top-level parameter groups no run trains: the DINOv2 ViT of `model.query_features =
+"vae+dinov2"` (official: requires_grad False, outside the optimizer)."""
+DEFAULT_FROZEN_GROUPS = ("vae", *ALWAYS_FROZEN_GROUPS)
 """Top-level parameter groups a run never trains by default (`TrainConfig.freeze_vae`)."""
 
 
