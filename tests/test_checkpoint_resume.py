@@ -101,6 +101,7 @@ def killed_and_resumed(tmp_path_factory):
     return root, steps_at_kill, resumed.stderr
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_is_bitwise_equal_to_an_uninterrupted_run(killed_and_resumed):
     root, steps_at_kill, log = killed_and_resumed
     assert STEPS not in steps_at_kill  # really killed mid-training

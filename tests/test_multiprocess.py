@@ -94,6 +94,7 @@ def _final(path):
         return dict(f)
 
 
+@pytest.mark.slow
 def test_two_processes_match_one_process_and_one_device(runs):
     multi, eight, one = (_final(runs / n) for n in ("2x4", "1x8", "1x1"))
     assert set(multi) == set(eight) == set(one)

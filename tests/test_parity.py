@@ -103,6 +103,7 @@ def test_prediction_is_clipped_preclip(f32_outputs):
     np.testing.assert_array_equal(pred, np.clip(pre, 0.0, 1.0))
 
 
+@pytest.mark.slow
 def test_bfloat16_stays_near_float32(config, variables, inputs, f32_outputs, reference):
     """bf16 compute vs the torch float32 reference, judged against the fixture's own
     sensitivity to bf16 rounding: the float32 model with its weights rounded to bf16.

@@ -50,6 +50,7 @@ def runs(tmp_path_factory):
     return {"ours": ours, "ref": ref, "cfg": train_cfg, "folder": folder, "batch": batch_path}
 
 
+@pytest.mark.slow
 def test_three_steps_agree_with_the_official_step_within_the_bounds(runs):
     rows = ts.compare_records(runs["ours"], runs["ref"], runs["cfg"])
     assert len(rows) == STEPS

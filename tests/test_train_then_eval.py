@@ -123,6 +123,7 @@ def _check_pair(p: dict, points: np.ndarray) -> None:
         assert p[f"{n}deg{m}cm"] == int(p["rot_deg"] <= n and p["trans_cm"] <= m)
 
 
+@pytest.mark.slow
 def test_train_py_checkpoint_evaluated_by_eval_py_writes_every_file_and_numbers_recompute(
     tmp_path,
 ):
