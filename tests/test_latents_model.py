@@ -3,8 +3,8 @@
 
 One module-scoped run of the command over 4 synthetic pairs (64 x 64) with the weights of a
 fresh tiny state saved as a converted checkpoint; the steps run on a 2-device mesh. `SMALL`
-(one UNet attention level, XLA's convolution) keeps the two train-step compiles short; the
-VAE is tiny's either way.
+(no UNet attention, XLA's convolution) keeps the two train-step compiles short: the query's
+VAE, the only part that differs between the two steps, is tiny's either way.
 """
 
 import dataclasses
@@ -31,7 +31,7 @@ from o2a_jax.train.setup import setup
 from o2a_jax.train.state import host_initial_state
 
 PAIRS, BATCH = 4, 2
-SMALL = ["model.unet_attention_resolutions=[4]", "model.conv_impl=xla"]
+SMALL = ["model.unet_attention_resolutions=[]", "model.conv_impl=xla"]
 
 
 def _config(root, query_input):
