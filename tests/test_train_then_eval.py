@@ -2,8 +2,9 @@
 held-out synthetic objects; every output file exists and every summary number of results.json
 and report.md is recomputed in float64 numpy from the per-pair results.
 
-The slowest test of the suite (two subprocesses, each compiling the tiny model: a few minutes on
-a contended 2-core CPU); it is the only one running the two command lines back to back.
+One of the slowest tests of the suite (two subprocesses, each compiling the tiny model); it is
+the only one running the two command lines back to back. The model has no UNet attention
+(about half the compile time of both programs on CPU): nothing checked here depends on it.
 """
 
 from __future__ import annotations
@@ -134,6 +135,7 @@ def test_train_py_checkpoint_evaluated_by_eval_py_writes_every_file_and_numbers_
         "train.checkpoint_every": STEPS,
         "train.log_every": 1,
         "train.compile_cache_dir": str(tmp_path / "xla_cache"),
+        "model.unet_attention_resolutions": "[]",
     }
     sets = [arg for k, v in overrides.items() for arg in ("--set", f"{k}={v}")]
     # trained on 2 devices (ZeRO-split optimizer state in the checkpoint), evaluated on 1
