@@ -47,6 +47,11 @@ class ExperimentConfig:
                 "config key 'train.bn_stats': 'global' pools BatchNorm statistics over the "
                 f"`data` axis only, so it needs parallel.mesh fsdp = 1 (got {self.parallel.mesh})"
             )
+        if self.data.query_input == "latents" and self.model.uses_dinov2:
+            raise ConfigError(
+                "config key 'data.query_input': 'latents' skips the query RGB, which "
+                "model.query_features 'vae+dinov2' needs (DINOv2 reads the image): use 'rgb'"
+            )
 
 
 CONFIGS_DIR = Path(__file__).resolve().parents[1] / "configs"

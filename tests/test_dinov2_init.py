@@ -81,3 +81,16 @@ def test_init_from_refuses_sources_that_leave_part_of_the_model_random(files):
     back = flax_to_torch_state_dict(variables, CFG)
     for key, value in official.items():
         np.testing.assert_array_equal(back[key], value, err_msg=key)
+
+
+def test_query_latents_with_dinov2_features_are_refused_at_config_time():
+    """DINOv2 reads the query RGB, which data.query_input='latents' never loads: refused when
+    the experiment config is built, before any source is opened or step traced."""
+    from o2a_jax.config import ConfigError, apply_overrides
+    from o2a_jax.experiment import load_experiment
+
+    cfg = load_experiment("tiny")[1]
+    overrides = ["data.source=shards", "data.root=unused", "data.query_input=latents"]
+    assert apply_overrides(cfg, overrides).data.query_input == "latents"
+    with pytest.raises(ConfigError, match="data.query_input.*vae\\+dinov2"):
+        apply_overrides(cfg, [*overrides, "model.query_features=vae+dinov2"])
