@@ -37,6 +37,25 @@ def _micro_batches(batch: dict, k: int) -> dict:
     return jax.tree.map(lambda x: x.reshape((k, x.shape[0] // k) + x.shape[1:]), batch)
 
 
+def normalized_loss(
+    loss_sum: jax.Array,
+    count: jax.Array,
+    global_count: jax.Array,
+    normalization: str,
+    groups: int = 1,
+) -> jax.Array:
+    """A batch loss from one device's `roc_loss_terms` (sum, count), inside shard_map.
+
+    "global": the sum over every device over `global_count` (every device's count, psum-ed);
+    "official": each device's own mean averaged over devices, over `groups` (the micro-batches
+    whose losses the step adds up). Replicated float32 scalar; 0 where no pixel is masked.
+    """
+    axes = sharding.batch_axes()
+    if normalization == "official":
+        return jax.lax.pmean(loss_sum / jnp.maximum(count, 1.0), axes) / groups
+    return jax.lax.psum(loss_sum, axes) / jnp.maximum(global_count, 1.0)
+
+
 def device_gradients(
     state: TrainState,
     batch: dict,
@@ -86,7 +105,6 @@ def device_gradients(
     axes = sharding.batch_axes()
     rng = sharding.device_rng(jax.random.fold_in(rng, state.step))
     count = jax.lax.psum(3.0 * jnp.sum(batch["query_mask"].astype(jnp.float32)), axes)
-    denom = jnp.maximum(count, 1.0)
     params = state.params
     if param_specs is not None:
         params = sharding.gather_params(params, param_specs)
@@ -106,14 +124,11 @@ def device_gradients(
             mutable=["batch_stats"],
             rngs={"dropout": key},
         )
-        loss_sum, _, choice = roc_loss_terms(out["pred_nocs"], micro, beta=loss_beta)
+        loss_sum, local, choice = roc_loss_terms(out["pred_nocs"], micro, beta=loss_beta)
         new_stats = jax.lax.pmean(updates.get("batch_stats", {}), axes)
         selected = jax.lax.psum(jnp.sum((choice > 0).astype(jnp.float32)), axes)
-        if loss_normalization == "official":
-            local = 3.0 * jnp.sum(micro["query_mask"].astype(jnp.float32))
-            own_mean = loss_sum / jnp.maximum(local, 1.0)
-            return jax.lax.pmean(own_mean, axes) / accumulation_steps, (new_stats, selected)
-        return jax.lax.psum(loss_sum, axes) / denom, (new_stats, selected)
+        loss = normalized_loss(loss_sum, local, count, loss_normalization, accumulation_steps)
+        return loss, (new_stats, selected)
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
 
