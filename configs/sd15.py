@@ -6,7 +6,8 @@ Against the official scripts (`train.sh`, `train.py`), line by line:
   zero biases; o2a_jax.nn.init).
 - length: 20 epochs (`train.sh`; `test.sh` evaluates epoch 18). The paper says 15; the scripts
   are what produced the released model, so 20. Steps = epochs x (pairs // 96), resolved at start
-  from the training source and logged (`TrainConfig.for_dataset`).
+  from the training source and logged (`TrainConfig.for_dataset`). The states at the ends of
+  epochs 18 and 20 are kept (`train.keep_epochs`) besides the newest `max_to_keep`.
 - batch: 96 pairs per step (8 GPUs x 12). BatchNorm statistics and the per-device losses are
   over each GPU's 12 pairs: on another device count (v4:2x2x1: 24 per chip) the step differs,
   and the start of the run logs how (`TrainConfig.recipe_notes`).
@@ -34,6 +35,7 @@ from o2a_jax.train.config import TrainConfig
 EPOCHS = 20
 GLOBAL_BATCH = 96
 OFFICIAL_PER_GPU_BATCH = 12
+KEEP_EPOCHS = (18, EPOCHS)  # official test.sh evaluates epoch_18_model.ckpt
 
 
 def get_config() -> ExperimentConfig:
@@ -52,5 +54,6 @@ def get_config() -> ExperimentConfig:
             log_every=50,
             checkpoint_every=2_000,
             max_to_keep=3,
+            keep_epochs=KEEP_EPOCHS,
         ),
     )

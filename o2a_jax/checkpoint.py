@@ -27,6 +27,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
+from orbax.checkpoint.checkpoint_managers import preservation_policy
 
 from o2a_jax.experiment import CHECKPOINTS_DIR
 
@@ -65,13 +66,25 @@ class Checkpointer:
     Args:
       directory: the run's checkpoint folder (created if missing).
       max_to_keep: newest checkpoints kept.
+      keep_steps: steps never deleted besides those (a run's kept epochs; a resumed run
+        passes them again, so they survive its saves too).
       async_save: write in a background thread (blocking only while arrays are copied).
     """
 
-    def __init__(self, directory: str | Path, *, max_to_keep: int, async_save: bool = True):
+    def __init__(
+        self,
+        directory: str | Path,
+        *,
+        max_to_keep: int,
+        keep_steps: tuple[int, ...] = (),
+        async_save: bool = True,
+    ):
         self.directory = Path(directory).absolute()
+        policy = preservation_policy.AnyPreservationPolicy(
+            [preservation_policy.LatestN(max_to_keep), preservation_policy.CustomSteps(keep_steps)]
+        )
         options = ocp.CheckpointManagerOptions(
-            max_to_keep=max_to_keep, enable_async_checkpointing=async_save, create=True
+            preservation_policy=policy, enable_async_checkpointing=async_save, create=True
         )
         self._manager = ocp.CheckpointManager(
             self.directory, options=options, item_names=(STATE, DATA, CONFIG)

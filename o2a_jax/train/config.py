@@ -86,6 +86,9 @@ class TrainConfig:
     log_every: int = 10
     checkpoint_every: int = 100
     max_to_keep: int = 3
+    # Epochs whose end state is saved and never deleted by max_to_keep (the official test
+    # evaluates epoch 18 of 20); needs the epoch-based length, each entry in [1, epochs].
+    keep_epochs: tuple[int, ...] = ()
     async_checkpoint: bool = True
     # Wall-clock budget of the training loop after the first compile, in seconds (save and stop
     # when spent); 0 = none. With several processes this budget and SIGTERM are agreed at log
@@ -130,6 +133,11 @@ class TrainConfig:
             ("log_every", self.log_every >= 1, ">= 1"),
             ("checkpoint_every", self.checkpoint_every >= 1, ">= 1"),
             ("max_to_keep", self.max_to_keep >= 1, ">= 1"),
+            (
+                "keep_epochs",
+                all(1 <= e <= self.epochs for e in self.keep_epochs),
+                f"epochs in [1, train.epochs = {self.epochs}] (train.epochs > 0)",
+            ),
             ("profile_steps", self.profile_steps >= 0, ">= 0"),
             ("max_train_seconds", self.max_train_seconds >= 0, ">= 0 (0 = no budget)"),
             ("device_prefetch", self.device_prefetch >= 1, ">= 1"),
@@ -201,6 +209,16 @@ class TrainConfig:
                 f"{recipe}: pairs weigh by their masked pixels within other groups"
             )
         return notes
+
+    @property
+    def steps_per_epoch(self) -> int:
+        """Steps of one epoch once `for_dataset` resolved the length; 0 without epochs."""
+        return self.steps // self.epochs if self.epochs else 0
+
+    def epoch_end_steps(self, epochs: tuple[int, ...] | None = None) -> tuple[int, ...]:
+        """The steps that end `epochs` (default: every epoch), after `for_dataset`."""
+        chosen = range(1, self.epochs + 1) if epochs is None else epochs
+        return tuple(e * self.steps_per_epoch for e in chosen)
 
     @property
     def frozen_groups(self) -> tuple[str, ...]:

@@ -1,9 +1,10 @@
 """The training loop: `train(cfg, workdir)` runs one experiment end to end.
 
 Mesh -> input -> `setup` (model, optimizer, layouts, step) -> first state -> compile once ->
-steps, with metrics every `log_every`, checkpoints every `checkpoint_every`, a clean stop on
-SIGTERM or a spent time budget (saving the current step), and `TrainingDiverged` after
-`max_consecutive_skips` non-finite updates in a row. The work-dir layout: o2a_jax.experiment.
+steps, with metrics every `log_every`, checkpoints every `checkpoint_every` and at the ends of
+`keep_epochs` (kept), a clean stop on SIGTERM or a spent time budget (saving the current
+step), and `TrainingDiverged` after `max_consecutive_skips` non-finite updates in a row. The
+work-dir layout: o2a_jax.experiment.
 
 The host never waits on the devices per step: batches are placed `device_prefetch` steps
 ahead (train/device_prefetch.py), the host dispatches up to that many steps ahead of the
@@ -120,7 +121,10 @@ def train(
     built = setup(cfg, mesh, model)
     tc = cfg.train
     checkpointer = Checkpointer(
-        files.checkpoints, max_to_keep=tc.max_to_keep, async_save=tc.async_checkpoint
+        files.checkpoints,
+        max_to_keep=tc.max_to_keep,
+        keep_steps=tc.epoch_end_steps(tc.keep_epochs),
+        async_save=tc.async_checkpoint,
     )
     state, rng, data_state, origin = initial_state(
         cfg=cfg,
@@ -190,6 +194,7 @@ class _Steps:
             limit=tc.steps - start_step,
         )
         self.window = MetricWindow(tc.max_consecutive_skips)
+        self.keep_steps = frozenset(tc.epoch_end_steps(tc.keep_epochs))
         self.in_flight: collections.deque = collections.deque()
         self.last: dict[str, float] = {}
         self.cost: StepCost | None = None
@@ -211,7 +216,9 @@ class _Steps:
             self._bound_run_ahead(metrics)
             self._profile(step, done, profile_steps, metrics)
             log_step = done % tc.log_every == 0 or done == tc.steps
-            save_step = done % tc.checkpoint_every == 0 or done == tc.steps
+            save_step = (
+                done % tc.checkpoint_every == 0 or done == tc.steps or done in self.keep_steps
+            )
             halt = run.stop.check(done, sync_step=log_step or save_step)
             if log_step or save_step or halt:
                 self.window.read()  # the skip guard, before any save
