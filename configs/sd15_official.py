@@ -9,6 +9,11 @@ member's root is read under it:
   `data.seed`); symmetries and diameters from `ov9d/models_info_with_symmetry.json` only.
 - GSO and Objaverse (FoundationPose Isaac-Replicator renders, `gso/` and `objaverse/`): one
   member reading both sets, one pair per (frame, object), the occlusion filter at 0.5.
+- validation loss at each epoch end (`data.validation`, o2a_jax.train.validation), as the
+  official `validate()`: the OO3D-9D test split (`ov9d/test/<category>/<scene>/`, which the
+  official `train.sh` moves into `test/all/`: the same scenes) with the training filters,
+  pairing and symmetry file, the model in evaluation mode. Nothing more to set than
+  `data.root`; `--set data.validation=[]` turns it off, a member's `max_pairs` caps it.
 What still differs from the official data (sizes, and where they are not measured):
 docs/official_recipe.md.
 
@@ -40,8 +45,14 @@ OFFICIAL_SOURCES = (
     SourceConfig(source="foundationpose", root=".", name="gso+objaverse"),
 )
 
+VALIDATION = (
+    dataclasses.replace(OFFICIAL_SOURCES[0], split="test", name="oo3d-9d-test"),
+)  # the official data_val "test" (combined_dataset reads only ov9d for it)
+
 
 def get_config() -> ExperimentConfig:
     cfg = sd15_config()
-    data = dataclasses.replace(cfg.data, root=DATA_ROOT, sources=OFFICIAL_SOURCES)
+    data = dataclasses.replace(
+        cfg.data, root=DATA_ROOT, sources=OFFICIAL_SOURCES, validation=VALIDATION
+    )
     return dataclasses.replace(cfg, data=data)

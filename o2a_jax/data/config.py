@@ -128,6 +128,20 @@ class SourceConfig(SourceSelection):
         return self.name or ":".join(p for p in (self.source, folder) if p)
 
 
+def _check_members(key: str, members: tuple[SourceConfig, ...]) -> None:
+    """ConfigError naming `DataConfig.<key>[i]`'s first invalid field, or repeated names."""
+    for i, member in enumerate(members):
+        where = f"DataConfig.{key}[{i}]"
+        if member.source not in SOURCES:
+            raise ConfigError(f"{where}.source: {member.source!r} is not one of {SOURCES}")
+        if member.source != "synthetic" and not member.root:
+            raise ConfigError(f"{where}.root: a dataset / shard folder for {member.source!r}")
+        _check(where, _selection_checks(member), member)
+    labels = [m.label for m in members]
+    if len(set(labels)) != len(labels):
+        raise ConfigError(f"DataConfig.{key}: member names {labels} repeat; set 'name'")
+
+
 @dataclass(frozen=True)
 class DataConfig(SourceSelection, RecordSettings):
     """Pair source and pair-record settings (the fields of `RecordSettings`, one key each for
@@ -158,6 +172,10 @@ class DataConfig(SourceSelection, RecordSettings):
       in order and shuffled together by the loader; `source` / `split` / ... here are then
       unused, and `root` (when set) is the folder a member's relative root is read under.
       Per-member pair counts are logged at start.
+    validation: held-out pairs for the training loop's validation loss (empty = none):
+      members as in `sources` (relative roots under `root`, this config's record settings,
+      `max_pairs` caps a member), read in order, unshuffled and unaugmented
+      (`validation_data`).
     obj_ids: restrict to these object ids (empty = all). max_pairs: use only the first
       `max_pairs` pairs (0 = all).
     seed, shuffle, prefetch: loader settings (prefetch = batches queued by the background
@@ -171,6 +189,7 @@ class DataConfig(SourceSelection, RecordSettings):
     """
 
     sources: tuple[SourceConfig, ...] = ()
+    validation: tuple[SourceConfig, ...] = ()
     seed: int = 0
     shuffle: bool = True
     prefetch: int = 2
@@ -225,24 +244,30 @@ class DataConfig(SourceSelection, RecordSettings):
         )
         if self.query_input == "latents":
             kinds = {m.source for m in self.sources} or {self.source}
+            kinds |= {m.source for m in self.validation}
             if kinds != {"shards"} or self.augment.enabled:
                 raise ConfigError(
                     f"DataConfig.query_input: 'latents' needs shard sources (got {sorted(kinds)})"
                     f" and augment.enabled false (got {self.augment.enabled}): latents are "
                     "stored per shard record and augmentation would change the query RGB"
                 )
-        for i, member in enumerate(self.sources):
-            where = f"DataConfig.sources[{i}]"
-            if member.source not in SOURCES:
-                raise ConfigError(f"{where}.source: {member.source!r} is not one of {SOURCES}")
-            if member.source != "synthetic" and not member.root:
-                raise ConfigError(f"{where}.root: a dataset / shard folder for {member.source!r}")
-            _check(where, _selection_checks(member), member)
-        labels = [m.label for m in self.sources]
-        if len(set(labels)) != len(labels):
-            raise ConfigError(f"DataConfig.sources: member names {labels} repeat; set 'name'")
-        if "synthetic" in (self.source, *(m.source for m in self.sources)):
+        _check_members("sources", self.sources)
+        _check_members("validation", self.validation)
+        if "synthetic" in (self.source, *(m.source for m in (*self.sources, *self.validation))):
             check_symmetry_capacity(self.synthetic, self)
+
+    def validation_data(self) -> DataConfig:
+        """The config of the validation pairs: `validation` as the members, no shuffle, no
+        augmentation (ConfigError when `validation` is empty)."""
+        if not self.validation:
+            raise ConfigError("DataConfig.validation: no validation members")
+        return dataclasses.replace(
+            self,
+            sources=self.validation,
+            validation=(),
+            shuffle=False,
+            augment=dataclasses.replace(self.augment, enabled=False),
+        )
 
     def member(self, index: int) -> DataConfig:
         """This config with `sources[index]`'s selection in place of its own (no members), the

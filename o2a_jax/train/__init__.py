@@ -7,6 +7,7 @@
 - `setup`: `setup(cfg, mesh)`, the one place a step is built from a config;
 - `optim`, `losses`: AdamW with the official groups and lr; the symmetry-aware ROC loss;
 - `writers`, `loop`: metrics.jsonl / TensorBoard, and `train(cfg, workdir)`;
+- `validation`: the loss on `data.validation`'s held-out pairs (evaluation mode, no update);
 - the loop's parts: `device_prefetch` (placed batches ahead), `metric_window` (window metrics
   and the skip guard), `host_reads` (the one device -> host read), `stop_signals` (SIGTERM and
   time budget across processes), `step_cost` (the compiled step's FLOPs, memory and hardware

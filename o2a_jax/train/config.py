@@ -89,6 +89,9 @@ class TrainConfig:
     # Epochs whose end state is saved and never deleted by max_to_keep (the official test
     # evaluates epoch 18 of 20); needs the epoch-based length, each entry in [1, epochs].
     keep_epochs: tuple[int, ...] = ()
+    # Validation loss (on `data.validation`) at each epoch end, after the last step and, when
+    # > 0, every this many steps (0 = epoch ends and the last step only); none at an early stop.
+    validation_every: int = 0
     async_checkpoint: bool = True
     # Wall-clock budget of the training loop after the first compile, in seconds (save and stop
     # when spent); 0 = none. With several processes this budget and SIGTERM are agreed at log
@@ -138,6 +141,7 @@ class TrainConfig:
                 all(1 <= e <= self.epochs for e in self.keep_epochs),
                 f"epochs in [1, train.epochs = {self.epochs}] (train.epochs > 0)",
             ),
+            ("validation_every", self.validation_every >= 0, ">= 0 (0 = epoch ends only)"),
             ("profile_steps", self.profile_steps >= 0, ">= 0"),
             ("max_train_seconds", self.max_train_seconds >= 0, ">= 0 (0 = no budget)"),
             ("device_prefetch", self.device_prefetch >= 1, ">= 1"),
@@ -219,6 +223,13 @@ class TrainConfig:
         """The steps that end `epochs` (default: every epoch), after `for_dataset`."""
         chosen = range(1, self.epochs + 1) if epochs is None else epochs
         return tuple(e * self.steps_per_epoch for e in chosen)
+
+    def validation_steps(self) -> frozenset[int]:
+        """Steps after which the validation loss is computed (after `for_dataset`): each epoch
+        end, every `validation_every` steps, the last step."""
+        every = self.validation_every
+        periodic = range(every, self.steps + 1, every) if every else ()
+        return frozenset((*self.epoch_end_steps(), *periodic, self.steps))
 
     @property
     def frozen_groups(self) -> tuple[str, ...]:

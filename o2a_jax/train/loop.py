@@ -2,16 +2,16 @@
 
 Mesh -> input -> `setup` (model, optimizer, layouts, step) -> first state -> compile once ->
 steps, with metrics every `log_every`, checkpoints every `checkpoint_every` and at the ends of
-`keep_epochs` (kept), a clean stop on SIGTERM or a spent time budget (saving the current
-step), and `TrainingDiverged` after `max_consecutive_skips` non-finite updates in a row. The
-work-dir layout: o2a_jax.experiment.
+`keep_epochs` (kept), the validation loss at `validation_steps` (train/validation.py), a clean
+stop on SIGTERM or a spent time budget (saving the current step), and `TrainingDiverged` after
+`max_consecutive_skips` non-finite updates in a row. The work-dir layout: o2a_jax.experiment.
 
 The host never waits on the devices per step: batches are placed `device_prefetch` steps
 ahead (train/device_prefetch.py), the host dispatches up to that many steps ahead of the
 devices, and step metrics stay on the devices until a log or checkpoint step reads the window
-(train/metric_window.py; every device->host read goes through train/host_reads.py). Stopping
-is agreed between processes at log / checkpoint steps and every few seconds of steps
-(train/stop_signals.py).
+(train/metric_window.py; every device->host read goes through train/host_reads.py; a
+validation reads its losses once). Stopping is agreed between processes at log / checkpoint
+steps and every few seconds of steps (train/stop_signals.py).
 """
 
 from __future__ import annotations
@@ -42,6 +42,7 @@ from o2a_jax.train.state import initial_state
 from o2a_jax.train.step import compile_step
 from o2a_jax.train.step_cost import StepCost, format_hfu
 from o2a_jax.train.stop_signals import StopSignals
+from o2a_jax.train.validation import Validation, open_pairs
 from o2a_jax.train.writers import MetricWriter
 
 log = logging.getLogger(__name__)
@@ -84,6 +85,7 @@ class _Run:
     stop: StopSignals
     config_dict: dict
     summary: dict[str, Any]
+    validation: Validation | None
 
 
 def train(
@@ -113,6 +115,7 @@ def train(
         log.warning("not the recipe's step: %s", note)
     log.info("mesh: %s over %d processes", dict(mesh.shape), jax.process_count())
     cfg, source = _resolve_length(cfg, source)
+    validation_pairs = open_pairs(cfg)
     loader = make_loader(cfg, source)
     config_dict = to_dict(cfg)
     if jax.process_index() == 0:
@@ -142,9 +145,13 @@ def train(
     start_step, skipped = (int(x) for x in host_reads.fetch((state.step, state.skipped)))
     log.info("state: %s at step %d", origin, start_step)
     summary: dict[str, Any] = {"origin": origin, "start_step": start_step}
+    validation = None
+    if validation_pairs is not None:
+        validation = Validation(validation_pairs, model=built.model, train_cfg=tc, mesh=mesh)
     run = _Run(
         cfg, files, mesh, loader, built, checkpointer, MetricWriter(files),
         StopSignals(tc.max_train_seconds, run_ahead=tc.device_prefetch), config_dict, summary,
+        validation,
     )  # fmt: skip
     steps = _Steps(run, state, rng, start_step, skipped)
     profile_steps = tc.profile_steps if profile_steps is None else profile_steps
@@ -195,6 +202,7 @@ class _Steps:
         )
         self.window = MetricWindow(tc.max_consecutive_skips)
         self.keep_steps = frozenset(tc.epoch_end_steps(tc.keep_epochs))
+        self.validation_steps = tc.validation_steps() if run.validation else frozenset()
         self.in_flight: collections.deque = collections.deque()
         self.last: dict[str, float] = {}
         self.cost: StepCost | None = None
@@ -205,6 +213,9 @@ class _Steps:
         if self.start_step >= tc.steps:
             return
         compiled = self._compile()
+        if run.validation is not None:
+            seconds = run.validation.compile(*self._structs())
+            log.info("validation step compiled in %.1f s", seconds)
         run.stop.start(self.start_step)
         self._window_start, self._wait_before = time.perf_counter(), self.feed.wait_seconds
         for step in range(self.start_step, tc.steps):
@@ -224,6 +235,8 @@ class _Steps:
                 self.window.read()  # the skip guard, before any save
             if log_step or halt:
                 self._log(done)
+            if done in self.validation_steps and not halt:
+                self._validate(done)
             if save_step or halt:
                 run.checkpointer.save(
                     done, run_tree(self.state, self.rng), data_state, run.config_dict
@@ -237,8 +250,7 @@ class _Steps:
         run = self.ctx
         compiled, seconds = compile_step(
             run.built.step,
-            sharding.structs_like(self.state, jax.tree.map(lambda x: x.sharding, self.state)),
-            sharding.structs(self.feed.peek(), sharding.batch_sharding(run.mesh)),
+            *self._structs(),
             sharding.structs(self.rng, sharding.replicated(run.mesh)),
         )
         run.summary["compile_seconds"] = seconds
@@ -247,6 +259,12 @@ class _Steps:
         run.summary["step_cost"] = self.cost
         log.info("%s", self.cost.memory_line(_per_device_bytes(self.feed.peek(), run.mesh)))
         return compiled
+
+    def _structs(self) -> tuple[Any, Any]:
+        """ShapeDtypeStructs of the state and of a global batch, with their shardings."""
+        mesh = self.ctx.mesh
+        state = sharding.structs_like(self.state, jax.tree.map(lambda x: x.sharding, self.state))
+        return state, sharding.structs(self.feed.peek(), sharding.batch_sharding(mesh))
 
     def _bound_run_ahead(self, metrics: dict) -> None:
         """Wait until at most `device_prefetch` dispatched steps are unfinished (no read)."""
@@ -301,6 +319,16 @@ class _Steps:
         self.last = host
         self.window.clear()
         self._window_start, self._wait_before = time.perf_counter(), self.feed.wait_seconds
+
+    def _validate(self, done: int) -> None:
+        """Write the validation loss of the state after step `done` (one host read)."""
+        run, start = self.ctx, time.perf_counter()
+        val_loss = run.validation.loss(self.state)
+        run.writer.write(done, {"val_loss": val_loss})
+        seconds = time.perf_counter() - start
+        self._window_start += seconds  # the training window's step time leaves it out
+        log.info("step %d/%d val_loss %.5f (%.1f s)", done, self.tc.steps, val_loss, seconds)
+        run.summary["val_loss"] = val_loss
 
     def close(self) -> None:
         if self._profiling_until is not None and self._profiling_until >= 0:
