@@ -41,11 +41,10 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class ValidationPairs:
-    """The opened validation source: its config, the pairs, the whole global batches used."""
+    """The opened validation source: its config (`DataConfig.validation_data`) and pairs."""
 
     data: DataConfig
     source: PairSource
-    batches: int
 
 
 def open_pairs(cfg: ExperimentConfig) -> ValidationPairs | None:
@@ -75,14 +74,14 @@ def open_pairs(cfg: ExperimentConfig) -> ValidationPairs | None:
             f"of {tc.global_batch_size}"
         )
     log.info(
-        "validation: %d batches of %d pairs (%d of %d pairs left out) after %d steps",
+        "validation: %d batches of %d pairs (%d of %d pairs left out), at %d steps",
         batches,
         tc.global_batch_size,
         len(source) - batches * tc.global_batch_size,
         len(source),
         len(tc.validation_steps()),
     )
-    return ValidationPairs(data, source, batches)
+    return ValidationPairs(data, source)
 
 
 def device_loss(
@@ -98,7 +97,8 @@ def device_loss(
     """One global batch's loss from a device's rows (run under `sharding.data_parallel`).
 
     `variables` {"params", "batch_stats"}: the parameters as `param_specs` (FSDP blocks,
-    all-gathered here; default replicated). Evaluation-mode forward pass, replicated scalar.
+    all-gathered here; default replicated). `_rng`: data_parallel's key slot, None (no
+    dropout in evaluation mode). Evaluation-mode forward pass; a replicated float32 scalar.
     """
     params = variables["params"]
     if param_specs is not None:
