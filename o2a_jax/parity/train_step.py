@@ -81,6 +81,7 @@ def official_train_config(batch_size: int, decay_steps: int, steps: int) -> Trai
     return dataclasses.replace(
         recipe,
         epochs=0,
+        keep_epochs=(),  # step-based here: no epochs to keep
         steps=max(steps, decay_steps),
         decay_steps=decay_steps,
         global_batch_size=batch_size,

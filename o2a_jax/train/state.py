@@ -12,7 +12,7 @@ import dataclasses
 import logging
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import flax
 import flax.linen as nn
@@ -36,9 +36,6 @@ from o2a_jax.models.inputs import dummy_inputs
 from o2a_jax.models.one2any import One2Any
 from o2a_jax.models.structure import abstract_variables, host_init
 from o2a_jax.train import sharding
-
-if TYPE_CHECKING:  # setup.py builds on this module
-    from o2a_jax.train.setup import TrainSetup
 
 log = logging.getLogger(__name__)
 
@@ -172,7 +169,7 @@ def abstract_params(model: nn.Module, image_size: int) -> Any:
 def initial_state(
     *,
     cfg: ExperimentConfig,
-    built: TrainSetup,
+    built: Any,
     mesh: jax.sharding.Mesh,
     checkpointer: Checkpointer,
     resume: bool,
@@ -184,7 +181,8 @@ def initial_state(
     Own latest checkpoint in the workdir > `resume_from` checkpoint directory > `init_from`
     converted weights > fresh initialisation. `resume=True` without any checkpoint raises.
     Nothing here catches a restore error. The state comes laid out as `state_shardings` on
-    `mesh` whatever mesh a restored checkpoint was saved from. `built` is `setup(cfg, mesh)`:
+    `mesh` whatever mesh a restored checkpoint was saved from. `built` is `setup(cfg, mesh)` (a
+    train.setup.TrainSetup; not imported: setup builds on this module):
     its abstract state and shardings are reused, so the model's init is traced once per run.
     """
     replicated = sharding.replicated(mesh)
