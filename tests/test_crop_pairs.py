@@ -640,12 +640,11 @@ def test_a_one_pixel_query_reaches_the_runner_and_is_a_solver_failed_row():
     from o2a_jax.eval.protocols import get_protocol
     from o2a_jax.eval.runner import run_pairs
     from o2a_jax.eval.scoring import ObjectModel, score_outcomes
-    from o2a_jax.inference.pose_step import make_pose_step
     from o2a_jax.inference.predictors import oracle_predictor
-    from o2a_jax.inference.solver import make_solver
+    from o2a_jax.inference.session import InferenceSession
 
-    step = make_pose_step(oracle_predictor, make_solver())
-    run = run_pairs(_OnePixelSource(), step, None, batch_size=2, progress=False)
+    session = InferenceSession.for_model(None, None, predictor=oracle_predictor, batch_size=2)
+    run = run_pairs(_OnePixelSource(), session, progress=False)
     assert [o.index for o in run.outcomes] == [0, 1] and not run.skips  # nothing dropped
     assert run.outcomes[0].num_points == 16 * 16 and not run.outcomes[0].valid
     assert run.outcomes[1].valid

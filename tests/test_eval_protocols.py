@@ -37,6 +37,7 @@ from o2a_jax.eval.runner import run_pairs
 from o2a_jax.eval.sources import open_dataset_source
 from o2a_jax.geometry.pose import random_rotation, rotation_matrix
 from o2a_jax.inference.predictors import oracle_predictor
+from o2a_jax.inference.session import InferenceSession
 from o2a_jax.models.one2any import One2Any
 from tests.eval_helpers import (
     add_ref,
@@ -508,9 +509,8 @@ def test_tracking_runner_gives_every_batch_the_inputs_of_its_own_sequence(
             "valid": np.ones(b, bool),
         }
 
-    run = run_pairs(
-        source, step, None, batch_size=batch_size, progress=False, sequence_inputs=sequence_inputs
-    )
+    session = InferenceSession(step, batch_size=batch_size)
+    run = run_pairs(source, session, progress=False, sequence_inputs=sequence_inputs)
     expected = first_frame_pairs(ycbv_root / "test")
     firsts = sorted({(scene, ref) for scene, ref, _, _ in expected})
     assert sorted(encoded) == firsts  # once per video, on its reference frame

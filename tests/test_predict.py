@@ -130,8 +130,8 @@ def test_tracking_encodes_the_reference_once_and_matches_per_frame_estimates(vie
     )
     estimator = PoseEstimator(model, variables, crop_size=64, batch_size=1)
     calls = []
-    encode = estimator._encode
-    estimator._encode = lambda v, c: calls.append(1) or encode(v, c)
+    encode = estimator.session.encode_reference
+    estimator.session.encode_reference = lambda record: calls.append(1) or encode(record)
     frames = [_frame(query), _frame(other.query.view), _frame(query)]
     tracked = list(estimator.track(_frame(ref), frames, chunk=1))
     assert len(calls) == 1 and len(tracked) == 3

@@ -2,11 +2,12 @@
 
 The rules it implements are in docs/evaluation.md (cited as "evaluation.md §N").
 
-The model, predictors, solver and pose step come from `o2a_jax.inference`. Modules:
+Prediction (model, predictors, solver, pose step, batching) is `o2a_jax.inference.session`'s.
+Modules:
   protocols       per-protocol settings (LINEMOD, LM-O, YCB-V, YCB-V tracking, T-LESS, Real275,
                   TYO-L, synthetic held-out objects); official test preprocessing as defaults
   paper_numbers   the paper's One2Any results, quoted in the reports
-  runner          batched predict + solve over a pair source; invalid / skipped pairs
+  runner          an inference session over a pair source; invalid / skipped pairs, timing
   failures        targets without a scored pose: reasons, failure rows
   progress        the progress bar (pairs/s, ETA)
   scoring         per-pair errors (o2a_jax.metrics + VSD) and the summary tables

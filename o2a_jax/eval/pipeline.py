@@ -14,16 +14,10 @@ from typing import Any
 
 from ..data.skips import SkipCounter
 from ..experiment import ExperimentConfig
-from ..inference.layout import inference_variables
-from ..inference.loading import load_model
-from ..inference.pose_step import make_pose_step
-from ..inference.predictors import (
-    Predictor,
-    model_predictor,
-    model_tokens_predictor,
-    sequence_reference_tokens,
-)
-from ..inference.solver import SolverSettings, make_solver
+from ..inference.loading import LoadedModel, load_model
+from ..inference.predictors import Predictor
+from ..inference.session import InferenceSession
+from ..inference.solver import SolverSettings
 from ..metrics.mode import check_mode
 from . import reports, scoring
 from .failures import FailedTarget, check_policy, default_policy
@@ -43,8 +37,8 @@ class EvalRequest:
     checkpoint: train.py work directory or converted checkpoint (None only with `predictor`).
     dataset: protocol name (`protocols.known_protocols()`); data_root: its folder (not needed
     for "synthetic"); workdir: where the reports go; max_pairs: limit (None = all);
-    metrics_mode: "default" | "official"; batch_size: pairs per jitted call; crop_size: crop
-    side when no checkpoint config gives one; num_overlays: pose pictures written.
+    metrics_mode: "default" | "official"; batch_size: pairs per jitted call; seed: the
+    solver's RNG seed; progress: draw the progress bar; num_overlays: pose pictures written.
     solver: the pose solver's settings, independent of `metrics_mode`; None = the solver of
     the metrics mode (the official solver with "official" metrics, else the corrected RANSAC).
     dataset_options: how the dataset folder is opened (`sources.DatasetOptions`: BOP targets,
@@ -122,41 +116,16 @@ def evaluate(
     unscorable = _unscorable(request)
     if request.batch_size < 1:
         raise ValueError(f"--batch-size: expected >= 1, got {request.batch_size}")
-    model = _load_predictor(request, config, protocol, predictor)
-    experiment = config if config is not None else getattr(model.loaded, "experiment", None)
+    loaded = _load(request, config, predictor)
+    session = _session(request, loaded, predictor)
+    experiment = config if config is not None else getattr(loaded, "experiment", None)
     source, models, protocol, crop_size = _given_or_opened(
         source, protocol, request, experiment, synthetic_data
     )
-    step = make_pose_step(model.predictor, make_solver(_solver_settings(request)))
-    log.info(
-        "%s: %d pairs (max %s), batch %d, crop %d",
-        protocol.name,
-        len(source),
-        request.max_pairs,
-        request.batch_size,
-        crop_size,
-    )
-    run = run_pairs(
-        source,
-        step,
-        model.variables,
-        batch_size=request.batch_size,
-        max_pairs=request.max_pairs,
-        seed=request.seed,
-        keep_roc=request.num_overlays,
-        progress=request.progress,
-        sequence_inputs=model.sequence_inputs,
-    )
+    run = _run(request, source, session, protocol, loaded, crop_size)
     results = _score(source, run, models, protocol, mode, unscorable)
-    index_skips = getattr(source, "skips", None)  # found while indexing the dataset
-    summary = scoring.summarize(
-        results,
-        protocol,
-        mode,
-        unscorable=unscorable,
-        index_skips=index_skips.as_dict() if isinstance(index_skips, SkipCounter) else None,
-        extra=_run_facts(request, model, run, crop_size),
-    )
+    facts = _run_facts(request, loaded, predictor, run, crop_size)
+    summary = _summarize(source, results, protocol, mode, unscorable, facts)
     files = reports.write_reports(
         request.workdir,
         summary=summary,
@@ -171,33 +140,67 @@ def evaluate(
     return summary
 
 
-@dataclass(frozen=True)
-class _Model:
-    """What the run predicts with: the loaded checkpoint (None for an injected predictor), its
-    inference variables, the predictor and the per-sequence reference inputs (tracking)."""
-
-    loaded: Any
-    variables: Any
-    predictor: Predictor
-    sequence_inputs: Any = None
-
-
-def _load_predictor(request, config, protocol, predictor) -> _Model:
+def _load(request: EvalRequest, config, predictor) -> LoadedModel | None:
+    """The checkpoint's model (its config checked against `config.model`), or None when a
+    predictor is injected."""
     if predictor is not None:
-        return _Model(None, None, predictor)
+        return None
     if request.checkpoint is None:
         raise ValueError("checkpoint: required unless a predictor is injected")
-    loaded = load_model(request.checkpoint, None if config is None else config.model)
-    # Out-major kernels where the CPU-tuned convs run (inference.layout).
-    variables = inference_variables(loaded.variables, loaded.model_config)
-    if protocol.tracking:  # the reference is encoded once per sequence
-        return _Model(
-            loaded,
-            variables,
-            model_tokens_predictor(loaded.model),
-            sequence_reference_tokens(loaded.model, variables),
-        )
-    return _Model(loaded, variables, model_predictor(loaded.model))
+    return load_model(request.checkpoint, None if config is None else config.model)
+
+
+def _session(request: EvalRequest, loaded, predictor) -> InferenceSession:
+    """The run's session: the loaded model, else the injected predictor alone."""
+    model, variables = (None, None) if loaded is None else (loaded.model, loaded.variables)
+    return InferenceSession.for_model(
+        model,
+        variables,
+        predictor=predictor,
+        solver=_solver_settings(request),
+        batch_size=request.batch_size,
+        seed=request.seed,
+    )
+
+
+def _sequence_inputs(session: InferenceSession, protocol: EvalProtocol, loaded):
+    """Tracking with a model: `pair -> the encoded reference`, run once per sequence."""
+    if not protocol.tracking or loaded is None:
+        return None
+    return lambda pair: session.encode_reference(pair.record)
+
+
+def _run(request: EvalRequest, source, session, protocol, loaded, crop_size: int):
+    """The `runner.RunOutput` of the session over `source`."""
+    log.info(
+        "%s: %d pairs (max %s), batch %d, crop %d",
+        protocol.name,
+        len(source),
+        request.max_pairs,
+        request.batch_size,
+        crop_size,
+    )
+    return run_pairs(
+        source,
+        session,
+        max_pairs=request.max_pairs,
+        keep_roc=request.num_overlays,
+        progress=request.progress,
+        sequence_inputs=_sequence_inputs(session, protocol, loaded),
+    )
+
+
+def _summarize(source, results, protocol, mode, unscorable, facts) -> dict[str, Any]:
+    """The summary dict of the scored `results` (with the source's indexing skips)."""
+    index_skips = getattr(source, "skips", None)  # found while indexing the dataset
+    return scoring.summarize(
+        results,
+        protocol,
+        mode,
+        unscorable=unscorable,
+        index_skips=index_skips.as_dict() if isinstance(index_skips, SkipCounter) else None,
+        extra=facts,
+    )
 
 
 def _score(source, run, models, protocol, mode, unscorable) -> list[dict[str, Any]]:
@@ -213,12 +216,11 @@ def _score(source, run, models, protocol, mode, unscorable) -> list[dict[str, An
     return results
 
 
-def _run_facts(request: EvalRequest, model: _Model, run, crop_size: int) -> dict[str, Any]:
+def _run_facts(request: EvalRequest, loaded, predictor, run, crop_size: int) -> dict[str, Any]:
     """The run's settings and timings for results.json."""
-    loaded = model.loaded
     return {
         "checkpoint": loaded.description if loaded else "injected predictor",
-        "model": "One2Any" if loaded else getattr(model.predictor, "__name__", "predictor"),
+        "model": "One2Any" if loaded else getattr(predictor, "__name__", "predictor"),
         "step": loaded.step if loaded else None,
         "batch_size": request.batch_size,
         "data_root": request.data_root,

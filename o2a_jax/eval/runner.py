@@ -1,7 +1,7 @@
-"""Batched evaluation runs: the jitted pose step (`inference.pose_step`) over pair records.
+"""Batched evaluation runs: an `inference.session.InferenceSession` over a pair source.
 
-Each batch is one call of the step with fixed shapes; the last batch is padded by repeating its
-last pair and the padding is dropped.
+Each batch is one `session.predict` call (an evaluation session pads every batch to its
+`batch_size`, so one shape compiles; the padding is dropped).
 
 A query is *invalid* when it has fewer than `min_points` mask pixels or the solver reports a
 failure; its relative pose is then the identity (the official fallback, so its prediction is
@@ -18,16 +18,16 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-import jax
 import numpy as np
 
 from ..data.pairs import View
-from ..data.record import PAIR_FIELDS, stack_records
+from ..data.record import PAIR_FIELDS
 from ..data.skips import SampleSkipped, SkipCounter
+from ..inference.session import InferenceSession
 from .progress import ProgressBar
 
 log = logging.getLogger(__name__)
@@ -115,140 +115,149 @@ class RunOutput:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _pad(records: list[Mapping[str, np.ndarray]], size: int) -> dict[str, np.ndarray]:
-    padded = list(records) + [records[-1]] * (size - len(records))
-    return stack_records(padded)
-
-
-def _batch_for_device(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The fields the hot path reads (the rest stays on the host)."""
-    keep = ("ref_rgb", "ref_mask", "ref_roc", "query_rgb", "query_mask", "query_points",
-            "query_roc", "roc_scale", "ref_pose")  # fmt: skip
-    return {k: batch[k] for k in keep}
-
-
 def run_pairs(
     source: EvalPairSource,
-    step,
-    variables,
+    session: InferenceSession,
     *,
-    batch_size: int = 8,
     max_pairs: int | None = None,
-    seed: int = 0,
     keep_roc: int = 8,
     progress: bool = True,
     indices: Sequence[int] | None = None,
     sequence_inputs: Callable[[EvalPair], Mapping[str, Any]] | None = None,
 ) -> RunOutput:
-    """Run `step` (from `make_pose_step`) over `source` in fixed-size batches.
+    """Predict every pair of `source` with `session`, `session.batch_size` pairs per call.
 
     Args:
       source: random-access pairs (`EvalPairSource`).
-      step: the jitted per-batch function; called as `step(variables, batch, key)`.
-      variables: model variables pytree (or None for the oracle).
-      batch_size: pairs per jitted call (the last batch is padded).
+      session: the batched predictor (its batch k uses the solver key `fold_in(key, k)`).
       max_pairs: evaluate at most this many pairs (None = all).
-      seed: base RNG seed of the solver (batch k uses `fold_in(key, k)`).
       keep_roc: keep the predicted ROC maps of the first `keep_roc` pairs (for pictures).
       progress: draw the progress bar on stderr.
       indices: explicit source indices (default `range(len(source))`).
       sequence_inputs: tracking: `sequence_inputs(pair)` on the first pair of each sequence
-        (`PairMeta.sequence`) -> extra device inputs shared by all its pairs (the reference
-        tokens), computed once per sequence and added to each of its batches; the time is
-        counted in the sequence's first batch.
+        (`PairMeta.sequence`) -> the reference inputs shared by all its pairs (the session's
+        `encode_reference`), computed once per sequence and given to each of its batches; the
+        time is counted in the sequence's first batch.
     Returns:
       RunOutput with one `PairOutcome` per evaluated (non-skipped) pair, in source order.
     """
-    if batch_size < 1:
-        raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
     if max_pairs is not None and max_pairs < 1:
         raise ValueError(f"max_pairs: expected >= 1 or None, got {max_pairs}")
     order = list(range(len(source))) if indices is None else list(indices)
-    if max_pairs is not None:
-        order = order[:max_pairs]
-    skips = SkipCounter()
-    skipped: list[tuple[int, str, str]] = []
-    bar = ProgressBar(len(order), enabled=progress)
-    key = jax.random.key(seed)
-    outcomes: list[PairOutcome] = []
-    pending: list[tuple[int, EvalPair]] = []
-    state = {"batches": 0, "invalid": 0, "first": 0.0, "carry_s": 0.0}
-    shared: dict[str, Any] = {"sequence": None, "inputs": {}}
+    order = order if max_pairs is None else order[:max_pairs]
+    tally = _Tally(ProgressBar(len(order), enabled=progress), keep_roc)
+    shared = _SequenceInputs(sequence_inputs)
     start = time.perf_counter()
-
-    def flush() -> None:
-        if not pending:
-            return
+    for batch in _batches(_readable_pairs(source, order, tally), session.batch_size):
         t0 = time.perf_counter()
-        batch = _batch_for_device(_pad([p.record for _, p in pending], batch_size))
-        batch.update(shared["inputs"])
-        out = step(variables, batch, jax.random.fold_in(key, state["batches"]))
-        out = jax.tree.map(np.asarray, out)
-        dt = time.perf_counter() - t0 + state["carry_s"]
-        state["carry_s"] = 0.0
-        if state["batches"] == 0:
-            state["first"] = dt
-        state["batches"] += 1
-        for row, (index, pair) in enumerate(pending):
-            keep = len(outcomes) < keep_roc
-            outcomes.append(
-                PairOutcome(
-                    index=index,
-                    meta=pair.meta,
-                    record=pair.record,
-                    pred_rel_pose=out["pred_rel_pose"][row].astype(np.float64),
-                    pred_pose=out["pred_pose"][row].astype(np.float64),
-                    inlier_ratio=float(out["inlier_ratio"][row]),
-                    num_points=int(out["num_points"][row]),
-                    valid=bool(out["valid"][row]),
-                    time_s=dt / len(pending),
-                    first_batch=state["batches"] == 1,
-                    query_view=pair.query_view,
-                    pred_roc=out["pred_roc"][row] if keep else None,
-                )
-            )
-            state["invalid"] += int(not out["valid"][row])
-        bar.update(len(pending), invalid=state["invalid"], skipped=skips.total)
-        pending.clear()
+        reference = shared.of(batch[0][1])
+        out = session.predict([pair.record for _, pair in batch], reference)
+        tally.add(batch, out, time.perf_counter() - t0)
+    tally.bar.close()
+    if tally.skips.total:
+        log.warning(tally.skips.summary("pairs"))
+    return tally.output(time.perf_counter() - start, session.batch_size)
 
+
+def _readable_pairs(source, order: list[int], tally: _Tally) -> Iterator[tuple[int, EvalPair]]:
+    """(index, pair) of the pairs `source` can build; the others are counted as skipped."""
     for index in order:
         try:
             pair = source[index]
         except SampleSkipped as skip:
-            skips.add(skip.reason, f"pair {index}: {skip.detail}")
-            skipped.append((index, skip.reason, skip.detail))
-            bar.update(1, invalid=state["invalid"], skipped=skips.total)
+            tally.skip(index, skip)
             continue
         _check_record(pair.record, index)
-        if pending and _sequence_changes(pending[-1][1], pair):
-            flush()
-        if sequence_inputs is not None and pair.meta.sequence != shared["sequence"]:
-            t0 = time.perf_counter()
-            shared.update(sequence=pair.meta.sequence, inputs=dict(sequence_inputs(pair)))
-            state["carry_s"] += time.perf_counter() - t0
-        pending.append((index, pair))
+        yield index, pair
+
+
+def _batches(pairs, batch_size: int) -> Iterator[list[tuple[int, EvalPair]]]:
+    """Consecutive pairs in batches of at most `batch_size`, never mixing two sequences."""
+    pending: list[tuple[int, EvalPair]] = []
+    for item in pairs:
+        if pending and pending[-1][1].meta.sequence != item[1].meta.sequence:
+            yield pending
+            pending = []
+        pending.append(item)
         if len(pending) == batch_size:
-            flush()
-    flush()
-    bar.close()
-    wall = time.perf_counter() - start
-    steady = wall - state["first"]
-    n_steady = len(outcomes) - min(batch_size, len(outcomes))
-    if skips.total:
-        log.warning(skips.summary("pairs"))
-    return RunOutput(
-        outcomes=outcomes,
-        skips=skips.as_dict(),
-        skipped=skipped,
-        num_invalid=state["invalid"],
-        wall_s=wall,
-        first_batch_s=state["first"],
-        pairs_per_s=(n_steady / steady) if steady > 0 and n_steady > 0 else 0.0,
-    )
+            yield pending
+            pending = []
+    if pending:
+        yield pending
 
 
-def _sequence_changes(previous: EvalPair, current: EvalPair) -> bool:
-    return previous.meta.sequence != current.meta.sequence
+class _SequenceInputs:
+    """The reference inputs of the current sequence, computed on its first pair (or None)."""
+
+    def __init__(self, inputs: Callable[[EvalPair], Mapping[str, Any]] | None) -> None:
+        self._inputs = inputs
+        self._sequence: str | None = None
+        self._current: Mapping[str, Any] | None = None
+
+    def of(self, pair: EvalPair) -> Mapping[str, Any] | None:
+        if self._inputs is not None and pair.meta.sequence != self._sequence:
+            self._sequence = pair.meta.sequence
+            self._current = dict(self._inputs(pair))
+        return self._current
+
+
+class _Tally:
+    """The run's outcomes, skips and counters as its batches come in."""
+
+    def __init__(self, bar: ProgressBar, keep_roc: int) -> None:
+        self.bar = bar
+        self.keep_roc = keep_roc
+        self.outcomes: list[PairOutcome] = []
+        self.skips = SkipCounter()
+        self.skipped: list[tuple[int, str, str]] = []
+        self.num_invalid = 0
+        self.batches = 0
+        self.first_batch_s = 0.0
+
+    def skip(self, index: int, skip: SampleSkipped) -> None:
+        self.skips.add(skip.reason, f"pair {index}: {skip.detail}")
+        self.skipped.append((index, skip.reason, skip.detail))
+        self.bar.update(1, invalid=self.num_invalid, skipped=self.skips.total)
+
+    def add(self, batch: list[tuple[int, EvalPair]], out: Mapping[str, np.ndarray], dt: float):
+        """The outcomes of one batch (`out`: the session's rows) that took `dt` seconds."""
+        if self.batches == 0:
+            self.first_batch_s = dt
+        self.batches += 1
+        for row, (index, pair) in enumerate(batch):
+            keep = len(self.outcomes) < self.keep_roc
+            self.outcomes.append(
+                PairOutcome(
+                    index=index,
+                    meta=pair.meta,
+                    record=pair.record,
+                    pred_rel_pose=out["pred_rel_pose"][row],
+                    pred_pose=out["pred_pose"][row],
+                    inlier_ratio=float(out["inlier_ratio"][row]),
+                    num_points=int(out["num_points"][row]),
+                    valid=bool(out["valid"][row]),
+                    time_s=dt / len(batch),
+                    first_batch=self.batches == 1,
+                    query_view=pair.query_view,
+                    pred_roc=out["pred_roc"][row] if keep else None,
+                )
+            )
+            self.num_invalid += int(not out["valid"][row])
+        self.bar.update(len(batch), invalid=self.num_invalid, skipped=self.skips.total)
+
+    def output(self, wall_s: float, batch_size: int) -> RunOutput:
+        """The RunOutput of a run of `wall_s` seconds (steady rate: after the first batch)."""
+        steady = wall_s - self.first_batch_s
+        n_steady = len(self.outcomes) - min(batch_size, len(self.outcomes))
+        return RunOutput(
+            outcomes=self.outcomes,
+            skips=self.skips.as_dict(),
+            skipped=self.skipped,
+            num_invalid=self.num_invalid,
+            wall_s=wall_s,
+            first_batch_s=self.first_batch_s,
+            pairs_per_s=(n_steady / steady) if steady > 0 and n_steady > 0 else 0.0,
+        )
 
 
 def _check_record(record: Mapping[str, np.ndarray], index: int) -> None:

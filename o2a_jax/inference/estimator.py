@@ -7,9 +7,9 @@
 
 Views are full images (`Frame`: RGB uint8, depth in metres, object mask, K). Each is cropped as
 in training (`o2a_jax.data.pairs.make_pair_record`: back-projection, reference ROC, square
-crop, nearest resize), the jitted model predicts the query ROC map and the jitted solver
-(`o2a_jax.inference.solver`) fits the pose; queries run in fixed-size batches (padded to a power of
-two up to `batch_size`, so each size compiles once).
+crop, nearest resize), then an `InferenceSession` (`o2a_jax.inference.session`: the jitted model
+and solver) predicts the query ROC map and fits the pose; queries run in batches padded to a power
+of two up to `batch_size`, so each size compiles once.
 
 Result per query (`PoseResult`): `rel_pose` (4, 4) maps reference-camera coordinates to query-
 camera coordinates for the object (T_q inv(T_ref)); `pose` = rel_pose @ ref_pose when the
@@ -22,7 +22,6 @@ from __future__ import annotations
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 
-import jax
 import numpy as np
 
 from ..data.pairs import ObjectInfo, View, make_pair_record
@@ -30,18 +29,10 @@ from ..data.record_settings import RecordSettings
 from ..data.skips import SampleSkipped
 from ..geometry.camera import backproject_depth, validate_intrinsics
 from ..geometry.pose import invert_rigid, transform_points
-from ..models.inputs import reference_condition
-from ..models.one2any import One2Any
-from .layout import inference_variables
 from .loading import load_model
-from .pose_step import make_pose_step
-from .predictors import (
-    Predictor,
-    model_predictor,
-    model_tokens_predictor,
-    reference_encoder,
-)
-from .solver import SolverSettings, make_solver
+from .predictors import Predictor
+from .session import InferenceSession
+from .solver import SolverSettings
 
 MIN_OBJECT_PIXELS = 50
 """Default minimum object pixels (mask & valid depth) of a view (the training loader's rule)."""
@@ -115,13 +106,6 @@ class PoseResult:
     roc_scale: np.ndarray
 
 
-def _bucket(n: int, limit: int) -> int:
-    size = 1
-    while size < n and size < limit:
-        size *= 2
-    return min(size, limit)
-
-
 class PoseEstimator:
     """Reference + queries -> poses with a One2Any model (see module docstring).
 
@@ -156,31 +140,22 @@ class PoseEstimator:
         predictor: Predictor | None = None,
     ) -> None:
         solver = SolverSettings() if solver is None else solver
-        if batch_size < 1:
-            raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
         if min_pixels < solver.min_points:
             raise ValueError(f"min_pixels: expected >= solver.min_points={solver.min_points}")
-        self.model = model
-        if isinstance(model, One2Any) and variables is not None:
-            # Out-major kernels where the CPU-tuned convs run (inference.layout).
-            self.variables = inference_variables(variables, model.config)
-        else:
-            self.variables = jax.device_put(variables)
         self.settings = RecordSettings(
             crop_size=crop_size, crop_ratio=crop_ratio, crop_mode=crop_mode, roc_rule="clip",
             max_symmetries=1, depth_outlier_filter=depth_outlier_filter,
             min_ref_pixels=min_pixels, min_query_pixels=min_pixels,
         )  # fmt: skip
-        self.batch_size = batch_size
-        self._key = jax.random.key(seed)
-        self._calls = 0
-        solve = make_solver(solver)
-        predictor = model_predictor(model) if predictor is None else predictor
-        self._step = make_pose_step(predictor, solve, min_points=solver.min_points)
-        self._track_step = make_pose_step(
-            model_tokens_predictor(model), solve, min_points=solver.min_points
-        )
-        self._encode = reference_encoder(model)
+        self.session = InferenceSession.for_model(
+            model, variables, predictor=predictor, solver=solver, batch_size=batch_size,
+            padding="power_of_two", seed=seed,
+        )  # fmt: skip
+
+    @property
+    def variables(self):
+        """The model variables on the device, in the inference layout (`session.variables`)."""
+        return self.session.variables
 
     @classmethod
     def from_checkpoint(cls, path, model_config=None, **kwargs) -> PoseEstimator:
@@ -236,27 +211,20 @@ class PoseEstimator:
         return records, ref_pose
 
     # ------------------------------------------------------------------ predictions
-    def _run(self, step, records, extra=None) -> list[dict]:
+    def _run(self, records, reference=None) -> list[dict]:
+        """One output row per record, in `batch_size` chunks (`InferenceSession.predict`)."""
+        size = self.session.batch_size
         outputs = []
-        for start in range(0, len(records), self.batch_size):
-            chunk = records[start : start + self.batch_size]
-            size = _bucket(len(chunk), self.batch_size)
-            padded = chunk + [chunk[-1]] * (size - len(chunk))
-            batch = {k: np.stack([r[k] for r in padded]) for k in
-                     ("ref_rgb", "ref_mask", "ref_roc", "query_rgb", "query_mask",
-                      "query_points", "query_roc", "roc_scale", "ref_pose")}  # fmt: skip
-            batch.update(extra or {})
-            self._calls += 1
-            out = jax.tree.map(
-                np.asarray, step(self.variables, batch, jax.random.fold_in(self._key, self._calls))
-            )
+        for start in range(0, len(records), size):
+            chunk = records[start : start + size]
+            out = self.session.predict(chunk, reference)
             outputs += [{k: v[i] for k, v in out.items()} for i in range(len(chunk))]
         return outputs
 
     def _results(self, records, outputs, ref_pose, absolute: bool) -> list[PoseResult]:
         results = []
         for rec, out in zip(records, outputs, strict=True):
-            rel = out["pred_rel_pose"].astype(np.float64)
+            rel = out["pred_rel_pose"]
             results.append(PoseResult(
                 rel_pose=rel,
                 pose=rel @ ref_pose if absolute else None,
@@ -291,7 +259,7 @@ class PoseEstimator:
         if not queries:
             raise ValueError("queries: expected at least one query Frame")
         records, T_ref = self.prepare(reference, queries, ref_pose, query_poses)
-        outputs = self._run(self._step, records)
+        outputs = self._run(records)
         return self._results(records, outputs, T_ref, ref_pose is not None)
 
     def track(
@@ -299,25 +267,20 @@ class PoseEstimator:
     ) -> Iterator[PoseResult]:
         """Estimate every frame of a sequence against one fixed reference (YCB-V tracking).
 
-        The reference is encoded once (`encode_reference`); its tokens are reused for every
-        frame. Frames are processed `chunk` (default batch_size) at a time; results come in
-        frame order.
+        The reference is encoded once (`InferenceSession.encode_reference`); its tokens are
+        reused for every frame. Frames are processed `chunk` (default batch_size) at a time;
+        results come in frame order.
         """
-        chunk = chunk or self.batch_size
-        tokens = None
+        chunk = chunk or self.session.batch_size
+        reference_inputs = None
         pending: list[Frame] = []
 
         def flush():
-            nonlocal tokens
+            nonlocal reference_inputs
             records, T_ref = self.prepare(reference, pending, ref_pose, None)
-            if tokens is None:
-                cond = reference_condition(
-                    records[0]["ref_rgb"][None],
-                    records[0]["ref_roc"][None],
-                    records[0]["ref_mask"][None],
-                )
-                tokens = np.asarray(self._encode(self.variables, cond))
-            outputs = self._run(self._track_step, records, {"ref_tokens": tokens})
+            if reference_inputs is None:
+                reference_inputs = self.session.encode_reference(records[0])
+            outputs = self._run(records, reference_inputs)
             pending.clear()
             return self._results(records, outputs, T_ref, ref_pose is not None)
 

@@ -8,8 +8,8 @@ Per batch (one `jax.jit` call, fixed shapes):
     T^_q = T^_rel T_ref                                                 absolute query pose (1.3)
 
 A query with fewer than `min_points` mask pixels, or whose solve fails, is *invalid*: its
-relative pose is the identity (the official fallback, so its prediction is `T_ref`). Used by
-`eval.runner` (batched evaluation) and `inference.estimator` (the API).
+relative pose is the identity (the official fallback, so its prediction is `T_ref`). Run by
+`inference.session`, the batched session of the API and of evaluation.
 """
 
 from __future__ import annotations

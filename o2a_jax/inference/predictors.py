@@ -8,7 +8,7 @@ whatever the predictor).
 Variables are an argument, not a closure, so `jit` does not embed the weights as constants.
 
 The model predictor factories are cached on the (hashable, config-equal) module, so equal models
-get the same predictor object and `runner.make_pose_step` can reuse its compiled step.
+get the same predictor object and `pose_step.make_pose_step` can reuse its compiled step.
 """
 
 from __future__ import annotations
@@ -71,22 +71,3 @@ def model_tokens_predictor(model) -> Predictor:
 def reference_encoder(model):
     """Jitted `encode(variables, ref_cond (B, H, W, 7)) -> tokens (B, N, C)` of `model`."""
     return jax.jit(lambda variables, cond: model.apply(variables, cond, method="encode_reference"))
-
-
-def sequence_reference_tokens(model, variables) -> Callable[[Any], dict[str, Any]]:
-    """Tracking inputs for `model_tokens_predictor`: `inputs(pair) -> {"ref_tokens": (1, N, C)}`.
-
-    `pair` is a `runner.EvalPair`; its record's reference (ref_rgb, ref_roc, ref_mask, no batch
-    axis) is encoded by the jitted `reference_encoder(model)`. `runner.run_pairs` calls it once
-    per tracking sequence (`sequence_inputs=`) and reuses the tokens for every frame.
-    """
-    encode = reference_encoder(model)
-
-    def inputs(pair) -> dict[str, Any]:
-        rec = pair.record
-        cond = reference_condition(
-            rec["ref_rgb"][None], rec["ref_roc"][None], rec["ref_mask"][None]
-        )
-        return {"ref_tokens": encode(variables, cond)}
-
-    return inputs
