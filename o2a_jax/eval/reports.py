@@ -143,70 +143,87 @@ def paper_layout_markdown(
     AR note, `scoring.ar_notes`). Protocols without a paper table get the plain per-object
     table.
     """
-    columns = [c.name for c in table.columns]
     key = protocol.paper_table
-
-    def ours(label: str, column: str) -> float | None:
-        try:
-            row = table.row(label)
-        except KeyError:
-            return None
-        value = row.values[columns.index(column)]
-        return None if np.isnan(value) else 100.0 * value
-
     if key == "linemod":
-        col = "ADD(S)-0.1d"
-        labels = [r.label for r in table.rows] + ["mean"]
-        head = "| method | " + " | ".join(labels) + " |"
-        sep = "|---|" + "---:|" * len(labels)
-        mine = f"| {_ours_label(table)} | " + " | ".join(_fmt(ours(x, col)) for x in labels) + " |"
-        paper = (
-            "| One2Any (paper) | "
-            + " | ".join(_fmt(paper_value(key, "add_01d", x)) for x in labels)
-            + " |"
+        lines = _linemod_layout(table, protocol)
+    elif key in ("ycbv", "ycbv_tracking"):
+        lines = _ycbv_layout(table, protocol)
+    elif key in AR_LAYOUTS:
+        lines = _ar_layout(table, protocol, ar_note)
+    else:
+        return "The paper reports no table for this protocol; see the per-object table below.\n"
+    return "\n".join(lines) + "\n"
+
+
+def _ours(table: MetricsTable, label: str, column: str) -> float | None:
+    """Our value (%) of row `label`, column `column`; None when the row is absent or NaN."""
+    try:
+        row = table.row(label)
+    except KeyError:
+        return None
+    value = row.values[[c.name for c in table.columns].index(column)]
+    return None if np.isnan(value) else 100.0 * value
+
+
+def _linemod_layout(table: MetricsTable, protocol: EvalProtocol) -> list[str]:
+    """ADD(S)-0.1d with the objects as columns: our row, the paper's row."""
+    key, col = protocol.paper_table, "ADD(S)-0.1d"
+    labels = [r.label for r in table.rows] + ["mean"]
+    head = "| method | " + " | ".join(labels) + " |"
+    sep = "|---|" + "---:|" * len(labels)
+    mine = f"| {_ours_label(table)} | " + " | ".join(_fmt(_ours(table, x, col)) for x in labels)
+    paper = "| One2Any (paper) | " + " | ".join(
+        _fmt(paper_value(key, "add_01d", x)) for x in labels
+    )
+    lines = [f"ADD(S)-0.1d recall (%), {protocol.title}", "", head, sep, mine + " |", paper + " |"]
+    if len(table.rows) < len(protocol.objects):
+        lines += [
+            "",
+            f"Our mean covers the {len(table.rows)} objects evaluated here, the "
+            f"paper's all {len(protocol.objects)}.",
+        ]
+    return lines
+
+
+def _ycbv_layout(table: MetricsTable, protocol: EvalProtocol) -> list[str]:
+    """ADD-S and ADD AUC per category row (YCB-V) and the pooled mean, ours beside the paper's."""
+    key = protocol.paper_table
+    rows = list(protocol.groups) + ["mean"] if key == "ycbv" else ["mean"]
+    lines = [
+        f"AUC (%), {protocol.title}; our mean = AUC pooled over all samples",
+        "",
+        f"| row | ADD-S ({_ours_label(table, short=True)}) | ADD-S (paper) | "
+        f"ADD ({_ours_label(table, short=True)}) | ADD (paper) |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for label in rows:
+        src = "pooled" if label == "mean" else label
+        lines.append(
+            f"| {label} | {_fmt(_ours(table, src, 'ADD-S AUC'))} | "
+            f"{_fmt(paper_value(key, 'auc_adds', label))} | "
+            f"{_fmt(_ours(table, src, 'ADD AUC'))} | {_fmt(paper_value(key, 'auc_add', label))} |"
         )
-        lines = [f"ADD(S)-0.1d recall (%), {protocol.title}", "", head, sep, mine, paper]
-        if len(table.rows) < len(protocol.objects):
-            lines += [
-                "",
-                f"Our mean covers the {len(table.rows)} objects evaluated here, the "
-                f"paper's all {len(protocol.objects)}.",
-            ]
-        return "\n".join(lines) + "\n"
-    if key in ("ycbv", "ycbv_tracking"):
-        rows = list(protocol.groups) + ["mean"] if key == "ycbv" else ["mean"]
-        lines = [
-            f"AUC (%), {protocol.title}; our mean = AUC pooled over all samples",
-            "",
-            f"| row | ADD-S ({_ours_label(table, short=True)}) | ADD-S (paper) | "
-            f"ADD ({_ours_label(table, short=True)}) | ADD (paper) |",
-            "|---|---:|---:|---:|---:|",
-        ]
-        for label in rows:
-            src = "pooled" if label == "mean" else label
-            lines.append(
-                f"| {label} | {_fmt(ours(src, 'ADD-S AUC'))} | "
-                f"{_fmt(paper_value(key, 'auc_adds', label))} | {_fmt(ours(src, 'ADD AUC'))} | "
-                f"{_fmt(paper_value(key, 'auc_add', label))} |"
-            )
-        return "\n".join(lines) + "\n"
-    if key in AR_LAYOUTS:
-        without = _layout_ar_lacks_vsd(table)
-        ar, ar_column = ("AR without VSD", AR_WITHOUT_VSD.name) if without else ("AR", "AR")
-        lines = [
-            f"{protocol.title}; our row = the mean over all pairs, as the paper's",
-            "",
-            f"| method | {ar} | ADD-0.1d |",
-            "|---|---:|---:|",
-            f"| {_ours_label(table)} | {_fmt(ours('pooled', ar_column))} | "
-            f"{_fmt(ours('pooled', 'ADD(S)-0.1d'))} |",
-            f"| One2Any (paper) | {_fmt(paper_value(key, 'ar', 'mean'))} | "
-            f"{_fmt(paper_value(key, 'add_01d', 'mean'))} |",
-        ]
-        if without and ar_note:
-            lines += ["", ar_note + "."]
-        return "\n".join(lines) + "\n"
-    return "The paper reports no table for this protocol; see the per-object table below.\n"
+    return lines
+
+
+def _ar_layout(table: MetricsTable, protocol: EvalProtocol, ar_note: str | None) -> list[str]:
+    """One row each, AR (without VSD where an object lacks it) and ADD-0.1d, then `ar_note`."""
+    key = protocol.paper_table
+    without = _layout_ar_lacks_vsd(table)
+    ar, ar_column = ("AR without VSD", AR_WITHOUT_VSD.name) if without else ("AR", "AR")
+    lines = [
+        f"{protocol.title}; our row = the mean over all pairs, as the paper's",
+        "",
+        f"| method | {ar} | ADD-0.1d |",
+        "|---|---:|---:|",
+        f"| {_ours_label(table)} | {_fmt(_ours(table, 'pooled', ar_column))} | "
+        f"{_fmt(_ours(table, 'pooled', 'ADD(S)-0.1d'))} |",
+        f"| One2Any (paper) | {_fmt(paper_value(key, 'ar', 'mean'))} | "
+        f"{_fmt(paper_value(key, 'add_01d', 'mean'))} |",
+    ]
+    if without and ar_note:
+        lines += ["", ar_note + "."]
+    return lines
 
 
 AR_LAYOUTS = ("real275", "tyol")

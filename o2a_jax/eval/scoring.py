@@ -93,53 +93,60 @@ def score_outcomes(
     check_policy(unscorable)
     if renderer is not None:
         check_vsd_renderer(renderer)
-    results: list[dict[str, Any] | None] = [None] * len(outcomes)
     by_obj: dict[int, list[int]] = {}
     for i, o in enumerate(outcomes):
         by_obj.setdefault(int(o.meta.obj_id), []).append(i)
     missing = sorted(set(by_obj) - set(models))
     if missing:
         raise ValueError(f"models: no ObjectModel for object ids {missing}")
+    results: list[dict[str, Any] | None] = [None] * len(outcomes)
     for obj_id, idx in by_obj.items():
-        model = models[obj_id]
         failed, scorable = [], []
         for i in idx:
             (failed if not outcomes[i].valid and unscorable == "failure" else scorable).append(i)
-        idx = scorable
         for i in failed:  # no metric is computed for them (no VSD render)
             o = outcomes[i]
             target = FailedTarget(o.meta, SOLVER_FAILED, f"{o.num_points} points", o.index)
             results[i] = _failure_row(
                 target, models, protocol, mode, renderer, extra=_pose_fields(o)
             )
-        if not idx:
-            continue
-        group = [outcomes[i] for i in idx]
-        est = np.stack([o.pred_pose for o in group])
-        gt = np.stack([np.asarray(o.record["query_pose"], np.float64) for o in group])
-        pairs = ObjectPairs(group, est, gt, model, protocol, mode, renderer)
-        fields: dict[str, Sequence[Any]] = {}
-        for name in row_metrics(protocol):
-            fields.update(METRICS[name].per_pair(pairs))
-        for row, (i, o) in enumerate(zip(idx, group, strict=True)):
-            res = {
-                "index": o.index,
-                "scene_id": o.meta.scene_id,
-                "im_id": o.meta.im_id,
-                "obj_id": obj_id,
-                "ref_scene_id": o.meta.ref_scene_id,
-                "ref_im_id": o.meta.ref_im_id,
-                "sequence": o.meta.sequence,
-                "valid": o.valid,
-                "inlier_ratio": o.inlier_ratio,
-                "diameter_m": float(model.diameter_m),
-                "symmetric": model.symmetric,
-                **_pose_fields(o),
-            }
-            res.update({k: v[row] for k, v in fields.items()})
-            res.update(scored=True, failure=None)
-            results[i] = res
+        group = [outcomes[i] for i in scorable]
+        rows = _scored_rows(group, models[obj_id], protocol, mode, renderer) if group else []
+        for i, row in zip(scorable, rows, strict=True):
+            results[i] = row
     return [r for r in results if r is not None]
+
+
+def _scored_rows(
+    group: Sequence[PairOutcome], model: ObjectModel, protocol, mode, renderer
+) -> list[dict[str, Any]]:
+    """The scored rows of one object's outcomes: ids, poses and every row metric."""
+    est = np.stack([o.pred_pose for o in group])
+    gt = np.stack([np.asarray(o.record["query_pose"], np.float64) for o in group])
+    pairs = ObjectPairs(group, est, gt, model, protocol, mode, renderer)
+    fields: dict[str, Sequence[Any]] = {}
+    for name in row_metrics(protocol):
+        fields.update(METRICS[name].per_pair(pairs))
+    rows = []
+    for row, o in enumerate(group):
+        res = {
+            "index": o.index,
+            "scene_id": o.meta.scene_id,
+            "im_id": o.meta.im_id,
+            "obj_id": int(o.meta.obj_id),
+            "ref_scene_id": o.meta.ref_scene_id,
+            "ref_im_id": o.meta.ref_im_id,
+            "sequence": o.meta.sequence,
+            "valid": o.valid,
+            "inlier_ratio": o.inlier_ratio,
+            "diameter_m": float(model.diameter_m),
+            "symmetric": model.symmetric,
+            **_pose_fields(o),
+        }
+        res.update({k: v[row] for k, v in fields.items()})
+        res.update(scored=True, failure=None)
+        rows.append(res)
+    return rows
 
 
 def _pose_fields(o: PairOutcome) -> dict[str, Any]:
