@@ -50,7 +50,7 @@ def _padded_size(n: int, batch_size: int, padding: str) -> int:
     return min(size, batch_size)
 
 
-def placed_variables(model, variables):
+def _placed_variables(model, variables):
     """`variables` on the device; a One2Any's in its inference layout (`layout`)."""
     if isinstance(model, One2Any) and variables is not None:
         return inference_variables(variables, model.config)
@@ -123,7 +123,7 @@ class InferenceSession:
             return cls(step_of(predictor), None, **options)
         return cls(
             step_of(model_predictor(model) if predictor is None else predictor),
-            placed_variables(model, variables),
+            _placed_variables(model, variables),
             reference_step=step_of(model_tokens_predictor(model)),
             encoder=reference_encoder(model),
             **options,
