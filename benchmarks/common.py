@@ -13,7 +13,7 @@ subprocess (`run_worker`, the script's `--worker` flag: `dispatch_worker`), the 
 train_step and train_loop build and time the train step the same way: `experiment`,
 `train_setup`, `first_step`, `fixed_batch_seconds`; the data benchmarks write shards of
 `cycled(synthetic_records(...), count)`. Importing it chooses JAX's platforms where the user
-did not (o2a_jax.cli.platforms: no TPU runtime probe on a host without a TPU), as the commands do.
+did not (o2a_jax.platforms: no TPU runtime probe on a host without a TPU), as the commands do.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from o2a_jax.cli.platforms import choose_quiet_platforms
+from o2a_jax.platforms import choose_quiet_platforms
 
 choose_quiet_platforms()
 

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from o2a_jax.cli.common import EXIT_MISMATCH, EXIT_OK, bad_input, run_main, setup_logging
+from o2a_jax.command import EXIT_MISMATCH, EXIT_OK, bad_input, run_main, setup_logging
 from o2a_jax.convert.formats import load_state_dict
 from o2a_jax.convert.torch_layout import torch_state_dict_to_flax
 from o2a_jax.models.config import ModelConfig, load_model_config

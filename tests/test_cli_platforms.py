@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from o2a_jax.cli.platforms import choose_quiet_platforms, platforms_without_tpu, tpu_attached
+from o2a_jax.platforms import choose_quiet_platforms, platforms_without_tpu, tpu_attached
 
 
 def _host(tmp_path: Path, vendors=(), dev=()) -> Path:
@@ -51,13 +51,13 @@ def test_a_users_choice_and_a_tpu_host_are_left_alone(tmp_path):
 
 
 def test_a_command_on_this_host_prints_no_tpu_probe_errors():
-    """Every command enters through cli.common.run_main; one whose main starts JAX's backend,
+    """Every command enters through command.run_main; one whose main starts JAX's backend,
     on a host with libtpu installed (the dev extra) and no TPU, writes no libtpu probe line."""
     if tpu_attached():
         raise AssertionError("this test expects a host without a TPU (CI, the dev machine)")
     env = {k: v for k, v in os.environ.items() if k != "JAX_PLATFORMS"}
     main = (
-        "import jax; from o2a_jax.cli.common import run_main; "
+        "import jax; from o2a_jax.command import run_main; "
         "run_main(lambda: 0 if jax.devices() else 1)"
     )
     res = subprocess.run(

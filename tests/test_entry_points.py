@@ -4,7 +4,7 @@ Protects: the six commands exist in pyproject.toml, each target imports and, run
 installed script would (argv = [name, "--help"]), prints its usage and exits 0; train.py and
 eval.py stay at the top level as the same CLIs; every command's `main(argv)` answers input it
 cannot use (a missing file, an unknown name) with exit status 2 and one `error:` line naming
-it on stderr, not a traceback (`o2a_jax.cli.common`).
+it on stderr, not a traceback (`o2a_jax.command`).
 """
 
 from __future__ import annotations

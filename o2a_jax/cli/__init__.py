@@ -2,6 +2,6 @@
 
 The other commands live beside their code: `o2a_jax.inference.predict` (o2a-predict),
 `o2a_jax.convert` (o2a-convert), `o2a_jax.data.shards_cli` (o2a-shards), `o2a_jax.compare`
-(o2a-compare). All follow `cli.common`: `main(argv) -> int`, `entry_point()` for
+(o2a-compare). All follow `o2a_jax.command`: `main(argv) -> int`, `entry_point()` for
 `[project.scripts]`, one error line and exit status 2 on bad input.
 """

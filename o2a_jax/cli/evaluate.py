@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 
 from o2a_jax.checkpoint import CheckpointError
-from o2a_jax.cli.common import EXIT_OK, bad_input, run_main, setup_logging
+from o2a_jax.command import EXIT_OK, bad_input, run_main, setup_logging
 from o2a_jax.eval.failures import UNSCORABLE_POLICIES
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
 from o2a_jax.eval.protocols import get_protocol, known_protocols

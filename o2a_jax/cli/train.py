@@ -18,7 +18,7 @@ from pathlib import Path
 
 from o2a_jax import host_memory
 from o2a_jax.checkpoint import CheckpointError
-from o2a_jax.cli.common import EXIT_OK, bad_input, run_main, setup_logging
+from o2a_jax.command import EXIT_OK, bad_input, run_main, setup_logging
 from o2a_jax.config import ConfigError, add_override_flag, apply_overrides
 from o2a_jax.experiment import load_experiment
 

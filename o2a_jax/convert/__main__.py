@@ -33,7 +33,7 @@ import logging
 import time
 from pathlib import Path
 
-from o2a_jax.cli.common import EXIT_OK, bad_input, run_main, setup_logging
+from o2a_jax.command import EXIT_OK, bad_input, run_main, setup_logging
 from o2a_jax.config import add_override_flag, apply_overrides, from_dict
 from o2a_jax.convert import checkpoint, dinov2, formats, pipeline
 from o2a_jax.models.config import PRESETS, ModelConfig, preset

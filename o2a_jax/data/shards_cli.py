@@ -28,7 +28,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from o2a_jax.cli.common import EXIT_OK, bad_input, run_main, setup_logging
+from o2a_jax.command import EXIT_OK, bad_input, run_main, setup_logging
 
 from ..config import ConfigError, apply_overrides, to_dict
 from .config import DataConfig

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from o2a_jax.checkpoint import CheckpointError
-from o2a_jax.cli.common import EXIT_OK, bad_input, run_main, setup_logging
+from o2a_jax.command import EXIT_OK, bad_input, run_main, setup_logging
 
 from . import drawing
 from .estimator import Frame, PoseEstimator, PoseResult, object_box_points

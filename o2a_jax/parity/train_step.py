@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from o2a_jax.cli.common import EXIT_MISMATCH, EXIT_OK, bad_input, setup_logging
+from o2a_jax.command import EXIT_MISMATCH, EXIT_OK, bad_input, setup_logging
 from o2a_jax.convert.torch_layout import flax_to_torch_state_dict, torch_state_dict_to_flax
 from o2a_jax.models.config import ModelConfig, load_model_config
 from o2a_jax.models.inputs import model_inputs

@@ -3,7 +3,9 @@
 Each command module has `main(argv=None) -> int` (parses, sets up logging, runs; input it
 cannot use - a missing file, a malformed dataset, checkpoint or config - is one `error: ...`
 line on stderr and `EXIT_BAD_INPUT`, not a traceback) and `entry_point()` (`run_main(main)`),
-the function `[project.scripts]` names.
+the function `[project.scripts]` names. A leaf of the package (the standard library; run_main
+imports o2a_jax.platforms and o2a_jax.host_memory, leaves too), so a command at any layer
+imports it.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ def run_main(main: Callable[[], int], *, huge_pages: bool = False) -> NoReturn:
     the CPU backend (`host_memory.reexec_with_huge_pages`, before any XLA buffer exists), for
     the commands that run the full model. Before either, JAX's platforms are chosen so a host
     without a TPU starts no TPU runtime (`platforms.choose_quiet_platforms`)."""
-    from o2a_jax.cli.platforms import choose_quiet_platforms
+    from o2a_jax.platforms import choose_quiet_platforms
 
     choose_quiet_platforms()
     if huge_pages:
