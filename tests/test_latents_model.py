@@ -16,9 +16,9 @@ import pytest
 from tree_asserts import assert_trees_close
 
 from configs.tiny import get_config
+from o2a_jax.cli import shards as shards_cli
 from o2a_jax.config import apply_overrides
 from o2a_jax.convert.checkpoint import save_converted
-from o2a_jax.data import shards_cli
 from o2a_jax.data.loader import PairLoader
 from o2a_jax.data.record import QUERY_LATENT
 from o2a_jax.data.shards import ShardedPairSource, write_shards

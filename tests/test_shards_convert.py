@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from test_readers import K_BOP, _box_mask, _depth_png, _rot, _write_fp
 
-from o2a_jax.data import shards_cli
+from o2a_jax.cli import shards as shards_cli
 from o2a_jax.data.readers.ply import write_ply
 from o2a_jax.data.shards import ShardedPairSource, shard_name, write_shards
 from o2a_jax.data.shards import writer as shard_writer
@@ -195,7 +195,7 @@ def _sigkill(i):
 
 _KILL_SCRIPT = """
 import sys
-from o2a_jax.data import shards_cli
+from o2a_jax.cli import shards as shards_cli
 from test_shards_convert import _BreaksAt, _sigkill
 
 open_source = shards_cli.open_source

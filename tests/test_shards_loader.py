@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from test_readers import _write_bop
 
-from o2a_jax.data import shards, shards_cli
+from o2a_jax.cli import shards as shards_cli
+from o2a_jax.data import shards
 from o2a_jax.data.augment import Augmenter
 from o2a_jax.data.config import AugmentConfig
 from o2a_jax.data.loader import PairLoader

@@ -2,7 +2,7 @@
 
 `format` (file layout, codecs, record bytes), `writer` (`ShardWriter`; `write_shards`, resumable
 and run one shard range per process), `reader` (`ShardReader`, `ShardedPairSource`). The command
-line is `o2a_jax.data.shards_cli` (`python -m o2a_jax.data.shards_cli write --source NAME --out
+line is `o2a_jax.cli.shards` (`python -m o2a_jax.cli.shards write --source NAME --out
 DIR --num-shards N [--shards START:STOP] ...`, or `o2a-shards write ...`).
 """
 

@@ -43,7 +43,7 @@ LATENT_VERSION = 1
 SUFFIX = ".latents"
 PARTIAL_SUFFIX = ".latents.partial"
 LATENTS_COMMAND = "o2a-shards latents --config CONFIG --init-from WEIGHTS SHARDS"
-"""The command that writes the sidecars (`python -m o2a_jax.data.shards_cli latents ...`)."""
+"""The command that writes the sidecars (`python -m o2a_jax.cli.shards latents ...`)."""
 _ALIGN = 64
 
 

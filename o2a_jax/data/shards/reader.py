@@ -63,7 +63,7 @@ class ShardReader:
         if version != FORMAT_VERSION:
             raise ShardFormatError(
                 f"{self.path}: shard format version {version}, this code reads version "
-                f"{FORMAT_VERSION}; rewrite them with `python -m o2a_jax.data.shards_cli write`"
+                f"{FORMAT_VERSION}; rewrite them with `python -m o2a_jax.cli.shards write`"
             )
         self.header = json.loads(bytes(mm[16 : 16 + header_len]))
         if mm[-8:] != INDEX_MAGIC:

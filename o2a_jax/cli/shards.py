@@ -1,4 +1,4 @@
-"""`python -m o2a_jax.data.shards_cli` (`o2a-shards`): shard files (`o2a_jax.data.shards`).
+"""`python -m o2a_jax.cli.shards` (`o2a-shards`): shard files (`o2a_jax.data.shards`).
 
 `write`: a source's pair records into shard files, with a manifest; a complete output is never
 overwritten. Released folders convert through their readers (`--source bop` for OO3D-9D,
@@ -11,12 +11,12 @@ manifest; other arguments than a partial run's are refused (`o2a_jax.data.shards
 from), jitted over every local device; resumes a partial run, refuses sidecars written with
 other weights. Training then reads them with `--set data.query_input=latents`.
 
-    python -m o2a_jax.data.shards_cli write --source synthetic --out shards/ --num-shards 8 \
+    python -m o2a_jax.cli.shards write --source synthetic --out shards/ --num-shards 8 \
         --max-pairs 10000
     o2a-shards write --source bop --root ov9d --split train --out shards/ --num-shards 64 \
         --shards 0:16 --set pairing=random_in_scene --set single_object_only=true \
         --set min_bbox_visib=50     # and 16:32, 32:48, 48:64 in three other processes
-    python -m o2a_jax.data.shards_cli latents --config configs/sd15 \
+    python -m o2a_jax.cli.shards latents --config configs/sd15 \
         --init-from v1-5-pruned-emaonly.safetensors shards/
 """
 
@@ -29,13 +29,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from o2a_jax.command import EXIT_OK, bad_input, run_main, setup_logging
-
-from ..config import ConfigError, apply_overrides, to_dict
-from .config import DataConfig
-from .readers import DatasetLayoutError
-from .shards import RGB_CODECS, ShardFormatError, check_shard_range, write_shards
-from .shards.reader import ShardedPairSource
-from .source_factory import open_source
+from o2a_jax.config import ConfigError, apply_overrides, to_dict
+from o2a_jax.data.config import DataConfig
+from o2a_jax.data.readers import DatasetLayoutError
+from o2a_jax.data.shards import RGB_CODECS, ShardFormatError, check_shard_range, write_shards
+from o2a_jax.data.shards.reader import ShardedPairSource
+from o2a_jax.data.source_factory import open_source
 
 
 def _latents_parser(sub) -> None:
@@ -80,7 +79,7 @@ def _write_parser(sub) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m o2a_jax.data.shards_cli")
+    parser = argparse.ArgumentParser(prog="python -m o2a_jax.cli.shards")
     sub = parser.add_subparsers(dest="command", required=True)
     _latents_parser(sub)
     _write_parser(sub)
@@ -140,10 +139,9 @@ def _write(source, args: argparse.Namespace, cfg, prefix: str) -> dict | None:
 
 
 def _latents(args: argparse.Namespace) -> int:
+    from o2a_jax.data.shards.latents import write_query_latents
     from o2a_jax.experiment import load_experiment
     from o2a_jax.inference.query_latents import QueryLatentEncoder, load_vae_params
-
-    from .shards.latents import write_query_latents
 
     try:
         cfg = apply_overrides(load_experiment(args.config)[1], args.set)
@@ -166,7 +164,7 @@ def _latents(args: argparse.Namespace) -> int:
 
 
 def entry_point() -> None:
-    """`o2a-shards` / `python -m o2a_jax.data.shards_cli`."""
+    """`o2a-shards` / `python -m o2a_jax.cli.shards`."""
     run_main(main)
 
 
