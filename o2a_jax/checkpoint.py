@@ -1,7 +1,10 @@
-"""Orbax checkpoints of a training run: state, data-iterator state and config.
+"""A training run's files: its work directory and the Orbax checkpoints in it (state,
+data-iterator state and config).
 
-The one owner of the on-disk checkpoint layout. A run keeps them in `<workdir>/checkpoints/`
-(`experiment.CHECKPOINTS_DIR`), one folder per step, each holding three items:
+The one owner of the on-disk layout of a run: `WorkDir` names the work directory's files
+(training writes them, evaluation and inference read them through `checkpoints_dir`,
+`restore_variables` and the names below). The checkpoints are in `<workdir>/checkpoints/`
+(`CHECKPOINTS_DIR`), one folder per step, each holding three items:
 
 * `state`: one PyTree `{"train": TrainState, "rng": base key}` (`run_tree`: params,
   batch_stats, opt_state, step, skip counters; the base PRNG key as raw uint32 key data);
@@ -29,12 +32,50 @@ import orbax.checkpoint as ocp
 from jax.experimental import multihost_utils
 from orbax.checkpoint.checkpoint_managers import preservation_policy
 
-from o2a_jax.experiment import CHECKPOINTS_DIR
-
 log = logging.getLogger(__name__)
 
 STATE, DATA, CONFIG = "state", "data", "config"
 TRAIN, RNG = "train", "rng"
+
+CONFIG_FILE = "config.json"
+CHECKPOINTS_DIR = "checkpoints"
+METRICS_FILE = "metrics.jsonl"
+
+
+@dataclass(frozen=True)
+class WorkDir:
+    """The files of one training run under `root`.
+
+    config.json (the resolved ExperimentConfig), checkpoints/ (`Checkpointer`), metrics.jsonl
+    (one JSON object per logged step), tb/ (TensorBoard events), profile/ (jax.profiler traces),
+    jax_cache/ (the persistent compilation cache unless `train.compile_cache_dir` is set).
+    """
+
+    root: Path
+
+    @property
+    def config(self) -> Path:
+        return self.root / CONFIG_FILE
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.root / CHECKPOINTS_DIR
+
+    @property
+    def metrics(self) -> Path:
+        return self.root / METRICS_FILE
+
+    @property
+    def tensorboard(self) -> Path:
+        return self.root / "tb"
+
+    @property
+    def profile(self) -> Path:
+        return self.root / "profile"
+
+    @property
+    def compile_cache(self) -> Path:
+        return self.root / "jax_cache"
 
 
 def run_tree(train_state: Any, rng: Any) -> dict[str, Any]:

@@ -1,9 +1,8 @@
-"""One experiment: its config (model, data, training, mesh), where configs come from, and the
-layout of a run's work directory.
+"""One experiment: its config (model, data, training, mesh) and where configs come from.
 
-Sits above o2a_jax.train and o2a_jax.eval: training writes a `WorkDir`, evaluation and inference
-read one (through o2a_jax.checkpoint), and neither needs the other's internals. Light to import
-(no orbax, no model code run), so command lines parse their configs before any heavy import.
+Below o2a_jax.train, o2a_jax.inference and o2a_jax.eval, which all read it; a run's files on
+disk are o2a_jax.checkpoint's. Light to import (no orbax, no model code run), so command lines
+parse their configs before any heavy import.
 """
 
 from __future__ import annotations
@@ -108,44 +107,3 @@ def experiment_from_dict(data: dict) -> ExperimentConfig:
         }
         data["data"] = {**data["data"], "synthetic": synthetic}
     return from_dict(ExperimentConfig, data)
-
-
-CONFIG_FILE = "config.json"
-CHECKPOINTS_DIR = "checkpoints"
-METRICS_FILE = "metrics.jsonl"
-
-
-@dataclass(frozen=True)
-class WorkDir:
-    """The files of one training run under `root`.
-
-    config.json (the resolved ExperimentConfig), checkpoints/ (o2a_jax.checkpoint), metrics.jsonl
-    (one JSON object per logged step), tb/ (TensorBoard events), profile/ (jax.profiler traces),
-    jax_cache/ (the persistent compilation cache unless `train.compile_cache_dir` is set).
-    """
-
-    root: Path
-
-    @property
-    def config(self) -> Path:
-        return self.root / CONFIG_FILE
-
-    @property
-    def checkpoints(self) -> Path:
-        return self.root / CHECKPOINTS_DIR
-
-    @property
-    def metrics(self) -> Path:
-        return self.root / METRICS_FILE
-
-    @property
-    def tensorboard(self) -> Path:
-        return self.root / "tb"
-
-    @property
-    def profile(self) -> Path:
-        return self.root / "profile"
-
-    @property
-    def compile_cache(self) -> Path:
-        return self.root / "jax_cache"

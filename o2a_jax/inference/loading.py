@@ -17,7 +17,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..checkpoint import CheckpointError, checkpoints_dir, restore_variables
+from ..checkpoint import (
+    CHECKPOINTS_DIR,
+    CONFIG_FILE,
+    CheckpointError,
+    checkpoints_dir,
+    restore_variables,
+)
 from ..config import from_dict
 from ..convert.checkpoint import (
     CONFIG_ITEM,
@@ -27,13 +33,7 @@ from ..convert.checkpoint import (
     load_converted,
     variable_mismatches,
 )
-from ..experiment import (
-    CHECKPOINTS_DIR,
-    CONFIG_FILE,
-    ExperimentConfig,
-    experiment_from_dict,
-    load_experiment,
-)
+from ..experiment import ExperimentConfig, experiment_from_dict, load_experiment
 from ..models import structure
 from ..models.config import ModelConfig
 from ..models.one2any import One2Any

@@ -28,11 +28,11 @@ from typing import Any
 import flax.linen as nn
 import jax
 
-from o2a_jax.checkpoint import Checkpointer, run_tree
+from o2a_jax.checkpoint import Checkpointer, WorkDir, run_tree
 from o2a_jax.config import to_dict
 from o2a_jax.data.loader import PairLoader, loader_from_config
 from o2a_jax.data.source_factory import open_source
-from o2a_jax.experiment import ExperimentConfig, WorkDir
+from o2a_jax.experiment import ExperimentConfig
 from o2a_jax.inference.query_latents import check_query_latents
 from o2a_jax.train import host_reads, sharding
 from o2a_jax.train.device_prefetch import DevicePrefetch

@@ -7,7 +7,7 @@ import json
 import jax
 from tensorboardX import SummaryWriter
 
-from o2a_jax.experiment import WorkDir
+from o2a_jax.checkpoint import WorkDir
 
 
 class MetricWriter:
