@@ -30,7 +30,7 @@ COMMAND: python train.py --config configs/sd15 --init-from <converted SD-1.5 dir
 from o2a_jax.data.config import DataConfig
 from o2a_jax.experiment import ExperimentConfig
 from o2a_jax.models.config import sd15
-from o2a_jax.train.config import TrainConfig
+from o2a_jax.run_config import TrainConfig
 
 EPOCHS = 20
 GLOBAL_BATCH = 96

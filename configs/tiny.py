@@ -7,7 +7,7 @@ from o2a_jax.data.config import DataConfig
 from o2a_jax.data.synthetic.config import SyntheticConfig
 from o2a_jax.experiment import ExperimentConfig
 from o2a_jax.models.config import tiny
-from o2a_jax.train.config import TrainConfig
+from o2a_jax.run_config import TrainConfig
 
 CROP = 64
 MAX_SYMMETRIES = 64

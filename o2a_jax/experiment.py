@@ -15,7 +15,7 @@ from pathlib import Path
 from o2a_jax.config import ConfigError, from_dict
 from o2a_jax.data.config import DataConfig
 from o2a_jax.models.config import ModelConfig
-from o2a_jax.train.config import ParallelConfig, TrainConfig
+from o2a_jax.run_config import ParallelConfig, TrainConfig
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,8 @@ import pytest
 from fake_model import FakeOne2Any
 
 from o2a_jax.checkpoint import Checkpointer, CheckpointError
+from o2a_jax.run_config import TrainConfig
 from o2a_jax.train import sharding
-from o2a_jax.train.config import TrainConfig
 from o2a_jax.train.optim import make_optimizer
 from o2a_jax.train.state import make_init_fn
 

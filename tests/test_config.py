@@ -92,7 +92,7 @@ def test_the_shared_set_flag_collects_repeated_overrides_in_order():
 
 def test_epoch_based_length_resolves_as_the_official_train_py():
     """steps = epochs x (pairs // batch); the poly decay ends after epochs // 2 epochs."""
-    from o2a_jax.train.config import TrainConfig
+    from o2a_jax.run_config import TrainConfig
     from o2a_jax.train.optim import official_schedule
 
     tc = TrainConfig(epochs=20, global_batch_size=96, max_lr=1e-4, min_lr=0.0)

@@ -6,7 +6,7 @@ import pytest
 from o2a_jax.config import from_dict, to_dict
 from o2a_jax.experiment import CONFIGS_DIR, ExperimentConfig, load_experiment
 from o2a_jax.models.inputs import dummy_inputs
-from o2a_jax.train.config import ALWAYS_FROZEN_GROUPS
+from o2a_jax.run_config import ALWAYS_FROZEN_GROUPS
 from o2a_jax.train.state import build_model
 
 CONFIG_NAMES = sorted(p.stem for p in CONFIGS_DIR.glob("*.py") if p.stem != "__init__")

@@ -29,7 +29,7 @@ from o2a_jax.data.config import DataConfig
 from o2a_jax.experiment import ExperimentConfig
 from o2a_jax.models.config import ModelConfig, tiny
 from o2a_jax.models.structure import host_init
-from o2a_jax.train.config import TrainConfig
+from o2a_jax.run_config import TrainConfig
 from o2a_jax.train.setup import setup
 from o2a_jax.train.sharding import make_mesh
 from o2a_jax.train.state import initial_state

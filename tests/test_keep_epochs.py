@@ -14,8 +14,8 @@ from configs.sd15_official import get_config as sd15_official_config
 from configs.tiny import get_config
 from o2a_jax.checkpoint import Checkpointer, restore_variables
 from o2a_jax.config import ConfigError, apply_overrides
+from o2a_jax.run_config import TrainConfig
 from o2a_jax.train import loop as loop_module
-from o2a_jax.train.config import TrainConfig
 from o2a_jax.train.loop import train
 from o2a_jax.train.stop_signals import StopSignals
 

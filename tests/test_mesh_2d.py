@@ -24,8 +24,8 @@ from o2a_jax.checkpoint import Checkpointer
 from o2a_jax.config import ConfigError, apply_overrides, from_dict, to_dict
 from o2a_jax.experiment import ExperimentConfig
 from o2a_jax.models.inputs import model_inputs
+from o2a_jax.run_config import MESH_AXES, ParallelConfig, TrainConfig
 from o2a_jax.train import sharding
-from o2a_jax.train.config import MESH_AXES, ParallelConfig, TrainConfig
 from o2a_jax.train.loop import train
 from o2a_jax.train.losses import roc_loss_terms
 from o2a_jax.train.optim import make_optimizer

@@ -7,7 +7,7 @@ import optax
 import pytest
 from fake_model import FakeOne2Any
 
-from o2a_jax.train.config import TrainConfig
+from o2a_jax.run_config import TrainConfig
 from o2a_jax.train.optim import decay_mask, make_optimizer, official_schedule
 
 

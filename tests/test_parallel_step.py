@@ -21,8 +21,8 @@ from configs.tiny import get_config
 from o2a_jax.config import apply_overrides
 from o2a_jax.data.source_factory import open_source
 from o2a_jax.models.inputs import model_inputs
+from o2a_jax.run_config import TrainConfig
 from o2a_jax.train import sharding
-from o2a_jax.train.config import TrainConfig
 from o2a_jax.train.loop import TrainingDiverged, train
 from o2a_jax.train.losses import roc_loss_terms
 from o2a_jax.train.optim import make_optimizer

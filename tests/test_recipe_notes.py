@@ -7,7 +7,7 @@ import pytest
 
 from o2a_jax.config import ConfigError
 from o2a_jax.experiment import load_experiment
-from o2a_jax.train.config import TrainConfig
+from o2a_jax.run_config import TrainConfig
 
 
 def _sd15_train() -> TrainConfig:

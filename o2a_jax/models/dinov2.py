@@ -8,7 +8,7 @@ map; it is sampled bilinearly (grid_sample, align_corners=True) at the points
 (32 i / H_pad * 2 - 1, 32 j / W_pad * 2 - 1), i < H // 32, j < W // 32, giving the
 (B, H/32, W/32, 1024) map concatenated after the fused features. The ViT runs without
 gradients and its parameters are never trained (here: the always-frozen `dino` group of
-o2a_jax.train.config).
+o2a_jax.run_config).
 
 Module tree = the hub's DinoVisionTransformer (block_chunks=0): `cls_token`, `pos_embed`
 (root parameters), `patch_embed/proj` (14 x 14 stride-14 conv), `blocks_{i}` with `norm1`,

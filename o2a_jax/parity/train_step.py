@@ -55,8 +55,8 @@ from o2a_jax.models.config import ModelConfig, load_model_config
 from o2a_jax.models.inputs import model_inputs
 from o2a_jax.models.one2any import One2Any
 from o2a_jax.parity.torch_model import UNET
+from o2a_jax.run_config import TrainConfig
 from o2a_jax.train import sharding
-from o2a_jax.train.config import TrainConfig
 from o2a_jax.train.losses import roc_loss_terms
 from o2a_jax.train.optim import make_optimizer, official_schedule
 from o2a_jax.train.state import TrainState, abstract_params

@@ -1,6 +1,8 @@
-"""Training: config, state, step, sharding, optimizer, loss, metric writers and the loop.
+"""Training: state, step, sharding, optimizer, loss, metric writers and the loop.
 
-- `config`: TrainConfig and ParallelConfig (the experiment config is o2a_jax.experiment);
+Its configs, TrainConfig and ParallelConfig, are o2a_jax.run_config (below
+o2a_jax.experiment, so that reading a config imports nothing of this package).
+
 - `sharding`: the `data` x `fsdp` mesh, layouts, host -> global batches, the shard_map wrapper;
 - `state`: TrainState, its layout, fresh / restored / --init-from first states;
 - `step`: per-device gradients and the update, `make_train_step`;

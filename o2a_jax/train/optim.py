@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from o2a_jax.train.config import DEFAULT_FROZEN_GROUPS, TrainConfig
+from o2a_jax.run_config import DEFAULT_FROZEN_GROUPS, TrainConfig
 
 FROZEN_LABEL = "frozen"
 TRAIN_LABEL = "train"

@@ -38,7 +38,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-from o2a_jax.train.config import DATA_AXIS, FSDP_AXIS, MESH_AXES
+from o2a_jax.run_config import DATA_AXIS, FSDP_AXIS, MESH_AXES
 
 
 def make_mesh(devices: list | None = None, shape: Mapping[str, int] | None = None) -> Mesh:

@@ -20,8 +20,8 @@ import optax
 from jax.sharding import PartitionSpec as P
 
 from o2a_jax.models.inputs import model_inputs, query_options
+from o2a_jax.run_config import DEFAULT_FROZEN_GROUPS, TrainConfig
 from o2a_jax.train import sharding
-from o2a_jax.train.config import DEFAULT_FROZEN_GROUPS, TrainConfig
 from o2a_jax.train.losses import roc_loss_terms
 from o2a_jax.train.state import TrainState, state_shardings
 

@@ -31,8 +31,8 @@ from o2a_jax.data.loader import PairSource, loader_from_config
 from o2a_jax.data.source_factory import open_source
 from o2a_jax.experiment import ExperimentConfig
 from o2a_jax.models.inputs import model_inputs, query_options
+from o2a_jax.run_config import TrainConfig
 from o2a_jax.train import host_reads, sharding
-from o2a_jax.train.config import TrainConfig
 from o2a_jax.train.losses import roc_loss_terms
 from o2a_jax.train.step import normalized_loss
 

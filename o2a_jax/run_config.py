@@ -1,6 +1,6 @@
 """Typed training configuration: `TrainConfig` (optimisation, schedule, logging, checkpoints)
 and `ParallelConfig` (the device mesh); o2a_jax.experiment combines them with the model and
-data configs.
+data configs. Outside o2a_jax.train, which reads them: a config imports no training code.
 
 Frozen dataclasses built on o2a_jax.config (unknown keys and wrong types raise `ConfigError`
 naming the key). Steps count optimizer updates; one step consumes one global batch of
