@@ -20,6 +20,22 @@ class ConfigError(ValueError):
     """A configuration key, type or value is wrong; the message names the offending key."""
 
 
+FieldCheck = tuple[str, bool, str]
+"""(field name, whether its value passes, what was expected), e.g. ("steps", s >= 1, ">= 1")."""
+
+
+def check_fields(
+    obj: object, checks: typing.Iterable[FieldCheck], owner: str | None = None
+) -> None:
+    """Raise ConfigError at the first failed check of `obj`'s fields, in the one format
+    `<owner>.<field>: <value!r>, expected <expected>`; `owner` defaults to `obj`'s class name
+    (a subclass's own)."""
+    for name, ok, expected in checks:
+        if not ok:
+            where = owner or type(obj).__name__
+            raise ConfigError(f"{where}.{name}: {getattr(obj, name)!r}, expected {expected}")
+
+
 def _field_types(cls: type) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 

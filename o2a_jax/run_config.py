@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
-from o2a_jax.config import ConfigError
+from o2a_jax.config import ConfigError, check_fields
 
 
 @dataclass(frozen=True)
@@ -147,11 +147,7 @@ class TrainConfig:
             ("device_prefetch", self.device_prefetch >= 1, ">= 1"),
             ("recipe_device_batch", self.recipe_device_batch >= 0, ">= 0 (0 = no recipe)"),
         ]
-        for key, ok, want in checks:
-            if not ok:
-                raise ConfigError(
-                    f"config key 'train.{key}': {getattr(self, key)!r}, expected {want}"
-                )
+        check_fields(self, checks)
 
     def for_dataset(self, num_pairs: int) -> TrainConfig:
         """This config with the epoch-based length resolved for a source of `num_pairs`

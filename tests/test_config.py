@@ -5,7 +5,14 @@ import dataclasses
 
 import pytest
 
-from o2a_jax.config import ConfigError, add_override_flag, apply_overrides, from_dict, to_dict
+from o2a_jax.config import (
+    ConfigError,
+    add_override_flag,
+    apply_overrides,
+    check_fields,
+    from_dict,
+    to_dict,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,5 +112,39 @@ def test_epoch_based_length_resolves_as_the_official_train_py():
     assert TrainConfig(steps=50).for_dataset(10) == TrainConfig(steps=50)  # epochs = 0
     with pytest.raises(ConfigError, match="train.epochs"):
         TrainConfig(epochs=2, global_batch_size=96).for_dataset(95)
-    with pytest.raises(ConfigError, match="train.epochs"):
+    with pytest.raises(ConfigError, match="TrainConfig.epochs: -1, expected >= 0"):
         TrainConfig(epochs=-1)
+
+
+def test_field_checks_name_the_first_failing_field_its_value_and_what_was_expected():
+    checks = [("steps", True, ">= 1"), ("flag", False, "true"), ("steps", False, "not reached")]
+    with pytest.raises(ConfigError, match=r"^_Outer\.flag: False, expected true$"):
+        check_fields(_Outer(), checks)
+    with pytest.raises(ConfigError, match=r"^members\[2\]\.flag: False, expected true$"):
+        check_fields(_Outer(), checks, owner="members[2]")
+    check_fields(_Outer(), checks[:1])  # every check passes
+
+
+def test_configs_solver_and_protocols_report_a_bad_field_in_the_one_format():
+    from o2a_jax.data.config import AugmentConfig, DataConfig
+    from o2a_jax.data.record_settings import RecordSettings
+    from o2a_jax.data.synthetic.config import SyntheticConfig
+    from o2a_jax.eval.protocols import get_protocol
+    from o2a_jax.inference.solver import SolverSettings
+    from o2a_jax.run_config import TrainConfig
+
+    cases = [
+        (lambda: TrainConfig(steps=0), r"TrainConfig\.steps: 0, expected >= 1"),
+        (lambda: AugmentConfig(brightness=1.0), r"AugmentConfig\.brightness: 1\.0, expected in"),
+        (lambda: SyntheticConfig(num_pairs=0), r"SyntheticConfig\.num_pairs: 0, expected >= 1"),
+        (lambda: RecordSettings(crop_size=4), r"RecordSettings\.crop_size: 4, expected >= 8"),
+        (lambda: DataConfig(prefetch=-1), r"DataConfig\.prefetch: -1, expected >= 0"),
+        (lambda: SolverSettings(sample_size=2), r"SolverSettings\.sample_size: 2, expected >= 3"),
+        (
+            lambda: get_protocol("linemod", roc_rule="keep"),
+            r"EvalProtocol\.roc_rule: 'keep', expected 'clip' or 'drop'",
+        ),
+    ]
+    for build, message in cases:
+        with pytest.raises(ConfigError, match=f"^{message}"):
+            build()

@@ -82,10 +82,11 @@ def test_kept_epochs_outlive_max_to_keep_and_a_resume(tmp_path, monkeypatch):
 
 
 def test_keep_epochs_needs_the_epoch_length_and_entries_within_it():
-    with pytest.raises(ConfigError, match="'train.keep_epochs'.*train.epochs > 0"):
+    needs_epochs = r"TrainConfig.keep_epochs: \(1,\), expected .*\(train.epochs > 0\)"
+    with pytest.raises(ConfigError, match=needs_epochs):
         TrainConfig(keep_epochs=(1,))
     for bad in ((0,), (3,), (1, 3)):
-        with pytest.raises(ConfigError, match="'train.keep_epochs'"):
+        with pytest.raises(ConfigError, match="TrainConfig.keep_epochs: "):
             TrainConfig(epochs=2, keep_epochs=bad)
     assert TrainConfig(epochs=2, keep_epochs=(1, 2)).keep_epochs == (1, 2)
 

@@ -11,7 +11,7 @@ import os
 from dataclasses import dataclass, field
 from typing import Literal
 
-from o2a_jax.config import ConfigError
+from o2a_jax.config import ConfigError, FieldCheck, check_fields
 from o2a_jax.data.record import QUERY_INPUTS
 from o2a_jax.data.record_settings import RecordSettings
 from o2a_jax.data.synthetic.config import SyntheticConfig, check_symmetry_capacity
@@ -21,12 +21,6 @@ READER_NAMES = ("bop", "foundationpose", "real275")
 SOURCES = ("synthetic", "shards", *READER_NAMES)
 REFERENCE_POOLS = ("filtered", "all_views")
 """`random_in_scene` reference pools (o2a_jax.data.readers.bop)."""
-
-
-def _check(owner: str, checks: list[tuple[str, bool, str]], obj: object) -> None:
-    for name, ok, expected in checks:
-        if not ok:
-            raise ConfigError(f"{owner}.{name}: {getattr(obj, name)!r}, expected {expected}")
 
 
 @dataclass(frozen=True)
@@ -58,8 +52,8 @@ class AugmentConfig:
 
     def validate(self) -> None:
         """Raise ConfigError naming the first invalid field."""
-        _check(
-            "AugmentConfig",
+        check_fields(
+            self,
             [
                 ("brightness", 0.0 <= self.brightness < 1.0, "in [0, 1)"),
                 ("contrast", 0.0 <= self.contrast < 1.0, "in [0, 1)"),
@@ -71,7 +65,6 @@ class AugmentConfig:
                 ("crop_shift", 0.0 <= self.crop_shift <= 0.5, "in [0, 0.5]"),
                 ("crop_scale", 0.0 <= self.crop_scale < 1.0, "in [0, 1)"),
             ],
-            self,
         )
 
 
@@ -94,8 +87,8 @@ class SourceSelection:
     models_info: str = ""
 
 
-def _selection_checks(sel: SourceSelection) -> list[tuple[str, bool, str]]:
-    """The checks of the BOP-only selection keys (`_check` rows), for a config or a member."""
+def _selection_checks(sel: SourceSelection) -> list[FieldCheck]:
+    """The checks of the BOP-only selection keys, for a config or a member."""
     pool_ok = sel.reference_pool == "filtered" or (
         sel.source == "bop" and sel.pairing == "random_in_scene"
     )
@@ -136,7 +129,7 @@ def _check_members(key: str, members: tuple[SourceConfig, ...]) -> None:
             raise ConfigError(f"{where}.source: {member.source!r} is not one of {SOURCES}")
         if member.source != "synthetic" and not member.root:
             raise ConfigError(f"{where}.root: a dataset / shard folder for {member.source!r}")
-        _check(where, _selection_checks(member), member)
+        check_fields(member, _selection_checks(member), owner=where)
     labels = [m.label for m in members]
     if len(set(labels)) != len(labels):
         raise ConfigError(f"DataConfig.{key}: member names {labels} repeat; set 'name'")
@@ -205,8 +198,8 @@ class DataConfig(SourceSelection, RecordSettings):
     def validate(self) -> None:
         """Raise ConfigError naming the first invalid field."""
         RecordSettings.validate(self)
-        _check(
-            "DataConfig",
+        check_fields(
+            self,
             [
                 ("source", self.source in SOURCES, f"one of {SOURCES}"),
                 (
@@ -240,7 +233,6 @@ class DataConfig(SourceSelection, RecordSettings):
                 ("query_input", self.query_input in QUERY_INPUTS, f"one of {QUERY_INPUTS}"),
                 *_selection_checks(self),
             ],
-            self,
         )
         if self.query_input == "latents":
             kinds = {m.source for m in self.sources} or {self.source}

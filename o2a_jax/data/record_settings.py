@@ -12,7 +12,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Literal
 
-from o2a_jax.config import ConfigError
+from o2a_jax.config import check_fields
 from o2a_jax.data.crop import CROP_MODES
 from o2a_jax.data.record import MAX_SYMMETRIES
 from o2a_jax.geometry.roc import ROC_RULES
@@ -71,10 +71,7 @@ class RecordSettings:
                 f"one of {SYMMETRY_OVERFLOW_RULES}",
             ),
         ]
-        owner = type(self).__name__
-        for name, ok, expected in checks:
-            if not ok:
-                raise ConfigError(f"{owner}.{name}: {getattr(self, name)!r}, expected {expected}")
+        check_fields(self, checks)
 
     def record_settings(self) -> RecordSettings:
         """These settings alone (a plain RecordSettings, also from a subclass such as

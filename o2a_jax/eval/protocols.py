@@ -15,6 +15,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Literal
 
+from ..config import check_fields
 from ..data.record import MAX_SYMMETRIES
 from ..data.record_settings import RecordSettings
 
@@ -276,7 +277,7 @@ def get_protocol(name: str, **overrides) -> EvalProtocol:
     """The protocol called `name`, with optional field overrides (e.g. crop_ratio=1.2).
 
     Raises ValueError listing the known names for an unknown `name`, and naming the field for an
-    unknown override or an invalid value.
+    unknown override or an invalid value (ConfigError, `o2a_jax.config.check_fields`).
     """
     if name not in PROTOCOLS:
         raise ValueError(f"unknown dataset {name!r}; known datasets: {', '.join(PROTOCOLS)}")
@@ -286,10 +287,12 @@ def get_protocol(name: str, **overrides) -> EvalProtocol:
     if unknown:
         raise ValueError(f"protocol overrides: unknown field(s) {unknown}; known: {sorted(fields)}")
     protocol = dataclasses.replace(protocol, **overrides)
-    if not protocol.crop_ratio >= 1.0:
-        raise ValueError(f"crop_ratio: expected >= 1, got {protocol.crop_ratio}")
-    if protocol.crop_mode not in ("test", "train"):
-        raise ValueError(f"crop_mode: expected 'test' or 'train', got {protocol.crop_mode!r}")
-    if protocol.roc_rule not in ("clip", "drop"):
-        raise ValueError(f"roc_rule: expected 'clip' or 'drop', got {protocol.roc_rule!r}")
+    check_fields(
+        protocol,
+        [
+            ("crop_ratio", protocol.crop_ratio >= 1.0, ">= 1"),
+            ("crop_mode", protocol.crop_mode in ("test", "train"), "'test' or 'train'"),
+            ("roc_rule", protocol.roc_rule in ("clip", "drop"), "'clip' or 'drop'"),
+        ],
+    )
     return protocol

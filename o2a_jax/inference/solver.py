@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import jax
 
+from ..config import check_fields
 from ..geometry.ransac import (
     DEFAULT_RELATIVE_THRESHOLD,
     batched_ransac_umeyama,
@@ -40,14 +41,15 @@ class SolverSettings:
     min_points: int = 5
 
     def __post_init__(self) -> None:
-        if self.num_hypotheses < 1:
-            raise ValueError(f"num_hypotheses: expected >= 1, got {self.num_hypotheses}")
-        if self.sample_size < 3:
-            raise ValueError(f"sample_size: expected >= 3, got {self.sample_size}")
-        if not self.inlier_threshold > 0:
-            raise ValueError(f"inlier_threshold: expected > 0, got {self.inlier_threshold}")
-        if self.min_points < 3:
-            raise ValueError(f"min_points: expected >= 3, got {self.min_points}")
+        check_fields(
+            self,
+            [
+                ("num_hypotheses", self.num_hypotheses >= 1, ">= 1"),
+                ("sample_size", self.sample_size >= 3, ">= 3"),
+                ("inlier_threshold", self.inlier_threshold > 0, "> 0"),
+                ("min_points", self.min_points >= 3, ">= 3"),
+            ],
+        )
 
 
 @functools.cache

@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from o2a_jax.config import ConfigError
+from o2a_jax.config import ConfigError, check_fields
 from o2a_jax.data.record_settings import RecordSettings
 
 
@@ -90,11 +90,7 @@ class SyntheticConfig:
             ("min_visible_pixels", self.min_visible_pixels >= 1, ">= 1"),
             ("max_view_retries", self.max_view_retries >= 1, ">= 1"),
         ]
-        for name, ok, expected in checks:
-            if not ok:
-                raise ConfigError(
-                    f"SyntheticConfig.{name}: {getattr(self, name)!r}, expected {expected}"
-                )
+        check_fields(self, checks)
         bad = [i for i in self.heldout_ids if not 1 <= i <= self.num_objects]
         if bad:
             raise ConfigError(
