@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,6 +15,8 @@ from reference_paths import FIXTURE_DIR
 from o2a_jax.nn.attention import geglu, multi_head_attention
 from o2a_jax.nn.conv import Conv2d, ConvTranspose2d, Linear
 from o2a_jax.nn.embedding import sinusoidal_position_table, timestep_embedding
+from o2a_jax.nn.kernel_policy import ConvPolicy
+from o2a_jax.nn.layers import ConvPolicyModule, Layers
 from o2a_jax.nn.norm import BatchNorm, GroupNorm, LayerNorm
 from o2a_jax.nn.resize import upsample_bilinear, upsample_nearest
 
@@ -241,3 +245,34 @@ def test_upsample_bilinear_has_no_gather_and_its_gradient_no_scatter(factor):
     grad = jax.grad(lambda a: jnp.sum(upsample_bilinear(a, factor) ** 2))(jnp.asarray(x))
     want_grad = np.einsum("ph,qw,bpqc->bhwc", mh, mw, 2 * want)
     np.testing.assert_allclose(grad, want_grad, rtol=1e-5, atol=1e-5)
+
+
+def test_layer_factories_pass_the_modules_numerics_and_an_explicit_keyword_wins():
+    policy = ConvPolicy("xla")
+    L = Layers(jnp.bfloat16, jnp.float16, policy)
+    conv = L.conv(4, 3, padding=1, name="c")
+    assert (conv.features, conv.kernel_size, conv.padding, conv.name) == (4, 3, 1, "c")
+    assert (conv.dtype, conv.param_dtype, conv.conv_policy) == (jnp.bfloat16, jnp.float16, policy)
+    assert L.conv(3, 3, dtype=jnp.float32).dtype == jnp.float32  # a float32 head
+    for layer in (L.linear(8), L.conv_transpose(8, 2)):
+        assert (layer.dtype, layer.param_dtype) == (jnp.bfloat16, jnp.float16)
+    norms = (L.group_norm(2, 1e-6), L.layer_norm(1e-5), L.batch_norm(axis_name="data"))
+    assert all(n.param_dtype == jnp.float16 for n in norms)
+    assert L.numerics == {"dtype": jnp.bfloat16, "param_dtype": jnp.float16, "conv_policy": policy}
+
+
+def test_numerics_fields_are_keyword_only_and_reach_the_layers():
+    class Block(ConvPolicyModule):
+        features: int
+
+        @nn.compact
+        def __call__(self, x):
+            return self.layers.conv(self.features, 1, name="proj")(x)
+
+    block = Block(3, dtype=jnp.bfloat16, param_dtype=jnp.bfloat16)
+    variables = block.init(jax.random.key(0), jnp.ones((1, 2, 2, 4), jnp.bfloat16))
+    assert variables["params"]["proj"]["kernel"].dtype == jnp.bfloat16
+    assert block.layers == Layers(jnp.bfloat16, jnp.bfloat16, ConvPolicy())
+    keyword_only = {f.name for f in dataclasses.fields(Block) if f.kw_only}
+    assert {"dtype", "param_dtype", "conv_policy"} <= keyword_only
+    assert "features" not in keyword_only

@@ -32,9 +32,7 @@ import numpy as np
 
 from o2a_jax.models.config import ModelConfig
 from o2a_jax.nn.attention import multi_head_attention
-from o2a_jax.nn.conv import Conv2d, Linear
-from o2a_jax.nn.kernel_policy import ConvPolicy
-from o2a_jax.nn.norm import LayerNorm
+from o2a_jax.nn.layers import ConvPolicyModule, DtypeModule
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -134,102 +132,80 @@ class LayerScale(nn.Module):
         return x * scale.astype(x.dtype)
 
 
-class ViTAttention(nn.Module):
+class ViTAttention(DtypeModule):
     """Self-attention with a fused qkv Linear (channels [q | k | v], heads split as
     head * dim_head + d) and an output `proj`: (B, N, C) -> (B, N, C)."""
 
     num_heads: int
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
     attention_impl: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        L = self.layers
         c = x.shape[-1]
-        qkv = Linear(3 * c, name="qkv", **kw)(x).astype(self.dtype)
+        qkv = L.linear(3 * c, name="qkv")(x).astype(self.dtype)
         q, k, v = jnp.split(qkv, 3, axis=-1)
         a = multi_head_attention(q, k, v, self.num_heads, implementation=self.attention_impl)
-        return Linear(c, name="proj", **kw)(a.astype(x.dtype))
+        return L.linear(c, name="proj")(a.astype(x.dtype))
 
 
-class Mlp(nn.Module):
+class Mlp(DtypeModule):
     """fc1 -> exact GELU -> fc2."""
 
     hidden: int
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        h = jax.nn.gelu(Linear(self.hidden, name="fc1", **kw)(x), approximate=False)
-        return Linear(x.shape[-1], name="fc2", **kw)(h)
+        L = self.layers
+        h = jax.nn.gelu(L.linear(self.hidden, name="fc1")(x), approximate=False)
+        return L.linear(x.shape[-1], name="fc2")(h)
 
 
-class ViTBlock(nn.Module):
+class ViTBlock(DtypeModule):
     """x += ls1(attn(norm1(x))); x += ls2(mlp(norm2(x))) (drop path 0)."""
 
     num_heads: int
     mlp_ratio: int
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
     attention_impl: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        pdt = self.param_dtype
-        h = LayerNorm(_EPS, pdt, name="norm1")(x)
-        h = ViTAttention(self.num_heads, attention_impl=self.attention_impl, name="attn", **kw)(h)
+        L, pdt = self.layers, self.param_dtype
+        h = L.layer_norm(_EPS, name="norm1")(x)
+        h = ViTAttention(
+            self.num_heads, attention_impl=self.attention_impl, name="attn", **L.dtypes
+        )(h)
         x = x + LayerScale(pdt, name="ls1")(h)
-        h = Mlp(self.mlp_ratio * x.shape[-1], name="mlp", **kw)(
-            LayerNorm(_EPS, pdt, name="norm2")(x)
+        h = Mlp(self.mlp_ratio * x.shape[-1], name="mlp", **L.dtypes)(
+            L.layer_norm(_EPS, name="norm2")(x)
         )
         return x + LayerScale(pdt, name="ls2")(h)
 
 
-class PatchEmbed(nn.Module):
+class PatchEmbed(ConvPolicyModule):
     """p x p stride-p conv `proj`: (B, H, W, 3) -> (B, H/p, W/p, C)."""
 
     features: int
     patch: int
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        return Conv2d(
-            self.features,
-            self.patch,
-            stride=self.patch,
-            dtype=self.dtype,
-            param_dtype=self.param_dtype,
-            conv_policy=self.conv_policy,
-            name="proj",
-        )(x)
+        return self.layers.conv(self.features, self.patch, stride=self.patch, name="proj")(x)
 
 
-class DINOv2(nn.Module):
+class DINOv2(ConvPolicyModule):
     """The DINOv2 ViT: normalised image (B, H, W, 3), H and W multiples of the patch ->
     last block's LayerNormed patch tokens (B, H/p, W/p, dinov2_embed_dim), in x's dtype."""
 
     config: ModelConfig
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        cfg = self.config
+        cfg, L = self.config, self.layers
         c, g = cfg.dinov2_embed_dim, cfg.dinov2_pos_grid
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
         cls = self.param("cls_token", nn.initializers.zeros, (1, 1, c), self.param_dtype)
         pos = self.param("pos_embed", nn.initializers.zeros, (1, 1 + g * g, c), self.param_dtype)
-        patches = PatchEmbed(
-            c, cfg.dinov2_patch_size, conv_policy=self.conv_policy, name="patch_embed", **kw
-        )(x)
+        patches = PatchEmbed(c, cfg.dinov2_patch_size, name="patch_embed", **L.numerics)(x)
         b, h, w, _ = patches.shape
         tokens = jnp.concatenate(
             [jnp.broadcast_to(cls.astype(x.dtype), (b, 1, c)), patches.reshape(b, h * w, c)], 1
@@ -241,7 +217,7 @@ class DINOv2(nn.Module):
                 cfg.dinov2_mlp_ratio,
                 attention_impl=cfg.attention_implementation,
                 name=f"blocks_{i}",
-                **kw,
+                **L.dtypes,
             )(tokens)
-        tokens = LayerNorm(_EPS, self.param_dtype, name="norm")(tokens)
+        tokens = L.layer_norm(_EPS, name="norm")(tokens)
         return tokens[:, 1:].reshape(b, h, w, c)

@@ -12,68 +12,55 @@ convs trunc_normal(std 0.02) and the decoder's convs normal(std 0.001), biases z
 
 from __future__ import annotations
 
-from typing import Any
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from o2a_jax.models.config import ModelConfig
-from o2a_jax.nn.conv import Conv2d, ConvTranspose2d
 from o2a_jax.nn.init import DECODER_INIT, FUSION_INIT
-from o2a_jax.nn.kernel_policy import ConvPolicy
-from o2a_jax.nn.norm import BatchNorm, GroupNorm
+from o2a_jax.nn.layers import ConvPolicyModule
 from o2a_jax.nn.resize import upsample_bilinear, upsample_nearest
 
 # Official Decoder._get_deconv_cfg: kernel -> (padding, output_padding).
 DECONV_CFG = {4: (1, 0), 3: (1, 1), 2: (0, 0)}
 
 
-class Fusion(nn.Module):
+class Fusion(ConvPolicyModule):
     """OV9DEncoder layers: 4 UNet maps -> (fused (B, H/32, W/32, out_dim), concat)."""
 
     config: ModelConfig
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, feats: list[jax.Array]) -> tuple[jax.Array, jax.Array]:
-        cfg = self.config
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        conv = dict(kw, conv_policy=self.conv_policy, weight_init=FUSION_INIT)
+        cfg, L = self.config, self.layers
         p0, p1, _ = cfg.fusion_ldm_prior
         g, eps = cfg.fusion_groups, 1e-5
-        a = Conv2d(p0, 3, stride=2, padding=1, name="layer1_0", **conv)(feats[0])
-        a = nn.relu(GroupNorm(g, eps, name="layer1_1", param_dtype=self.param_dtype)(a))
-        a = Conv2d(p0, 3, stride=2, padding=1, name="layer1_3", **conv)(a)
-        b = Conv2d(p1, 3, stride=2, padding=1, name="layer2_0", **conv)(feats[1])
+        s2 = dict(stride=2, padding=1, weight_init=FUSION_INIT)
+        a = L.conv(p0, 3, name="layer1_0", **s2)(feats[0])
+        a = nn.relu(L.group_norm(g, eps, name="layer1_1")(a))
+        a = L.conv(p0, 3, name="layer1_3", **s2)(a)
+        b = L.conv(p1, 3, name="layer2_0", **s2)(feats[1])
         up = upsample_nearest(feats[3], 2)
         concat = jnp.concatenate([a, b, feats[2], up], axis=-1)
-        y = Conv2d(cfg.fusion_out_dim, 1, name="out_layer_0", **conv)(concat)
-        y = nn.relu(GroupNorm(g, eps, name="out_layer_1", param_dtype=self.param_dtype)(y))
+        y = L.conv(cfg.fusion_out_dim, 1, name="out_layer_0", weight_init=FUSION_INIT)(concat)
+        y = nn.relu(L.group_norm(g, eps, name="out_layer_1")(y))
         return y, concat
 
 
-class Decoder(nn.Module):
+class Decoder(ConvPolicyModule):
     """(B, h, w, out_dim) -> (B, 32h, 32w, embed_dim) (for 3 deconvs of stride 2)."""
 
     config: ModelConfig
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
-        cfg = self.config
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        conv = dict(kw, conv_policy=self.conv_policy, weight_init=DECODER_INIT)
-        bn = dict(param_dtype=self.param_dtype, axis_name=cfg.bn_axis_name)
+        cfg, L = self.config, self.layers
+        axis = cfg.bn_axis_name
         for i, (filters, k) in enumerate(
             zip(cfg.decoder_num_filters, cfg.decoder_deconv_kernels, strict=True)
         ):
             pad, out_pad = DECONV_CFG[k]
-            x = ConvTranspose2d(
+            x = L.conv_transpose(
                 filters,
                 k,
                 2,
@@ -82,41 +69,22 @@ class Decoder(nn.Module):
                 use_bias=False,
                 weight_init=DECODER_INIT,
                 name=f"deconv_layers_{3 * i}",
-                **kw,
             )(x)
-            x = nn.relu(BatchNorm(name=f"deconv_layers_{3 * i + 1}", **bn)(x, train=train))
-        x = Conv2d(cfg.embed_dim, 3, padding=1, name="conv_layers_0", **conv)(x)
-        x = nn.relu(BatchNorm(name="conv_layers_1", **bn)(x, train=train))
+            bn = L.batch_norm(name=f"deconv_layers_{3 * i + 1}", axis_name=axis)
+            x = nn.relu(bn(x, train=train))
+        x = L.conv(cfg.embed_dim, 3, padding=1, weight_init=DECODER_INIT, name="conv_layers_0")(x)
+        x = nn.relu(L.batch_norm(name="conv_layers_1", axis_name=axis)(x, train=train))
         return upsample_bilinear(upsample_bilinear(x, 2), 2)
 
 
-class ROCHead(nn.Module):
+class ROCHead(ConvPolicyModule):
     """last_layer_nocs: (B, H, W, embed_dim) -> (B, H, W, 3) float32, before the clip."""
 
     config: ModelConfig
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        cfg = self.config
-        h = Conv2d(
-            cfg.embed_dim,
-            3,
-            padding=1,
-            dtype=self.dtype,
-            conv_policy=self.conv_policy,
-            param_dtype=self.param_dtype,
-            name="layers_0",
-        )(x)
-        h = nn.relu(h)
-        return Conv2d(
-            3,
-            3,
-            padding=1,
-            dtype=jnp.float32,
-            param_dtype=self.param_dtype,
-            conv_policy=self.conv_policy,
-            name="layers_2",
-        )(h.astype(jnp.float32))
+        L = self.layers
+        h = nn.relu(L.conv(self.config.embed_dim, 3, padding=1, name="layers_0")(x))
+        last = L.conv(3, 3, padding=1, dtype=jnp.float32, name="layers_2")
+        return last(h.astype(jnp.float32))

@@ -22,6 +22,7 @@ from o2a_jax.models.ref_encoder import ReferenceEncoder
 from o2a_jax.models.unet import UNet
 from o2a_jax.models.vae_encoder import VAEEncoder
 from o2a_jax.nn.kernel_policy import ConvPolicy
+from o2a_jax.nn.layers import Layers
 
 IMAGE_MULTIPLE = 64
 
@@ -127,7 +128,7 @@ class One2Any(nn.Module):
         dt = self.dtype if self.dtype is not None else cfg.compute_dtype
         pdt = self.param_dtype if self.param_dtype is not None else cfg.storage_dtype
         policy = self.conv_policy if self.conv_policy is not None else cfg.conv_policy
-        kw = dict(dtype=dt, param_dtype=pdt, conv_policy=policy)
+        kw = Layers(dt, pdt, policy).numerics
         self.vae = VAEEncoder(cfg, **kw)
         self.unet = UNet(cfg, **kw)
         self.fusion = Fusion(cfg, **kw)

@@ -10,86 +10,65 @@ The positional table is a constant of the model (not a parameter; torch keeps it
 
 from __future__ import annotations
 
-from typing import Any
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from o2a_jax.models.config import ModelConfig
-from o2a_jax.nn.conv import Conv2d
 from o2a_jax.nn.embedding import sinusoidal_position_table
-from o2a_jax.nn.kernel_policy import ConvPolicy
-from o2a_jax.nn.norm import BatchNorm
+from o2a_jax.nn.layers import ConvPolicyModule
 
 # (kernel, stride, padding) of the three conv stages of the official cond_encoder.
 ROE_STAGES = ((7, 2, 3), (3, 4, 1), (3, 4, 1))
 
 
-class ConvBNReLU(nn.Module):
+class ConvBNReLU(ConvPolicyModule):
     """net_0 = Conv2d(k, s, p), net_1 = BatchNorm2d, then ReLU."""
 
     features: int
     kernel_size: int
     stride: int
     padding: int
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-    conv_policy: ConvPolicy = ConvPolicy()
     bn_axis_name: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        conv = dict(kw, conv_policy=self.conv_policy)
-        x = Conv2d(
-            self.features, self.kernel_size, self.stride, self.padding, name="net_0", **conv
-        )(x)
-        bn = BatchNorm(name="net_1", param_dtype=self.param_dtype, axis_name=self.bn_axis_name)
+        L = self.layers
+        x = L.conv(self.features, self.kernel_size, self.stride, self.padding, name="net_0")(x)
+        bn = L.batch_norm(name="net_1", axis_name=self.bn_axis_name)
         return nn.relu(bn(x, train=train))
 
 
-class BasicBlock(nn.Module):
+class BasicBlock(ConvPolicyModule):
     """ResNet BasicBlock with biased convs: relu(x + bn2(conv2(relu(bn1(conv1(x))))))."""
 
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-    conv_policy: ConvPolicy = ConvPolicy()
     bn_axis_name: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, *, train: bool) -> jax.Array:
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        conv = dict(kw, conv_policy=self.conv_policy)
+        L = self.layers
         c = x.shape[-1]
-        h = Conv2d(c, 3, padding=1, name="conv1", **conv)(x)
-        bn = dict(param_dtype=self.param_dtype, axis_name=self.bn_axis_name)
-        h = nn.relu(BatchNorm(name="bn1", **bn)(h, train=train))
-        h = Conv2d(c, 3, padding=1, name="conv2", **conv)(h)
-        h = BatchNorm(name="bn2", **bn)(h, train=train)
+        h = L.conv(c, 3, padding=1, name="conv1")(x)
+        h = nn.relu(L.batch_norm(name="bn1", axis_name=self.bn_axis_name)(h, train=train))
+        h = L.conv(c, 3, padding=1, name="conv2")(h)
+        h = L.batch_norm(name="bn2", axis_name=self.bn_axis_name)(h, train=train)
         return nn.relu(h + x)
 
 
-class ReferenceEncoder(nn.Module):
+class ReferenceEncoder(ConvPolicyModule):
     """TextAdapterDepth: (B, H, W, c_in) -> tokens (B, (H/32) * (W/32), text_dim)."""
 
     config: ModelConfig
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, ref_cond: jax.Array, *, train: bool) -> jax.Array:
         cfg = self.config
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        conv = dict(kw, conv_policy=self.conv_policy)
+        conv = dict(self.layers.numerics, bn_axis_name=cfg.bn_axis_name)
         widths = (cfg.roe_hidden_channels, cfg.roe_hidden_channels, cfg.roe_text_dim)
         x = ref_cond
         for i, (width, (k, s, p)) in enumerate(zip(widths, ROE_STAGES, strict=True)):
-            x = ConvBNReLU(
-                width, k, s, p, name=f"cond_encoder_{i}", bn_axis_name=cfg.bn_axis_name, **conv
-            )(x, train=train)
-        x = BasicBlock(name="cond_encoder_3", bn_axis_name=cfg.bn_axis_name, **conv)(x, train=train)
+            x = ConvBNReLU(width, k, s, p, name=f"cond_encoder_{i}", **conv)(x, train=train)
+        x = BasicBlock(name="cond_encoder_3", **conv)(x, train=train)
         b, h, w, c = x.shape
         n = h * w
         if n > cfg.roe_pos_max_len:

@@ -13,181 +13,145 @@ dim_head^-0.5; downsample = 3x3 stride-2 conv with padding 1; upsample = nearest
 
 from __future__ import annotations
 
-from typing import Any
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
 from o2a_jax.models.config import ModelConfig
 from o2a_jax.nn.attention import geglu, multi_head_attention
-from o2a_jax.nn.conv import Conv2d, Linear
 from o2a_jax.nn.embedding import timestep_embedding
-from o2a_jax.nn.kernel_policy import ConvPolicy
-from o2a_jax.nn.norm import GroupNorm, LayerNorm
+from o2a_jax.nn.layers import ConvPolicyModule, DtypeModule
 from o2a_jax.nn.resize import upsample_nearest
 
 # Output blocks whose outputs One2Any's register_hier_output collects (plus the last one).
 HIER_OUTPUT_BLOCKS = (1, 4, 7)
 
 
-class ResBlock(nn.Module):
+class ResBlock(ConvPolicyModule):
     """ldm ResBlock (use_scale_shift_norm=False, dropout 0): (B,H,W,C), emb (B,E) -> (B,H,W,out)."""
 
     out_channels: int
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, x: jax.Array, emb: jax.Array) -> jax.Array:
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        conv = dict(kw, conv_policy=self.conv_policy)
-        h = nn.silu(GroupNorm(32, 1e-5, name="in_layers_0", param_dtype=self.param_dtype)(x))
-        h = Conv2d(self.out_channels, 3, padding=1, name="in_layers_2", **conv)(h)
-        e = Linear(self.out_channels, name="emb_layers_1", **kw)(nn.silu(emb))
+        L = self.layers
+        h = nn.silu(L.group_norm(32, 1e-5, name="in_layers_0")(x))
+        h = L.conv(self.out_channels, 3, padding=1, name="in_layers_2")(h)
+        e = L.linear(self.out_channels, name="emb_layers_1")(nn.silu(emb))
         h = h + e[:, None, None, :].astype(h.dtype)
-        h = nn.silu(GroupNorm(32, 1e-5, name="out_layers_0", param_dtype=self.param_dtype)(h))
-        h = Conv2d(self.out_channels, 3, padding=1, name="out_layers_3", **conv)(h)
+        h = nn.silu(L.group_norm(32, 1e-5, name="out_layers_0")(h))
+        h = L.conv(self.out_channels, 3, padding=1, name="out_layers_3")(h)
         if x.shape[-1] != self.out_channels:
-            x = Conv2d(self.out_channels, 1, name="skip_connection", **conv)(x)
+            x = L.conv(self.out_channels, 1, name="skip_connection")(x)
         return x + h
 
 
-class CrossAttention(nn.Module):
+class CrossAttention(DtypeModule):
     """ldm CrossAttention: q from x (B,T,C), k/v from context (B,S,Cc); no q/k/v bias."""
 
     num_heads: int
     dim_head: int
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
     attention_impl: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, context: jax.Array | None = None) -> jax.Array:
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        L = self.layers
         inner = self.num_heads * self.dim_head
         context = x if context is None else context
-        q = Linear(inner, use_bias=False, name="to_q", **kw)(x)
-        k = Linear(inner, use_bias=False, name="to_k", **kw)(context)
-        v = Linear(inner, use_bias=False, name="to_v", **kw)(context)
+        q = L.linear(inner, use_bias=False, name="to_q")(x)
+        k = L.linear(inner, use_bias=False, name="to_k")(context)
+        v = L.linear(inner, use_bias=False, name="to_v")(context)
         q, k, v = (t.astype(self.dtype) for t in (q, k, v))
         a = multi_head_attention(q, k, v, self.num_heads, implementation=self.attention_impl)
         # the attention output re-enters the activation dtype (x's) before its projection
-        return Linear(x.shape[-1], name="to_out_0", **kw)(a.astype(x.dtype))
+        return L.linear(x.shape[-1], name="to_out_0")(a.astype(x.dtype))
 
 
-class GEGLU(nn.Module):
+class GEGLU(DtypeModule):
     """proj to 2 * inner, split [value, gate], value * gelu(gate)."""
 
     inner: int
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        proj = Linear(2 * self.inner, dtype=self.dtype, param_dtype=self.param_dtype, name="proj")
-        return geglu(proj(x))
+        return geglu(self.layers.linear(2 * self.inner, name="proj")(x))
 
 
-class FeedForward(nn.Module):
+class FeedForward(DtypeModule):
     """ldm FeedForward(glu=True, mult=4): net_0 = GEGLU, net_2 = Linear(inner, dim)."""
 
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        L = self.layers
         dim = x.shape[-1]
-        h = GEGLU(4 * dim, name="net_0", **kw)(x)
-        return Linear(dim, name="net_2", **kw)(h)
+        h = GEGLU(4 * dim, name="net_0", **L.dtypes)(x)
+        return L.linear(dim, name="net_2")(h)
 
 
-class BasicTransformerBlock(nn.Module):
+class BasicTransformerBlock(DtypeModule):
     """x += attn1(norm1(x)); x += attn2(norm2(x), context); x += ff(norm3(x))."""
 
     num_heads: int
     dim_head: int
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
     attention_impl: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, context: jax.Array) -> jax.Array:
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        attn = dict(attention_impl=self.attention_impl, **kw)
+        L = self.layers
+        attn = dict(attention_impl=self.attention_impl, **L.dtypes)
         x = x + CrossAttention(self.num_heads, self.dim_head, name="attn1", **attn)(
-            LayerNorm(1e-5, name="norm1", param_dtype=self.param_dtype)(x)
+            L.layer_norm(1e-5, name="norm1")(x)
         )
         x = x + CrossAttention(self.num_heads, self.dim_head, name="attn2", **attn)(
-            LayerNorm(1e-5, name="norm2", param_dtype=self.param_dtype)(x), context
+            L.layer_norm(1e-5, name="norm2")(x), context
         )
-        return x + FeedForward(name="ff", **kw)(
-            LayerNorm(1e-5, name="norm3", param_dtype=self.param_dtype)(x)
-        )
+        return x + FeedForward(name="ff", **L.dtypes)(L.layer_norm(1e-5, name="norm3")(x))
 
 
-class SpatialTransformer(nn.Module):
+class SpatialTransformer(ConvPolicyModule):
     """ldm SpatialTransformer (conv proj_in/proj_out): (B,H,W,C), context (B,S,Cc) -> (B,H,W,C)."""
 
     num_heads: int
     dim_head: int
     depth: int = 1
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-    conv_policy: ConvPolicy = ConvPolicy()
     attention_impl: str | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, context: jax.Array) -> jax.Array:
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        conv = dict(kw, conv_policy=self.conv_policy)
+        L = self.layers
         b, h, w, c = x.shape
         inner = self.num_heads * self.dim_head
-        y = GroupNorm(32, 1e-6, name="norm", param_dtype=self.param_dtype)(x)
-        y = Conv2d(inner, 1, name="proj_in", **conv)(y).reshape(b, h * w, inner)
+        y = L.group_norm(32, 1e-6, name="norm")(x)
+        y = L.conv(inner, 1, name="proj_in")(y).reshape(b, h * w, inner)
         for k in range(self.depth):
             y = BasicTransformerBlock(
                 self.num_heads,
                 self.dim_head,
                 attention_impl=self.attention_impl,
                 name=f"transformer_blocks_{k}",
-                **kw,
+                **L.dtypes,
             )(y, context)
-        y = Conv2d(c, 1, name="proj_out", **conv)(y.reshape(b, h, w, inner))
+        y = L.conv(c, 1, name="proj_out")(y.reshape(b, h, w, inner))
         return y + x
 
 
-class Downsample(nn.Module):
+class Downsample(ConvPolicyModule):
     """3x3 stride-2 conv with padding 1 (torch child `op`): H -> ceil(H / 2)."""
 
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-    conv_policy: ConvPolicy = ConvPolicy()
-
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        conv = dict(kw, conv_policy=self.conv_policy)
-        return Conv2d(x.shape[-1], 3, stride=2, padding=1, name="op", **conv)(x)
+        return self.layers.conv(x.shape[-1], 3, stride=2, padding=1, name="op")(x)
 
 
-class Upsample(nn.Module):
+class Upsample(ConvPolicyModule):
     """Nearest x2, then 3x3 conv with padding 1 (torch child `conv`)."""
 
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-    conv_policy: ConvPolicy = ConvPolicy()
-
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        conv = dict(kw, conv_policy=self.conv_policy)
-        return Conv2d(x.shape[-1], 3, padding=1, name="conv", **conv)(upsample_nearest(x, 2))
+        return self.layers.conv(x.shape[-1], 3, padding=1, name="conv")(upsample_nearest(x, 2))
 
 
-class UNet(nn.Module):
+class UNet(ConvPolicyModule):
     """UNet with register_hier_output: latents (B,h,w,4), context (B,N,C) -> 4 feature maps.
 
     Returns [out(block 11), out(block 7), out(block 4), out(block 1)] (the UNetWrapper's reversed
@@ -197,15 +161,11 @@ class UNet(nn.Module):
     """
 
     config: ModelConfig
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-    conv_policy: ConvPolicy = ConvPolicy()
 
     @nn.compact
     def __call__(self, x: jax.Array, context: jax.Array) -> list[jax.Array]:
-        cfg = self.config
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        conv = dict(kw, conv_policy=self.conv_policy)
+        cfg, L = self.config, self.layers
+        conv = L.numerics
         impl = cfg.attention_implementation
         res_cls = nn.remat(ResBlock) if cfg.remat else ResBlock
         st_cls = nn.remat(SpatialTransformer) if cfg.remat else SpatialTransformer
@@ -219,10 +179,10 @@ class UNet(nn.Module):
         mc = cfg.unet_model_channels
         t = jnp.full((x.shape[0],), cfg.timestep, jnp.float32)
         emb = timestep_embedding(t, mc)
-        emb = Linear(cfg.unet_time_embed_dim, name="time_embed_0", **kw)(emb)
-        emb = Linear(cfg.unet_time_embed_dim, name="time_embed_2", **kw)(nn.silu(emb))
+        emb = L.linear(cfg.unet_time_embed_dim, name="time_embed_0")(emb)
+        emb = L.linear(cfg.unet_time_embed_dim, name="time_embed_2")(nn.silu(emb))
 
-        h = Conv2d(mc, 3, padding=1, name="input_blocks_0_0", **conv)(x)
+        h = L.conv(mc, 3, padding=1, name="input_blocks_0_0")(x)
         skips = [h]
         ds, block = 1, 1
         levels = cfg.unet_level_channels

@@ -30,6 +30,7 @@ the input activation (so activations stay in the dtype the model keeps them in,
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any
 
@@ -335,7 +336,28 @@ def _kernel(module: nn.Module, shape: tuple[int, ...], fan_in: int) -> tuple[jax
     return kernel, True
 
 
-class Conv2d(nn.Module):
+class _Weighted(nn.Module):
+    """A layer with a kernel and an optional bias: its keyword-only fields (compute `dtype`,
+    storage `param_dtype`, the kernel / bias distribution, default torch's)."""
+
+    _: dataclasses.KW_ONLY
+    use_bias: bool = True
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+    weight_init: WeightInit = WeightInit()
+
+
+def _with_bias(module: _Weighted, y: jax.Array, fan_in: int) -> jax.Array:
+    """`y` plus `module`'s "bias" (features,) parameter (drawn by its `weight_init`), added in
+    float32, when `module.use_bias`; else `y`."""
+    if not module.use_bias:
+        return y
+    init = module.weight_init.bias(fan_in)
+    bias = module.param("bias", init, (module.features,), module.param_dtype)
+    return y + bias.astype(jnp.float32)
+
+
+class Conv2d(_Weighted):
     """torch.nn.Conv2d on NHWC input: (B, H, W, Cin) -> (B, H', W', features).
 
     `padding` is an int (zero pad on every side, as torch's `padding=`) or explicit
@@ -347,11 +369,7 @@ class Conv2d(nn.Module):
     kernel_size: int
     stride: int = 1
     padding: Padding = 0
-    use_bias: bool = True
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
     conv_policy: ConvPolicy = ConvPolicy()
-    weight_init: WeightInit = WeightInit()  # kernel / bias distribution (default torch's)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -368,15 +386,10 @@ class Conv2d(nn.Module):
             layout,
             self.conv_policy,
         )
-        if self.use_bias:
-            bias = self.param(
-                "bias", self.weight_init.bias(fan_in), (self.features,), self.param_dtype
-            )
-            y = y + bias.astype(jnp.float32)
-        return y.astype(x.dtype)
+        return _with_bias(self, y, fan_in).astype(x.dtype)
 
 
-class ConvTranspose2d(nn.Module):
+class ConvTranspose2d(_Weighted):
     """torch.nn.ConvTranspose2d on NHWC input.
 
     Output side = (side - 1) * stride - 2 * padding + kernel_size + output_padding, as in torch.
@@ -387,10 +400,6 @@ class ConvTranspose2d(nn.Module):
     stride: int = 1
     padding: int = 0
     output_padding: int = 0
-    use_bias: bool = True
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-    weight_init: WeightInit = WeightInit()  # kernel / bias distribution (default torch's)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -411,22 +420,13 @@ class ConvTranspose2d(nn.Module):
             dimension_numbers=_DIMS,
             transpose_kernel=True,
         )
-        if self.use_bias:
-            bias = self.param(
-                "bias", self.weight_init.bias(fan_in), (self.features,), self.param_dtype
-            )
-            y = y + bias.astype(jnp.float32)
-        return y.astype(x.dtype)
+        return _with_bias(self, y, fan_in).astype(x.dtype)
 
 
-class Linear(nn.Module):
+class Linear(_Weighted):
     """torch.nn.Linear on the last axis: (..., in) -> (..., features); kernel (in, features)."""
 
     features: int
-    use_bias: bool = True
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-    weight_init: WeightInit = WeightInit()  # kernel / bias distribution (default torch's)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -438,9 +438,4 @@ class Linear(nn.Module):
             (((x.ndim - 1,), (1 if out_major else 0,)), ((), ())),
             preferred_element_type=jnp.float32,
         )
-        if self.use_bias:
-            bias = self.param(
-                "bias", self.weight_init.bias(fan_in), (self.features,), self.param_dtype
-            )
-            y = y + bias.astype(jnp.float32)
-        return y.astype(x.dtype)
+        return _with_bias(self, y, fan_in).astype(x.dtype)
