@@ -237,77 +237,77 @@ class ModelConfig:
     @classmethod
     def from_official(cls, config: dict[str, Any], **overrides: Any) -> ModelConfig:
         """Build from official hyperparameter names (a fixture config.json, or the same keys
-        under `model.params` as in ldm yaml files). Missing sections keep the sd15 defaults."""
+        under `model.params` as in ldm yaml files; `OFFICIAL_NAMES`). Missing sections keep
+        the sd15 defaults."""
         if "model" in config and "params" in config["model"]:
             config = {**config, **config["model"]["params"]}
-        out: dict[str, Any] = {}
-        first = config.get("first_stage_config", {})
-        first = first.get("params", first)
-        dd = first.get("ddconfig", {})
-        for src, dst in (
-            ("in_channels", "vae_in_channels"),
-            ("ch", "vae_ch"),
-            ("ch_mult", "vae_ch_mult"),
-            ("num_res_blocks", "vae_num_res_blocks"),
-            ("attn_resolutions", "vae_attn_resolutions"),
-            ("resolution", "vae_resolution"),
-            ("z_channels", "vae_z_channels"),
-            ("double_z", "vae_double_z"),
-        ):
-            if src in dd:
-                out[dst] = dd[src]
-        if "embed_dim" in first:
-            out["vae_embed_dim"] = first["embed_dim"]
-        unet_section = config.get("unet_config", {})
-        unet = unet_section.get("params", {})
-        for src in (
-            "in_channels",
-            "model_channels",
-            "channel_mult",
-            "num_res_blocks",
-            "attention_resolutions",
-            "num_heads",
-            "num_head_channels",
-            "transformer_depth",
-            "context_dim",
-            "legacy",
-        ):
-            if src in unet:
-                out["unet_" + src] = unet[src]
-        if "timestep" in unet_section:
-            out["timestep"] = unet_section["timestep"]
-        ta = config.get("text_adapter", {})
-        for src, dst in (
-            ("c_in", "roe_in_channels"),
-            ("hidden_channels", "roe_hidden_channels"),
-            ("text_dim", "roe_text_dim"),
-        ):
-            if src in ta:
-                out[dst] = ta[src]
-        if "max_len" in ta.get("pos_embed", {}):
-            out["roe_pos_max_len"] = ta["pos_embed"]["max_len"]
-        ov = config.get("ov9d_encoder", {})
-        for src, dst in (
-            ("ldm_prior", "fusion_ldm_prior"),
-            ("out_dim", "fusion_out_dim"),
-            ("groupnorm_groups", "fusion_groups"),
-        ):
-            if src in ov:
-                out[dst] = ov[src]
-        if "embed_dim" in config.get("one2any", {}):
-            out["embed_dim"] = config["one2any"]["embed_dim"]
-        dec = config.get("decoder", {})
-        for src, dst in (
-            ("num_deconv", "decoder_num_deconv"),
-            ("num_filters", "decoder_num_filters"),
-            ("deconv_kernels", "decoder_deconv_kernels"),
-        ):
-            if src in dec:
-                out[dst] = dec[src]
+        sections = _official_sections(config)
+        out: dict[str, Any] = {
+            name: sections[section][key]
+            for section, names in OFFICIAL_NAMES.items()
+            for key, name in names.items()
+            if key in sections[section]
+        }
         if config.get("dino"):  # the official --dino flag
             out["query_features"] = "vae+dinov2"
         out.update(overrides)
         return from_dict(cls, out)
+
+
+def _official_sections(config: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """The sections of an official config that `OFFICIAL_NAMES` reads ({} when missing)."""
+    first = config.get("first_stage_config", {})
+    first = first.get("params", first)
+    unet = config.get("unet_config", {})
+    adapter = config.get("text_adapter", {})
+    return {
+        "first_stage_config": first,
+        "first_stage_config.ddconfig": first.get("ddconfig", {}),
+        "unet_config": unet,
+        "unet_config.params": unet.get("params", {}),
+        "text_adapter": adapter,
+        "text_adapter.pos_embed": adapter.get("pos_embed", {}),
+        **{name: config.get(name, {}) for name in ("ov9d_encoder", "one2any", "decoder")},
+    }
+
+
+_UNET_NAMES = (
+    "in_channels", "model_channels", "channel_mult", "num_res_blocks", "attention_resolutions",
+    "num_heads", "num_head_channels", "transformer_depth", "context_dim", "legacy",
+)  # fmt: skip
+OFFICIAL_NAMES: dict[str, dict[str, str]] = {
+    "first_stage_config.ddconfig": {
+        "in_channels": "vae_in_channels",
+        "ch": "vae_ch",
+        "ch_mult": "vae_ch_mult",
+        "num_res_blocks": "vae_num_res_blocks",
+        "attn_resolutions": "vae_attn_resolutions",
+        "resolution": "vae_resolution",
+        "z_channels": "vae_z_channels",
+        "double_z": "vae_double_z",
+    },
+    "first_stage_config": {"embed_dim": "vae_embed_dim"},
+    "unet_config.params": {name: "unet_" + name for name in _UNET_NAMES},
+    "unet_config": {"timestep": "timestep"},
+    "text_adapter": {
+        "c_in": "roe_in_channels",
+        "hidden_channels": "roe_hidden_channels",
+        "text_dim": "roe_text_dim",
+    },
+    "text_adapter.pos_embed": {"max_len": "roe_pos_max_len"},
+    "ov9d_encoder": {
+        "ldm_prior": "fusion_ldm_prior",
+        "out_dim": "fusion_out_dim",
+        "groupnorm_groups": "fusion_groups",
+    },
+    "one2any": {"embed_dim": "embed_dim"},
+    "decoder": {
+        "num_deconv": "decoder_num_deconv",
+        "num_filters": "decoder_num_filters",
+        "deconv_kernels": "decoder_deconv_kernels",
+    },
+}
+"""{official section (dotted: nested): {official key: ModelConfig field}} (`from_official`)."""
 
 
 def sd15(**overrides: Any) -> ModelConfig:
