@@ -52,5 +52,5 @@ def test_global_loss_normalisation_leaves_only_the_batchnorm_note():
 
 def test_no_recipe_no_notes_and_negative_is_refused():
     assert TrainConfig(global_batch_size=8).recipe_notes(2) == []
-    with pytest.raises(ConfigError, match="train.recipe_device_batch"):
+    with pytest.raises(ConfigError, match="TrainConfig.recipe_device_batch: -1, expected >= 0"):
         TrainConfig(recipe_device_batch=-1)
