@@ -171,6 +171,24 @@ def _rename(key: str, table: Iterable[tuple[str, str]]) -> str | None:
     return None
 
 
+def _rename_all(
+    state_dict: Mapping[str, np.ndarray], table: Sequence[tuple[str, str]], what: str
+) -> StateDict:
+    """`state_dict` with every key renamed by `table` (in order); keys no prefix of `table`
+    maps raise `LayoutError(what)` listing all of them."""
+    out: StateDict = {}
+    unknown = []
+    for key, value in state_dict.items():
+        new = _rename(key, table)
+        if new is None:
+            unknown.append(key)
+        else:
+            out[new] = value
+    if unknown:
+        raise LayoutError(what, unknown=unknown)
+    return out
+
+
 def compvis_to_one2any(
     state_dict: Mapping[str, np.ndarray], *, ignore_prefixes: Sequence[str] = ()
 ) -> StateDict:
@@ -180,19 +198,12 @@ def compvis_to_one2any(
     under a mapped prefix raises `LayoutError` listing all of them. Arrays are not copied.
     """
     ignored = COMPVIS_IGNORED_PREFIXES + tuple(ignore_prefixes)
-    out: StateDict = {}
-    unknown = []
-    for key, value in state_dict.items():
-        if key in COMPVIS_IGNORED_KEYS or key.startswith(ignored):
-            continue
-        new = _rename(key, COMPVIS_TO_ONE2ANY)
-        if new is None:
-            unknown.append(key)
-        else:
-            out[new] = value
-    if unknown:
-        raise LayoutError("CompVis -> One2Any", unknown=unknown)
-    return out
+    kept = {
+        k: v
+        for k, v in state_dict.items()
+        if not (k in COMPVIS_IGNORED_KEYS or k.startswith(ignored))
+    }
+    return _rename_all(kept, COMPVIS_TO_ONE2ANY, "CompVis -> One2Any")
 
 
 def one2any_to_compvis(state_dict: Mapping[str, np.ndarray]) -> StateDict:
@@ -201,17 +212,7 @@ def one2any_to_compvis(state_dict: Mapping[str, np.ndarray]) -> StateDict:
     Select the SD part first with `select_sd_keys` when starting from a whole One2Any state dict.
     """
     inverse = [(dst, src) for src, dst in COMPVIS_TO_ONE2ANY]
-    out: StateDict = {}
-    unknown = []
-    for key, value in state_dict.items():
-        new = _rename(key, inverse)
-        if new is None:
-            unknown.append(key)
-        else:
-            out[new] = value
-    if unknown:
-        raise LayoutError("One2Any -> CompVis (only VAE/UNet keys map)", unknown=unknown)
-    return out
+    return _rename_all(state_dict, inverse, "One2Any -> CompVis (only VAE/UNet keys map)")
 
 
 def select_sd_keys(state_dict: Mapping[str, np.ndarray]) -> StateDict:
