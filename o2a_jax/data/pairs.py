@@ -45,7 +45,7 @@ from o2a_jax.geometry.roc import (
 from o2a_jax.geometry.symmetry import symmetry_transforms
 
 from . import skips
-from .crop import CropJitter, bbox_window, mask_bbox
+from .crop import CropJitter, CropWindow, bbox_window, mask_bbox
 from .record import unit_rgb, validate_pair_record
 from .record_settings import RECORD_SETTING_NAMES, RecordSettings
 from .skips import SampleSkipped
@@ -294,6 +294,30 @@ def _crop_windows(ref_view, query_view, ref, query, s, ref_jitter, query_jitter)
     return ref_win, q_win
 
 
+def _side_fields(
+    side: str,
+    window: CropWindow,
+    view: View,
+    mask: np.ndarray,
+    points: np.ndarray,
+    roc: np.ndarray,
+    origin: tuple[int, int],
+) -> dict[str, np.ndarray]:
+    """The `<side>_*` crop fields of a pair record (`record.PAIR_FIELDS`): the view's RGB, the
+    side's mask, points and ROC maps (full-image arrays whose pixel (0, 0) is at `origin`) cut
+    by `window`, the crop and full intrinsics and the view's pose, float32."""
+    f32 = np.float32
+    return {
+        f"{side}_rgb": unit_rgb(window.apply(view.rgb)),
+        f"{side}_mask": window.apply(mask, origin),
+        f"{side}_points": window.apply(points, origin),
+        f"{side}_roc": window.apply(roc, origin),
+        f"{side}_K": window.intrinsics(view.K).astype(f32),
+        f"{side}_K_full": np.asarray(view.K, f32),
+        f"{side}_pose": np.asarray(view.pose, f32),
+    }
+
+
 def make_pair_record(
     ref_view: View,
     query_view: View,
@@ -332,20 +356,8 @@ def make_pair_record(
     f32 = np.float32
     r, q = ref.pixels, query.pixels
     record = {
-        "ref_rgb": unit_rgb(ref_win.apply(ref_view.rgb)),
-        "ref_mask": ref_win.apply(r.valid, r.origin),
-        "ref_points": ref_win.apply(r.points, r.origin),
-        "ref_roc": ref_win.apply(ref.roc, r.origin),
-        "ref_K": ref_win.intrinsics(ref_view.K).astype(f32),
-        "ref_K_full": np.asarray(ref_view.K, f32),
-        "ref_pose": np.asarray(ref_view.pose, f32),
-        "query_rgb": unit_rgb(q_win.apply(query_view.rgb)),
-        "query_mask": q_win.apply(query.mask, q.origin),
-        "query_points": q_win.apply(query.points, q.origin),
-        "query_roc": q_win.apply(query.roc, q.origin),
-        "query_K": q_win.intrinsics(query_view.K).astype(f32),
-        "query_K_full": np.asarray(query_view.K, f32),
-        "query_pose": np.asarray(query_view.pose, f32),
+        **_side_fields("ref", ref_win, ref_view, r.valid, r.points, ref.roc, r.origin),
+        **_side_fields("query", q_win, query_view, query.mask, query.points, query.roc, q.origin),
         "roc_scale": np.asarray(ref.scale, f32),
         "rel_pose": np.asarray(rel, f32),
         "sym_transforms": syms.astype(f32),
