@@ -14,8 +14,8 @@ from configs.sd15_official import get_config as sd15_official_config
 from configs.tiny import get_config
 from o2a_jax.checkpoint import Checkpointer, restore_variables
 from o2a_jax.config import ConfigError, apply_overrides
+from o2a_jax.run_config import TrainConfig
 from o2a_jax.train import loop as loop_module
-from o2a_jax.train.config import TrainConfig
 from o2a_jax.train.loop import train
 from o2a_jax.train.stop_signals import StopSignals
 
@@ -82,10 +82,11 @@ def test_kept_epochs_outlive_max_to_keep_and_a_resume(tmp_path, monkeypatch):
 
 
 def test_keep_epochs_needs_the_epoch_length_and_entries_within_it():
-    with pytest.raises(ConfigError, match="'train.keep_epochs'.*train.epochs > 0"):
+    needs_epochs = r"TrainConfig.keep_epochs: \(1,\), expected .*\(train.epochs > 0\)"
+    with pytest.raises(ConfigError, match=needs_epochs):
         TrainConfig(keep_epochs=(1,))
     for bad in ((0,), (3,), (1, 3)):
-        with pytest.raises(ConfigError, match="'train.keep_epochs'"):
+        with pytest.raises(ConfigError, match="TrainConfig.keep_epochs: "):
             TrainConfig(epochs=2, keep_epochs=bad)
     assert TrainConfig(epochs=2, keep_epochs=(1, 2)).keep_epochs == (1, 2)
 

@@ -49,14 +49,14 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from o2a_jax.cli.common import EXIT_MISMATCH, EXIT_OK, bad_input, setup_logging
+from o2a_jax.command import EXIT_MISMATCH, EXIT_OK, bad_input, setup_logging
 from o2a_jax.convert.torch_layout import flax_to_torch_state_dict, torch_state_dict_to_flax
 from o2a_jax.models.config import ModelConfig, load_model_config
 from o2a_jax.models.inputs import model_inputs
 from o2a_jax.models.one2any import One2Any
 from o2a_jax.parity.torch_model import UNET
+from o2a_jax.run_config import TrainConfig
 from o2a_jax.train import sharding
-from o2a_jax.train.config import TrainConfig
 from o2a_jax.train.losses import roc_loss_terms
 from o2a_jax.train.optim import make_optimizer, official_schedule
 from o2a_jax.train.state import TrainState, abstract_params
