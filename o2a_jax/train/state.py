@@ -12,7 +12,7 @@ import dataclasses
 import logging
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import flax
 import flax.linen as nn
@@ -104,6 +104,26 @@ def state_shardings(state: TrainState, mesh: jax.sharding.Mesh, shard_optimizer_
     )
 
 
+def place_state(
+    variables: dict, optimizer: optax.GradientTransformation, shardings: TrainState
+) -> TrainState:
+    """A step-0 TrainState of host `variables` ({"params", "batch_stats"}, numpy or arrays)
+    laid out as `shardings`, with a fresh optimizer state (zero moments) made on the devices.
+
+    Each process puts only its addressable shards, so every process must pass the same values.
+    """
+    zero = np.zeros((), np.int32)
+    params = sharding.host_put(variables["params"], shardings.params)
+    return TrainState(  # three distinct counters: the step donates every buffer
+        step=sharding.host_put(zero, shardings.step),
+        params=params,
+        batch_stats=sharding.host_put(variables.get("batch_stats", {}), shardings.batch_stats),
+        opt_state=jax.jit(optimizer.init, out_shardings=shardings.opt_state)(params),
+        skipped=sharding.host_put(zero, shardings.skipped),
+        consecutive_skips=sharding.host_put(zero, shardings.consecutive_skips),
+    )
+
+
 def host_initial_state(
     model_config: ModelConfig,
     seed: int,
@@ -116,7 +136,8 @@ def host_initial_state(
     Same distributions as the modules' initialisers (o2a_jax.models.structure) but drawn with
     numpy on the host, so no XLA compilation of the model's init: on a 2-core CPU that compile
     alone took about a minute for `tiny`. Every process draws the same values from the same
-    seed; each puts only its addressable shards. Shardings: `state_shardings`.
+    seed; each puts only its addressable shards. Shardings: `state_shardings` (`initial_state`
+    takes them from its TrainSetup instead).
     """
     variables = host_init(model_config, seed=seed)
     zero = np.zeros((), np.int32)
@@ -128,16 +149,7 @@ def host_initial_state(
         skipped=zero,
         consecutive_skips=zero,
     )
-    shardings = state_shardings(host, mesh, shard_optimizer_state)
-    params = sharding.host_put(host.params, shardings.params)
-    return TrainState(  # three distinct counters: the step donates every buffer
-        step=sharding.host_put(zero, shardings.step),
-        params=params,
-        batch_stats=sharding.host_put(host.batch_stats, shardings.batch_stats),
-        opt_state=jax.jit(optimizer.init, out_shardings=shardings.opt_state)(params),
-        skipped=sharding.host_put(zero, shardings.skipped),
-        consecutive_skips=sharding.host_put(zero, shardings.consecutive_skips),
-    )
+    return place_state(variables, optimizer, state_shardings(host, mesh, shard_optimizer_state))
 
 
 def abstract_state(
@@ -166,10 +178,21 @@ def abstract_params(model: nn.Module, image_size: int) -> Any:
     return abstract_variables(model, image_size)["params"]
 
 
+class BuiltTraining(Protocol):
+    """What `initial_state` reads of a train.setup.TrainSetup (a Protocol, not an import:
+    setup builds on this module)."""
+
+    model: nn.Module
+    optimizer: optax.GradientTransformation
+    init_fn: Callable[[jax.Array], TrainState]
+    abstract: TrainState  # ShapeDtypeStructs carrying `shardings`
+    shardings: TrainState  # NamedShardings, `state_shardings` on the run's mesh
+
+
 def initial_state(
     *,
     cfg: ExperimentConfig,
-    built: Any,
+    built: BuiltTraining,
     mesh: jax.sharding.Mesh,
     checkpointer: Checkpointer,
     resume: bool,
@@ -181,8 +204,7 @@ def initial_state(
     Own latest checkpoint in the workdir > `resume_from` checkpoint directory > `init_from`
     converted weights > fresh initialisation. `resume=True` without any checkpoint raises.
     Nothing here catches a restore error. The state comes laid out as `state_shardings` on
-    `mesh` whatever mesh a restored checkpoint was saved from. `built` is `setup(cfg, mesh)` (a
-    train.setup.TrainSetup; not imported: setup builds on this module):
+    `mesh` whatever mesh a restored checkpoint was saved from. `built` is `setup(cfg, mesh)`:
     its abstract state and shardings are reused, so the model's init is traced once per run.
     """
     replicated = sharding.replicated(mesh)
@@ -211,10 +233,8 @@ def initial_state(
             f"--resume: no checkpoint under {checkpointer.directory} and no --resume PATH given"
         )
     if isinstance(built.model, One2Any):
-        state = host_initial_state(
-            built.model.config, cfg.train.seed, built.optimizer, mesh,
-            cfg.train.shard_optimizer_state,
-        )  # fmt: skip
+        variables = host_init(built.model.config, seed=cfg.train.seed)
+        state = place_state(variables, built.optimizer, built.shardings)
         _check_like(state, built.abstract)
     else:  # another module (tests' stand-ins): its own jitted init
         state = jax.jit(built.init_fn, out_shardings=built.shardings)(base_rng)
