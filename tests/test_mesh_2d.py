@@ -30,7 +30,7 @@ from o2a_jax.train.loop import train
 from o2a_jax.train.losses import roc_loss_terms
 from o2a_jax.train.optim import make_optimizer
 from o2a_jax.train.state import TrainState, make_init_fn, state_shardings
-from o2a_jax.train.step import device_gradients, make_train_step
+from o2a_jax.train.step import REPLICATED, GradientLayout, device_gradients, make_train_step
 
 SIZE, BATCH = 8, 8
 MODEL = FakeOne2Any()
@@ -106,14 +106,8 @@ def _gradients(mesh, state, batch):
     and the gradients reduce-scattered back to that layout when `fsdp` > 1."""
     fsdp = mesh.shape[sharding.FSDP_AXIS] > 1
     specs = sharding.param_specs(state.params, mesh)
-    fn = functools.partial(
-        device_gradients,
-        model=MODEL,
-        loss_beta=0.1,
-        accumulation_steps=1,
-        param_specs=specs if fsdp else None,
-        gradient_specs=specs if fsdp else None,
-    )
+    layout = GradientLayout(specs, specs) if fsdp else REPLICATED
+    fn = functools.partial(device_gradients, model=MODEL, train_cfg=TrainConfig(), layout=layout)
     state_specs = TrainState(P(), specs, P(), P(), P(), P())
     wrapped = sharding.data_parallel(
         lambda s, b, r: fn(s, b, r)[:2], mesh, out_specs=(P(), specs), state_specs=state_specs

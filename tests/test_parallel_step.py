@@ -81,13 +81,8 @@ def _reference(model, params, batch_stats, batch, groups, normalization="global"
 
 
 def _dp_gradients(model, mesh, state, batch, accumulation_steps=1, normalization="global"):
-    fn = functools.partial(
-        device_gradients,
-        model=model,
-        loss_beta=0.1,
-        accumulation_steps=accumulation_steps,
-        loss_normalization=normalization,
-    )
+    cfg = TrainConfig(accumulation_steps=accumulation_steps, loss_normalization=normalization)
+    fn = functools.partial(device_gradients, model=model, train_cfg=cfg)
 
     def per_device(s, b, r):
         loss, grads, stats, _ = fn(s, b, r)

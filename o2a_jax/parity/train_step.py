@@ -6,8 +6,8 @@
 CONFIG and STATE_DICT as for the forward comparison (o2a_jax.compare); B.npz is a batch under
 the official loader's keys (o2a_jax.parity.batch_file). The official recipe's optimizer
 (configs/sd15: AdamW lr 1e-4, wd 0.05, UNet x 0.01, poly 0.9 to 1e-6) runs with the decay
-horizon `--decay-steps`; this project's step is `device_gradients` +
-`apply_gradients` on one device, float32, BatchNorm in train mode.
+horizon `--decay-steps`; this project's step is train.setup's (`TrainSetup.gradient_step`) on a
+one-device mesh, float32, BatchNorm in train mode.
 
 The other side is the eager-torch port trained by `o2a_jax.parity.torch_train`, or, with
 `--reference DIR`, figures saved by the official code: `train_step.json` ({"losses": [...],
@@ -45,9 +45,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
 
 from o2a_jax.cli.common import EXIT_MISMATCH, EXIT_OK, bad_input, setup_logging
 from o2a_jax.convert.torch_layout import flax_to_torch_state_dict, torch_state_dict_to_flax
@@ -58,9 +56,8 @@ from o2a_jax.parity.torch_model import UNET
 from o2a_jax.train import sharding
 from o2a_jax.train.config import TrainConfig
 from o2a_jax.train.losses import roc_loss_terms
-from o2a_jax.train.optim import make_optimizer, official_schedule
-from o2a_jax.train.state import TrainState, abstract_params
-from o2a_jax.train.step import apply_gradients, device_gradients
+from o2a_jax.train.setup import setup
+from o2a_jax.train.state import place_state
 
 EXIT_FAIL = EXIT_MISMATCH
 LOSS_RTOL = 2e-6  # step 1: both sides start from the same weights
@@ -91,36 +88,20 @@ def official_train_config(batch_size: int, decay_steps: int, steps: int) -> Trai
 
 @functools.lru_cache(maxsize=4)
 def _jax_step_fns(config: ModelConfig, train_cfg: TrainConfig):
-    """(optimizer, mesh, jitted step, jitted choices) for one config pair: cached, so repeated
-    comparisons in one process compile once."""
+    """(TrainSetup, mesh, jitted step, jitted choices) for one config pair, the step from
+    `train.setup` on a one-device mesh: cached, so repeated comparisons in one process compile
+    once. The step returns (state, loss, grads, lr of the update)."""
+    from configs.sd15 import get_config
+
     model = One2Any(config)
-    optimizer = make_optimizer(train_cfg, abstract_params(model, 64))
     mesh = sharding.make_mesh(jax.devices()[:1])
-    schedule = official_schedule(train_cfg)
-    gradients = functools.partial(
-        device_gradients,
-        model=model,
-        loss_beta=train_cfg.loss_beta,
-        accumulation_steps=1,
-        frozen=train_cfg.frozen_groups,
-        loss_normalization=train_cfg.loss_normalization,
-    )
-
-    def per_device(state, batch, rng):
-        loss, grads, stats, aux = gradients(state, batch, rng)
-        return (loss, grads, stats), aux
-
-    sharded = sharding.data_parallel(per_device, mesh)
+    experiment = dataclasses.replace(get_config(), model=config, train=train_cfg)
+    built = setup(experiment, mesh, model=model)
 
     @jax.jit
     def step(state, batch, rng):
-        (loss, grads, stats), aux = sharded(state.replace(opt_state=None), batch, rng)
-        lr = schedule(state.step)
-        new_state, _ = apply_gradients(
-            state, loss, grads, stats, aux, optimizer=optimizer, mesh=mesh,
-            shard_optimizer_state=False,
-        )  # fmt: skip
-        return new_state, loss, grads, lr
+        new_state, metrics, grads = built.gradient_step(state, batch, rng)
+        return new_state, metrics["loss"], grads, built.schedule(state.step)
 
     @jax.jit
     def choices(params, batch_stats, batch):
@@ -130,7 +111,7 @@ def _jax_step_fns(config: ModelConfig, train_cfg: TrainConfig):
         )  # fmt: skip
         return roc_loss_terms(out["pred_nocs"], batch, beta=train_cfg.loss_beta)[2]
 
-    return optimizer, mesh, step, choices
+    return built, mesh, step, choices
 
 
 def run_jax_steps(
@@ -139,22 +120,10 @@ def run_jax_steps(
     """This project's step `steps` times on one device. Per step: loss, lr, choices, the
     gradients and the state after the update as official-key torch-layout arrays."""
     variables = torch_state_dict_to_flax(state_dict, config)
-    optimizer, mesh, step, choices = _jax_step_fns(config, train_cfg)
-    # Replicated on the step's one-device mesh, as the step returns it: with the default
-    # single-device placement the second call would see new input shardings and compile again.
-    replicated = NamedSharding(mesh, PartitionSpec())
-    params = jax.device_put(variables["params"], replicated)
-    state = jax.device_put(
-        TrainState(
-            step=jnp.int32(0),
-            params=params,
-            batch_stats=variables["batch_stats"],
-            opt_state=optimizer.init(params),
-            skipped=jnp.int32(0),
-            consecutive_skips=jnp.int32(0),
-        ),
-        replicated,
-    )
+    built, mesh, step, choices = _jax_step_fns(config, train_cfg)
+    # Placed as the step returns it: with the default single-device placement the second call
+    # would see new input shardings and compile again.
+    state = place_state(variables, built.optimizer, built.shardings)
     batch = sharding.host_to_global(pair_batch, mesh)
     records = []
     for _ in range(steps):

@@ -1,7 +1,8 @@
 """`setup(cfg, mesh)`: everything a train step needs, built once from the experiment config.
 
-The training loop, the benchmarks (`benchmarks/train_step.py`, `benchmarks/tpu_compile.py`)
-and the tests all build their step here, so they compile the program `train.py` runs.
+The training loop, the benchmarks (`benchmarks/train_step.py`, `benchmarks/tpu_compile.py`),
+the train-step parity tool and the tests all build their step here, so they compile the
+program `train.py` runs.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from o2a_jax.train.state import (
     build_model,
     make_init_fn,
 )
-from o2a_jax.train.step import make_train_step
+from o2a_jax.train.step import make_gradient_step, make_train_step
 
 
 @dataclass(frozen=True)
@@ -31,7 +32,9 @@ class TrainSetup:
     optimizer / schedule: AdamW with the official groups and lr; init_fn: rng -> fresh
     TrainState; abstract: the state as ShapeDtypeStructs carrying `shardings`, what checkpoints
     restore into and the step is lowered on; step: the jitted, donated
-    `train_step(state, batch, rng) -> (state, metrics)`."""
+    `train_step(state, batch, rng) -> (state, metrics)`; gradient_step: the same step un-jitted
+    and also returning the gradients, `(state, batch, rng) -> (state, metrics, grads)`, for
+    tools that compare them (o2a_jax.parity.train_step)."""
 
     model: nn.Module
     optimizer: optax.GradientTransformation
@@ -40,6 +43,7 @@ class TrainSetup:
     abstract: TrainState
     shardings: TrainState
     step: Callable
+    gradient_step: Callable
 
 
 def setup(
@@ -52,5 +56,8 @@ def setup(
     optimizer = make_optimizer(tc, abstract_params(model, cfg.data.crop_size))
     init_fn = make_init_fn(model, optimizer, cfg.data.crop_size)
     abstract, shardings = abstract_state(init_fn, mesh, tc.shard_optimizer_state)
-    step = make_train_step(model=model, optimizer=optimizer, train_cfg=tc, mesh=mesh)
-    return TrainSetup(model, optimizer, official_schedule(tc), init_fn, abstract, shardings, step)
+    parts = {"model": model, "optimizer": optimizer, "train_cfg": tc, "mesh": mesh}
+    return TrainSetup(
+        model, optimizer, official_schedule(tc), init_fn, abstract, shardings,
+        make_train_step(**parts), make_gradient_step(**parts),
+    )  # fmt: skip

@@ -8,6 +8,7 @@ pixels or skipped updates in a batch.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from collections.abc import Callable
@@ -21,7 +22,7 @@ from jax.sharding import PartitionSpec as P
 
 from o2a_jax.models.inputs import model_inputs, query_options
 from o2a_jax.train import sharding
-from o2a_jax.train.config import DEFAULT_FROZEN_GROUPS, TrainConfig
+from o2a_jax.train.config import TrainConfig
 from o2a_jax.train.losses import roc_loss_terms
 from o2a_jax.train.state import TrainState, state_shardings
 
@@ -56,31 +57,9 @@ def normalized_loss(
     return jax.lax.psum(loss_sum, axes) / jnp.maximum(global_count, 1.0)
 
 
-def device_gradients(
-    state: TrainState,
-    batch: dict,
-    rng: jax.Array,
-    *,
-    model: nn.Module,
-    loss_beta: float,
-    accumulation_steps: int,
-    frozen: tuple[str, ...] = DEFAULT_FROZEN_GROUPS,
-    param_specs: Any = None,
-    gradient_specs: Any = None,
-    loss_normalization: str = "global",
-) -> tuple[jax.Array, Any, Any, dict]:
-    """Global loss and its gradient from one device's rows (run under `sharding.data_parallel`).
-
-    `loss_normalization` "global": the loss is the sum over every masked pixel of the global
-    batch divided by their count; "official": each device's (and micro-batch's) mean over its
-    own pixels, averaged over devices and micro-batches, as DDP's per-GPU losses give.
-
-    The loss is the global `psum(sum) / psum(count)` over every device (`sharding.batch_axes`)
-    and micro-batch and is differentiated as such: under shard_map the gradient of the replicated
-    parameters then is the single-device full-batch gradient (no pmean of gradients). Frozen
-    groups get a stop-gradient (their backward pass is never computed) and a zero gradient.
-    Micro-batches (accumulation) run sequentially in a scan, each with its own BatchNorm batch
-    statistics.
+@dataclasses.dataclass(frozen=True)
+class GradientLayout:
+    """How the parameters come into `device_gradients` and the gradients leave it.
 
     With `param_specs` (FSDP: the parameters' `sharding.param_specs`, leaves split over `fsdp`)
     `state.params` holds this device's blocks, all-gathered once before the forward pass. With
@@ -89,30 +68,46 @@ def device_gradients(
     contribution, and `sharding.reduce_gradient` sums them over all devices keeping only this
     device's block: the gradients come out as the local blocks of arrays with those specs
     (their global value is the same full-batch gradient), and no device keeps a whole summed
-    gradient. Frozen groups' zero gradients come in `param_specs`' layout.
-
-    Args:
-      state: TrainState, parameters as `param_specs` (default replicated), the rest replicated;
-        its opt_state is never read (the step passes None, so a sharded optimizer state is
-        not gathered into shard_map).
-      batch: this device's rows of a pair batch (o2a_jax.data.record fields).
-      rng: replicated base key; the step uses `fold_in(fold_in(rng, step), device index)`.
-    Returns:
-      (loss, grads, new batch_stats averaged over devices, aux) with aux = {"valid_pixels",
-      "sym_selected"}; all replicated except the gradients with `gradient_specs` and the
-      frozen groups' zero gradients with `param_specs`.
+    gradient. Frozen groups' zero gradients come in `param_specs`' layout. None: replicated.
     """
+
+    param_specs: Any = None
+    gradient_specs: Any = None
+
+    def trainable_params(self, blocks: dict, frozen: tuple[str, ...]) -> tuple[dict, dict]:
+        """(trainable, fixed) whole parameters from this device's `blocks`, the fixed ones
+        (the `frozen` groups) under a stop-gradient."""
+        params = blocks
+        if self.param_specs is not None:
+            params = sharding.gather_params(params, self.param_specs)
+        trainable, fixed = _split_frozen(params, frozen)
+        fixed = jax.lax.stop_gradient(fixed)
+        if self.gradient_specs is not None:
+            specs = self.param_specs
+            layout = jax.tree.map(lambda _: P(), params) if specs is None else specs
+            trainable = sharding.device_varying(trainable, _split_frozen(layout, frozen)[0])
+        return trainable, fixed
+
+    def full_gradients(self, grads: dict, blocks: dict, frozen: tuple[str, ...]) -> dict:
+        """The trainable `grads` reduced to `gradient_specs`, plus zeros like the `frozen`
+        groups' `blocks`."""
+        if self.gradient_specs is not None:
+            specs = _split_frozen(self.gradient_specs, frozen)[0]
+            grads = jax.tree.map(sharding.reduce_gradient, grads, specs)
+        frozen_blocks = _split_frozen(blocks, frozen)[1]
+        return {**grads, **jax.tree.map(jnp.zeros_like, frozen_blocks)}
+
+
+REPLICATED = GradientLayout()
+"""Plain data parallelism: replicated parameters and gradients."""
+
+
+def _roc_loss_fn(model: nn.Module, train_cfg: TrainConfig, fixed: dict, count: jax.Array):
+    """`loss_fn(trainable, batch_stats, micro, key) -> (loss, (batch_stats, selected))`: one
+    micro-batch's share of the normalized ROC loss (`count`: the global masked-pixel count),
+    its BatchNorm statistics averaged over devices, and how many samples chose a symmetry
+    candidate (summed over devices)."""
     axes = sharding.batch_axes()
-    rng = sharding.device_rng(jax.random.fold_in(rng, state.step))
-    count = jax.lax.psum(3.0 * jnp.sum(batch["query_mask"].astype(jnp.float32)), axes)
-    params = state.params
-    if param_specs is not None:
-        params = sharding.gather_params(params, param_specs)
-    trainable, fixed = _split_frozen(params, frozen)
-    fixed = jax.lax.stop_gradient(fixed)
-    if gradient_specs is not None:
-        layout = jax.tree.map(lambda _: P(), params) if param_specs is None else param_specs
-        trainable = sharding.device_varying(trainable, _split_frozen(layout, frozen)[0])
 
     def loss_fn(train_params, batch_stats, micro, key):
         variables = {"params": {**train_params, **fixed}, "batch_stats": batch_stats}
@@ -124,13 +119,26 @@ def device_gradients(
             mutable=["batch_stats"],
             rngs={"dropout": key},
         )
-        loss_sum, local, choice = roc_loss_terms(out["pred_nocs"], micro, beta=loss_beta)
+        loss_sum, local, choice = roc_loss_terms(out["pred_nocs"], micro, beta=train_cfg.loss_beta)
         new_stats = jax.lax.pmean(updates.get("batch_stats", {}), axes)
         selected = jax.lax.psum(jnp.sum((choice > 0).astype(jnp.float32)), axes)
-        loss = normalized_loss(loss_sum, local, count, loss_normalization, accumulation_steps)
+        loss = normalized_loss(
+            loss_sum, local, count, train_cfg.loss_normalization, train_cfg.accumulation_steps
+        )
         return loss, (new_stats, selected)
 
-    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+    return loss_fn
+
+
+def _accumulated(grad_fn, trainable, batch_stats, batch: dict, rng: jax.Array, steps: int):
+    """(loss, grads, batch_stats, selected) of `grad_fn` (value_and_grad of `_roc_loss_fn`)
+    summed over `steps` micro-batches of `batch` run in sequence, micro-batch i with dropout
+    key `fold_in(rng, i)` and the statistics the previous one left."""
+    if steps == 1:  # no loop: XLA sees (and fuses across) the whole step
+        (loss, (batch_stats, selected)), grads = grad_fn(
+            trainable, batch_stats, batch, jax.random.fold_in(rng, 0)
+        )
+        return loss, grads, batch_stats, selected
 
     def micro_step(carry, inputs):
         grads_acc, loss_acc, stats, selected_acc = carry
@@ -141,22 +149,55 @@ def device_gradients(
         grads_acc = jax.tree.map(jnp.add, grads_acc, grads)
         return (grads_acc, loss_acc + loss, stats, selected_acc + selected), None
 
-    if accumulation_steps == 1:  # no loop: XLA sees (and fuses across) the whole step
-        (loss, (batch_stats, selected)), grads = grad_fn(
-            trainable, state.batch_stats, batch, jax.random.fold_in(rng, 0)
-        )
-    else:
-        zeros = jax.tree.map(jnp.zeros_like, trainable)
-        init = (zeros, jnp.zeros((), jnp.float32), state.batch_stats, jnp.zeros((), jnp.float32))
-        micro = _micro_batches(batch, accumulation_steps)
-        (grads, loss, batch_stats, selected), _ = jax.lax.scan(
-            micro_step, init, (micro, jnp.arange(accumulation_steps))
-        )
-    if gradient_specs is not None:
-        specs = _split_frozen(gradient_specs, frozen)[0]
-        grads = jax.tree.map(sharding.reduce_gradient, grads, specs)
-    frozen_blocks = _split_frozen(state.params, frozen)[1]
-    grads = {**grads, **jax.tree.map(jnp.zeros_like, frozen_blocks)}
+    zeros = jax.tree.map(jnp.zeros_like, trainable)
+    init = (zeros, jnp.zeros((), jnp.float32), batch_stats, jnp.zeros((), jnp.float32))
+    micro = _micro_batches(batch, steps)
+    (grads, loss, batch_stats, selected), _ = jax.lax.scan(
+        micro_step, init, (micro, jnp.arange(steps))
+    )
+    return loss, grads, batch_stats, selected
+
+
+def device_gradients(
+    state: TrainState,
+    batch: dict,
+    rng: jax.Array,
+    *,
+    model: nn.Module,
+    train_cfg: TrainConfig,
+    layout: GradientLayout = REPLICATED,
+) -> tuple[jax.Array, Any, Any, dict]:
+    """Global loss and its gradient from one device's rows (run under `sharding.data_parallel`).
+
+    The loss (`train_cfg.loss_beta`, `loss_normalization`: see `normalized_loss`) is the global
+    one over every device (`sharding.batch_axes`) and micro-batch and is differentiated as
+    such: under shard_map the gradient of the replicated parameters then is the single-device
+    full-batch gradient (no pmean of gradients). `train_cfg.frozen_groups` get a stop-gradient
+    (their backward pass is never computed) and a zero gradient. `accumulation_steps`
+    micro-batches run sequentially in a scan, each with its own BatchNorm batch statistics.
+    `layout` says how the parameters come in and the gradients leave (FSDP / ZeRO-2).
+
+    Args:
+      state: TrainState, parameters as `layout.param_specs` (default replicated), the rest
+        replicated; its opt_state is never read (the step passes None, so a sharded optimizer
+        state is not gathered into shard_map).
+      batch: this device's rows of a pair batch (o2a_jax.data.record fields).
+      rng: replicated base key; the step uses `fold_in(fold_in(rng, step), device index)`.
+    Returns:
+      (loss, grads, new batch_stats averaged over devices, aux) with aux = {"valid_pixels",
+      "sym_selected"}; all replicated except the gradients with `layout.gradient_specs` and
+      the frozen groups' zero gradients with `layout.param_specs`.
+    """
+    axes = sharding.batch_axes()
+    rng = sharding.device_rng(jax.random.fold_in(rng, state.step))
+    count = jax.lax.psum(3.0 * jnp.sum(batch["query_mask"].astype(jnp.float32)), axes)
+    frozen = train_cfg.frozen_groups
+    trainable, fixed = layout.trainable_params(state.params, frozen)
+    grad_fn = jax.value_and_grad(_roc_loss_fn(model, train_cfg, fixed, count), has_aux=True)
+    loss, grads, batch_stats, selected = _accumulated(
+        grad_fn, trainable, state.batch_stats, batch, rng, train_cfg.accumulation_steps
+    )
+    grads = layout.full_gradients(grads, state.params, frozen)
     num_samples = jax.lax.psum(jnp.float32(batch["query_mask"].shape[0]), axes)
     aux = {"valid_pixels": count / 3.0, "sym_selected": selected / num_samples}
     return loss, grads, batch_stats, aux
@@ -235,15 +276,16 @@ def _gradient_specs(
     }
 
 
-def make_train_step(
+def make_gradient_step(
     *,
     model: nn.Module,
     optimizer: optax.GradientTransformation,
     train_cfg: TrainConfig,
     mesh: jax.sharding.Mesh,
-    donate: bool = True,
-) -> Callable[[TrainState, dict, jax.Array], tuple[TrainState, dict]]:
-    """The jitted data-parallel / FSDP `train_step(state, batch, rng) -> (state, metrics)`.
+) -> Callable[[TrainState, dict, jax.Array], tuple[TrainState, dict, Any]]:
+    """The un-jitted `(state, batch, rng) -> (state, metrics, grads)` that `make_train_step`
+    jits; `grads` (the full-batch gradients in the optimizer state's layout) are for tools that
+    compare them (o2a_jax.parity.train_step).
 
     `batch` is a global batch split over every device (see sharding.host_to_global); `rng` is
     replicated and `state` laid out as `state_shardings(state, mesh,
@@ -256,47 +298,56 @@ def make_train_step(
     are reduce-scattered over every device to the optimizer state's layout, each device
     updates its block of the moments, and the parameter update is all-gathered (over `data`
     only under FSDP). An `fsdp` size of 1 is the plain data-parallel step: replicated
-    parameters, no gathers. The state is donated.
+    parameters, no gathers.
     """
     zero = train_cfg.shard_optimizer_state and mesh.size > 1
     fsdp = mesh.shape[sharding.FSDP_AXIS] > 1
-    frozen = train_cfg.frozen_groups
+    update = functools.partial(
+        apply_gradients,
+        optimizer=optimizer,
+        mesh=mesh,
+        shard_optimizer_state=train_cfg.shard_optimizer_state,
+    )
 
-    def train_step(state: TrainState, batch: dict, rng: jax.Array):
+    def gradient_step(state: TrainState, batch: dict, rng: jax.Array):
         param_specs = sharding.param_specs(state.params, mesh)
-        grad_specs = _gradient_specs(state.params, frozen, mesh, zero)
-        per_device = functools.partial(
-            device_gradients,
-            model=model,
-            loss_beta=train_cfg.loss_beta,
-            accumulation_steps=train_cfg.accumulation_steps,
-            frozen=frozen,
+        grad_specs = _gradient_specs(state.params, train_cfg.frozen_groups, mesh, zero)
+        layout = GradientLayout(
             param_specs=param_specs if fsdp else None,
             gradient_specs=grad_specs if zero or fsdp else None,
-            loss_normalization=train_cfg.loss_normalization,
         )
-        state_specs = TrainState(
-            step=P(),
-            params=param_specs,
-            batch_stats=P(),
-            opt_state=P(),
-            skipped=P(),
-            consecutive_skips=P(),
+        per_device = functools.partial(
+            device_gradients, model=model, train_cfg=train_cfg, layout=layout
         )
+        state_specs = TrainState(P(), param_specs, P(), P(), P(), P())  # step, params, ...
         gradients = sharding.data_parallel(
             per_device, mesh, out_specs=(P(), grad_specs, P(), P()), state_specs=state_specs
         )
         loss, grads, batch_stats, aux = gradients(state.replace(opt_state=None), batch, rng)
-        return apply_gradients(
-            state,
-            loss,
-            grads,
-            batch_stats,
-            aux,
-            optimizer=optimizer,
-            mesh=mesh,
-            shard_optimizer_state=train_cfg.shard_optimizer_state,
-        )
+        new_state, metrics = update(state, loss, grads, batch_stats, aux)
+        return new_state, metrics, grads
+
+    return gradient_step
+
+
+def make_train_step(
+    *,
+    model: nn.Module,
+    optimizer: optax.GradientTransformation,
+    train_cfg: TrainConfig,
+    mesh: jax.sharding.Mesh,
+    donate: bool = True,
+) -> Callable[[TrainState, dict, jax.Array], tuple[TrainState, dict]]:
+    """The jitted data-parallel / FSDP `train_step(state, batch, rng) -> (state, metrics)`:
+    `make_gradient_step` (its arguments and layouts) without the gradients out. The state is
+    donated."""
+    gradient_step = make_gradient_step(
+        model=model, optimizer=optimizer, train_cfg=train_cfg, mesh=mesh
+    )
+
+    def train_step(state: TrainState, batch: dict, rng: jax.Array):
+        new_state, metrics, _ = gradient_step(state, batch, rng)
+        return new_state, metrics
 
     return jax.jit(train_step, donate_argnums=(0,) if donate else ())
 
