@@ -30,6 +30,16 @@ def _parser() -> argparse.ArgumentParser:
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
+    _add_run_flags(p)
+    _add_process_flags(p)
+    p.add_argument(
+        "--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING"], help="logging level"
+    )
+    return p
+
+
+def _add_run_flags(p: argparse.ArgumentParser) -> None:
+    """What to train, where, and from which state."""
     p.add_argument(
         "--config",
         default="configs/tiny",
@@ -68,6 +78,10 @@ def _parser() -> argparse.ArgumentParser:
         help="write a JAX profiler trace of STEPS steps after the first into "
         "<workdir>/profile (default: train.profile_steps)",
     )
+
+
+def _add_process_flags(p: argparse.ArgumentParser) -> None:
+    """Multi-process runs (jax.distributed), defaults from the JAX_* environment."""
     p.add_argument(
         "--coordinator",
         default=os.environ.get("JAX_COORDINATOR_ADDRESS"),
@@ -100,10 +114,6 @@ def _parser() -> argparse.ArgumentParser:
         metavar="SECONDS",
         help="multi-process: seconds without a peer heartbeat before aborting",
     )
-    p.add_argument(
-        "--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING"], help="logging level"
-    )
-    return p
 
 
 def _env_int(name: str) -> int | None:

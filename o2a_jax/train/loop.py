@@ -109,11 +109,7 @@ def train(
     files = WorkDir(Path(workdir).absolute())
     files.root.mkdir(parents=True, exist_ok=True)
     setup_compilation_cache(cfg.train.compile_cache_dir or files.compile_cache)
-    mesh = sharding.make_mesh(shape=cfg.parallel.resolve(jax.device_count()))
-    cfg.train.check_devices(mesh.size)
-    for note in cfg.train.recipe_notes(mesh.size):
-        log.warning("not the recipe's step: %s", note)
-    log.info("mesh: %s over %d processes", dict(mesh.shape), jax.process_count())
+    mesh = _make_mesh(cfg)
     cfg, source = _resolve_length(cfg, source)
     validation_pairs = open_pairs(cfg)
     loader = make_loader(cfg, source)
@@ -123,12 +119,7 @@ def train(
 
     built = setup(cfg, mesh, model)
     tc = cfg.train
-    checkpointer = Checkpointer(
-        files.checkpoints,
-        max_to_keep=tc.max_to_keep,
-        keep_steps=tc.epoch_end_steps(tc.keep_epochs),
-        async_save=tc.async_checkpoint,
-    )
+    checkpointer = _checkpointer(files, cfg)
     state, rng, data_state, origin = initial_state(
         cfg=cfg,
         built=built,
@@ -153,20 +144,48 @@ def train(
         validation,
     )  # fmt: skip
     steps = _Steps(run, state, rng, start_step, skipped)
-    profile_steps = tc.profile_steps if profile_steps is None else profile_steps
+    return _run_steps(run, steps, tc.profile_steps if profile_steps is None else profile_steps)
+
+
+def _make_mesh(cfg: ExperimentConfig) -> jax.sharding.Mesh:
+    """The `data` x `fsdp` mesh of `cfg.parallel` over every device, checked against the
+    config (the recipe's deviations logged)."""
+    mesh = sharding.make_mesh(shape=cfg.parallel.resolve(jax.device_count()))
+    cfg.train.check_devices(mesh.size)
+    for note in cfg.train.recipe_notes(mesh.size):
+        log.warning("not the recipe's step: %s", note)
+    log.info("mesh: %s over %d processes", dict(mesh.shape), jax.process_count())
+    return mesh
+
+
+def _checkpointer(files: WorkDir, cfg: ExperimentConfig) -> Checkpointer:
+    """The run's checkpoints: the latest `max_to_keep`, and the ends of `keep_epochs` kept."""
+    tc = cfg.train
+    return Checkpointer(
+        files.checkpoints,
+        max_to_keep=tc.max_to_keep,
+        keep_steps=tc.epoch_end_steps(tc.keep_epochs),
+        async_save=tc.async_checkpoint,
+    )
+
+
+def _run_steps(run: _Run, steps: _Steps, profile_steps: int) -> dict[str, Any]:
+    """Run `steps`, then close what the run opened; the run's summary with the final state."""
     try:
         steps.run(profile_steps)
-        summary.update(final_step=int(host_reads.fetch(steps.state.step)), last_metrics=steps.last)
+        run.summary.update(
+            final_step=int(host_reads.fetch(steps.state.step)), last_metrics=steps.last
+        )
     finally:
         steps.close()
         run.stop.restore()
-        checkpointer.close()
+        run.checkpointer.close()
         run.writer.close()
-        close = getattr(loader, "close", None)
+        close = getattr(run.loader, "close", None)
         if callable(close):
             close()
-    summary["state"] = steps.state
-    return summary
+    run.summary["state"] = steps.state
+    return run.summary
 
 
 def _resolve_length(cfg: ExperimentConfig, source) -> tuple[ExperimentConfig, Any]:
