@@ -235,7 +235,7 @@ def winograd_conv3x3(
     (pt, _, pl, _), ho, wo = _check(x, kernel, padding, tile, kernel_layout)
     out_major = kernel_layout == "OHWI"
     at, g, bt = transform_matrices(tile)
-    m, n = tile, tile + 2
+    m = tile
     b, h, w, cin = x.shape
     cout = kernel.shape[0] if out_major else kernel.shape[3]
     tw = -(-wo // m)
@@ -246,33 +246,15 @@ def winograd_conv3x3(
         x.astype(jnp.float32),
         ((0, 0), (pt, rows * count * m + 2 - h - pt), (pl, tw * m + 2 - w - pl), (0, 0)),
     )
-
-    # Kernel transform U = G g G^T: u[t * n + s] is U[t, s], (Cin, O) (OHWI: (O, Cin)).
-    k32 = kernel.astype(jnp.float32)
-    if out_major:
-        k32 = k32.transpose(1, 2, 0, 3)  # (3, 3, O, Cin): a view XLA folds into the transform
-    u = [
-        us.astype(cdtype)
-        for r in _combine(g, [k32[i] for i in range(3)])
-        for us in _combine(g, [r[j] for j in range(3)])
-    ]
+    u = _kernel_transform(kernel, g, out_major, cdtype)
     contract = 1 if out_major else 0
-    tiles = images * rows * tw  # per chunk
 
     def chunk(index: jax.Array) -> jax.Array:
         """Output of chunk `index`: images (index // count) * K .. + K - 1 (K = `images`),
-        tile-row block index % count.
-
-        Returns (K, R, m, tw, m, O) float32: image, tile row, row in block, tile column, column.
-        """
+        tile-row block index % count, as `_output_transform` lays it out."""
         start = ((index // count) * images, (index % count) * rows * m, 0, 0)
         d = lax.dynamic_slice(xp, start, (images, rows * m + 2, xp.shape[2], cin))
-        # Input transform V = B^T d B: v[t * n + s] is V[t, s] for every tile, (K R tw, Cin).
-        v = [
-            vs.reshape(tiles, cin).astype(cdtype)
-            for r in _combine(bt, [_strided(d, 1, a, rows, m) for a in range(n)])
-            for vs in _combine(bt, [_strided(r, 2, c, tw, m) for c in range(n)])
-        ]
+        v = _input_transform(d, bt, rows, tw, cdtype)
         # The n * n elementwise products of the tile transforms are (K R tw, Cin) x (Cin, O)
         # matmuls, as separate dots (one stacked batched dot measured slower: module docstring).
         prod = [
@@ -281,16 +263,46 @@ def winograd_conv3x3(
             )
             for vi, ui in zip(v, u, strict=True)
         ]
-        # Output transform Y = A^T M A, M[t, s] = prod[t * n + s] (as (K, R, tw, O)).
-        cols = [
-            _combine(at, [prod[t * n + s].reshape(images, rows, tw, cout) for t in range(n)])
-            for s in range(n)
-        ]  # cols[s][i] = (A^T M)[i, s]
-        y = [yj for i in range(m) for yj in _combine(at, [cols[s][i] for s in range(n)])]
-        y = jnp.stack(y).reshape(m, m, images, rows, tw, cout)
-        return y.transpose(2, 3, 0, 4, 1, 5)
+        return _output_transform(prod, at, (images, rows, tw, cout))
 
     # (B / K * count, K, R, m, tw, m, O); K > 1 only where count == 1, so this is image order.
     y = lax.map(chunk, jnp.arange(b // images * count))
     y = y.reshape(b, count * rows * m, tw * m, cout)
     return y[:, :ho, :wo, :]
+
+
+def _kernel_transform(kernel: jax.Array, g: np.ndarray, out_major: bool, cdtype) -> list:
+    """U = G g G^T of the 3 x 3 `kernel`: u[t * n + s] is U[t, s], (Cin, O) (out-major OHWI
+    kernels: (O, Cin)), in `cdtype`."""
+    k32 = kernel.astype(jnp.float32)
+    if out_major:
+        k32 = k32.transpose(1, 2, 0, 3)  # (3, 3, O, Cin): a view XLA folds into the transform
+    return [
+        us.astype(cdtype)
+        for r in _combine(g, [k32[i] for i in range(3)])
+        for us in _combine(g, [r[j] for j in range(3)])
+    ]
+
+
+def _input_transform(d: jax.Array, bt: np.ndarray, rows: int, tw: int, cdtype) -> list:
+    """V = B^T d B of every tile of one chunk's input rows `d` (K, rows * m + 2, >= tw * m + 2,
+    Cin) float32: v[t * n + s] is V[t, s] for every tile, (K rows tw, Cin) in `cdtype`."""
+    n = bt.shape[0]
+    m = n - 2
+    tiles, cin = d.shape[0] * rows * tw, d.shape[3]
+    return [
+        vs.reshape(tiles, cin).astype(cdtype)
+        for r in _combine(bt, [_strided(d, 1, a, rows, m) for a in range(n)])
+        for vs in _combine(bt, [_strided(r, 2, c, tw, m) for c in range(n)])
+    ]
+
+
+def _output_transform(prod: list, at: np.ndarray, shape: tuple[int, int, int, int]) -> jax.Array:
+    """Y = A^T M A, M[t, s] = prod[t * n + s] as `shape` (K, R, tw, O) float32: the chunk's
+    output, (K, R, m, tw, m, O) (image, tile row, row in block, tile column, column)."""
+    m, n = at.shape
+    cols = [
+        _combine(at, [prod[t * n + s].reshape(shape) for t in range(n)]) for s in range(n)
+    ]  # cols[s][i] = (A^T M)[i, s]
+    y = [yj for i in range(m) for yj in _combine(at, [cols[s][i] for s in range(n)])]
+    return jnp.stack(y).reshape(m, m, *shape).transpose(2, 3, 0, 4, 1, 5)
