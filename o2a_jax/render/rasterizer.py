@@ -128,15 +128,46 @@ def _rasterize(verts, faces, K, width, height, near, cull):
     Returns (hit (N,) int64 flat pixel indices, tri (N,) int64 face index, lam (2, N) float64
     screen-space barycentrics of vertices 1 and 2, z (N,) float64 camera depth), or None.
     """
+    screen = _screen_triangles(verts, faces, K, width, height, near, cull)
+    if screen is None:
+        return None
+    idx, fu, fv, fz, box = screen
+    a1, b1, c1, a2, b2, c2 = _barycentric_planes(fu, fv)
+    iz = 1.0 / fz
+    d1, d2 = iz[1] - iz[0], iz[2] - iz[0]
+    inverse_depth = (a1 * d1 + a2 * d2, b1 * d1 + b2 * d2, iz[0] + c1 * d1 + c2 * d2)
+    edges = ((-a1 - a2, -b1 - b2, 1.0 - c1 - c2), (a1, b1, c1), (a2, b2, c2))
+    spans = _row_spans(box, edges)
+    if spans is None:
+        return None
+    hit, tri, invz = _nearest_fragments(spans, inverse_depth, width, height)
+    pu, pv = (hit % width).astype(np.float64), (hit // width).astype(np.float64)
+    lam = np.stack([a1[tri] * pu + b1[tri] * pv + c1[tri], a2[tri] * pu + b2[tri] * pv + c2[tri]])
+    return hit, idx[tri], lam, 1.0 / invz
+
+
+def _edge_vectors(fu: np.ndarray, fv: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(e1u, e1v, e2u, e2v, area2) of triangles with vertex pixel coordinates `fu`, `fv` (3, F):
+    edges 0 -> 1 and 0 -> 2 and twice the signed area (> 0: the CCW, outward side faces away
+    from the camera)."""
+    e1u, e1v = fu[1] - fu[0], fv[1] - fv[0]
+    e2u, e2v = fu[2] - fu[0], fv[2] - fv[0]
+    return e1u, e1v, e2u, e2v, e1u * e2v - e1v * e2u
+
+
+def _screen_triangles(verts, faces, K, width, height, near, cull):
+    """The triangles that can cover a pixel centre: (face indices (T,), their vertices' u, v,
+    camera z (3, T) each, pixel bounding box (x0, x1, y0, y1) (T,) each), or None.
+
+    Dropped: a vertex closer than `near`, zero area, back faces with `cull`, no pixel centre
+    in the clipped bounding box."""
     z = verts[:, 2]
     zs = np.maximum(z, near)
     u = (K[0, 0] * verts[:, 0] + K[0, 1] * verts[:, 1]) / zs + K[0, 2]
     v = K[1, 1] * verts[:, 1] / zs + K[1, 2]
     ft = faces.T
     fu, fv, fz = u[ft], v[ft], z[ft]  # (3, F)
-    e1u, e1v = fu[1] - fu[0], fv[1] - fv[0]
-    e2u, e2v = fu[2] - fu[0], fv[2] - fv[0]
-    area2 = e1u * e2v - e1v * e2u  # > 0: the CCW (outward) side faces away from the camera
+    area2 = _edge_vectors(fu, fv)[4]
     keep = (np.minimum(np.minimum(fz[0], fz[1]), fz[2]) > near) & (
         (area2 < 0.0) if cull else (area2 != 0.0)
     )
@@ -148,22 +179,29 @@ def _rasterize(verts, faces, K, width, height, near, cull):
     idx = np.flatnonzero(keep)
     if idx.size == 0:
         return None
-    x0, x1, y0, y1 = x0[idx], x1[idx], y0[idx], y1[idx]
+    return idx, fu[:, idx], fv[:, idx], fz[:, idx], (x0[idx], x1[idx], y0[idx], y1[idx])
 
-    # Affine functions of the pixel centre (u, v): value = a u + b v + c (float64).
-    inv_a = 1.0 / area2[idx]
-    u0, v0 = fu[0, idx], fv[0, idx]
-    a1, b1 = e2v[idx] * inv_a, -e2u[idx] * inv_a
-    a2, b2 = -e1v[idx] * inv_a, e1u[idx] * inv_a
-    c1, c2 = -(a1 * u0 + b1 * v0), -(a2 * u0 + b2 * v0)
-    iz = 1.0 / fz[:, idx]
-    d1, d2 = iz[1] - iz[0], iz[2] - iz[0]
-    az, bz, cz = a1 * d1 + a2 * d2, b1 * d1 + b2 * d2, iz[0] + c1 * d1 + c2 * d2
-    edges = ((-a1 - a2, -b1 - b2, 1.0 - c1 - c2), (a1, b1, c1), (a2, b2, c2))
 
-    # Rows: one entry per (triangle, pixel row).
+def _barycentric_planes(fu: np.ndarray, fv: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(a1, b1, c1, a2, b2, c2): the barycentrics of vertices 1 and 2 as affine functions of the
+    pixel centre (u, v), lambda_k = a_k u + b_k v + c_k (float64, (T,) each)."""
+    e1u, e1v, e2u, e2v, area2 = _edge_vectors(fu, fv)
+    inv_a = 1.0 / area2
+    u0, v0 = fu[0], fv[0]
+    a1, b1 = e2v * inv_a, -e2u * inv_a
+    a2, b2 = -e1v * inv_a, e1u * inv_a
+    return a1, b1, -(a1 * u0 + b1 * v0), a2, b2, -(a2 * u0 + b2 * v0)
+
+
+def _row_spans(box, edges):
+    """(count, lo, ry, rt): the inside pixel span of every (triangle, pixel row) that has one,
+    `count` pixels from column `lo` on row `ry` of triangle `rt`; None when none has.
+
+    box: the triangles' pixel bounding boxes (x0, x1, y0, y1); edges: the three edge functions
+    (a, b, c) per triangle, a u + b v + c >= 0 inside."""
+    x0, x1, y0, y1 = box
     ny = (y1 - y0 + 1.0).astype(np.int64)
-    rt = np.repeat(np.arange(idx.size), ny)
+    rt = np.repeat(np.arange(x0.size), ny)
     ry = y0[rt] + (np.arange(rt.size) - np.repeat(np.cumsum(ny) - ny, ny))
     lo, hi = x0[rt], x1[rt]
     eps = 1e-9  # barycentric slack: pixel centres on a shared edge belong to both triangles
@@ -179,11 +217,18 @@ def _rasterize(verts, faces, K, width, height, near, cull):
     spans = np.flatnonzero(count)
     if spans.size == 0:
         return None
-    count, lo, ry, rt = count[spans], lo[spans], ry[spans], rt[spans]
+    return count[spans], lo[spans], ry[spans], rt[spans]
 
+
+def _nearest_fragments(spans, inverse_depth, width: int, height: int):
+    """(hit pixels (N,), triangle of each (N,), its 1/z (N,)): of the fragments of `spans`
+    (`_row_spans`) the one with the largest 1/z per pixel, 1/z = a u + b v + c with (a, b, c)
+    = `inverse_depth`; ties (shared edges at equal depth) keep one fragment."""
+    count, lo, ry, rt = spans
+    az, bz, cz = inverse_depth
     # Fragments: k-th pixel of each span.
     total = int(count.sum())
-    fs = np.repeat(np.arange(spans.size), count)
+    fs = np.repeat(np.arange(count.size), count)
     k = (np.arange(total) - np.repeat(np.cumsum(count) - count, count)).astype(np.float64)
     start = ry * width + lo
     pix = (np.take(start, fs) + k).astype(np.int64)
@@ -194,13 +239,10 @@ def _rasterize(verts, faces, K, width, height, near, cull):
     np.maximum.at(ibuf, pix, invz)
     win = np.flatnonzero(invz == ibuf[pix])
     owner = np.full(width * height, -1, np.int64)
-    owner[pix[win]] = win  # ties (shared edges at equal depth) keep one fragment
+    owner[pix[win]] = win
     hit = np.flatnonzero(owner >= 0)
     frag = owner[hit]
-    tri = rt[fs[frag]]
-    pu, pv = (hit % width).astype(np.float64), (hit // width).astype(np.float64)
-    lam = np.stack([a1[tri] * pu + b1[tri] * pv + c1[tri], a2[tri] * pu + b2[tri] * pv + c2[tri]])
-    return hit, idx[tri], lam, 1.0 / invz[frag]
+    return hit, rt[fs[frag]], invz[frag]
 
 
 def _apply_textures(meshes, inst: np.ndarray, uv: np.ndarray, albedo: np.ndarray) -> None:
