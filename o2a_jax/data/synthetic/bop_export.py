@@ -117,71 +117,89 @@ def write_bop_dataset(
     root = Path(out_dir)
     _write_models(source, root)
     split_root = root / (split_dir or source.split)
-    cfg = source.config
-    pool, backgrounds = source.clutter_assets()
+    clutter = source.clutter_assets()
     for s in range(num_scenes):
         pair = source.generate(s)
-        obj = pair.scene.target
-        views = [pair.ref, pair.query]
-        rng = np.random.default_rng(
-            np.random.SeedSequence([cfg.seed, BOP_VIEWS_STREAM, SPLITS[source.split], s])
-        )
-        while len(views) < views_per_scene:
-            cam = sample_camera(rng, cfg, obj.diameter_m, random_unit(rng))
-            views.append(render_view(rng, source.renderer, pair.scene, cam, cfg, pool, backgrounds))
-        scene_dir = split_root / f"{s:06d}"
-        for sub in ("rgb", "depth", "mask", "mask_visib"):
-            (scene_dir / sub).mkdir(parents=True, exist_ok=True)
-        cams, gts, infos = {}, {}, {}
-        for im, rv in enumerate(views):
-            view = rv.view
-            amodal = _amodal_mask(source, Placed(obj.mesh, np.eye(4)), view.pose, view.K)
-            depth_units = np.round(np.asarray(view.depth, np.float64) * 1e3 / depth_scale)
-            if depth_units.max() > 65535:
-                raise ValueError(
-                    f"depth_scale: {depth_scale} mm overflows uint16 at {view.depth.max():.2f} m"
-                )
-            name = f"{im:06d}"
-            cv2.imwrite(str(scene_dir / "rgb" / f"{name}.png"), view.rgb[:, :, ::-1])
-            cv2.imwrite(str(scene_dir / "depth" / f"{name}.png"), depth_units.astype(np.uint16))
-            cv2.imwrite(
-                str(scene_dir / "mask" / f"{name}_000000.png"), amodal.astype(np.uint8) * 255
-            )
-            cv2.imwrite(
-                str(scene_dir / "mask_visib" / f"{name}_000000.png"),
-                view.mask.astype(np.uint8) * 255,
-            )
-            pose = np.asarray(view.pose, np.float64)
-            cams[str(im)] = {
-                "cam_K": [float(x) for x in np.asarray(view.K).reshape(-1)],
-                "depth_scale": float(depth_scale),
-            }
-            gts[str(im)] = [
-                {
-                    "obj_id": int(obj.obj_id),
-                    "cam_R_m2c": [float(x) for x in pose[:3, :3].reshape(-1)],
-                    "cam_t_m2c": [float(x) for x in pose[:3, 3] * 1e3],
-                }
-            ]
-            n_all, n_vis = int(amodal.sum()), int(view.mask.sum())
-            infos[str(im)] = [
-                {
-                    "bbox_obj": _bbox(amodal),
-                    "bbox_visib": _bbox(view.mask),
-                    "px_count_all": n_all,
-                    "px_count_valid": int((amodal & (depth_units > 0)).sum()),
-                    "px_count_visib": n_vis,
-                    "visib_fract": float(n_vis / n_all) if n_all else 0.0,
-                }
-            ]
-        for fname, content in (
-            ("scene_camera.json", cams),
-            ("scene_gt.json", gts),
-            ("scene_gt_info.json", infos),
-        ):
-            with open(scene_dir / fname, "w") as f:
-                json.dump(content, f, indent=1)
+        views = [pair.ref, pair.query, *_more_views(source, pair, s, views_per_scene, clutter)]
+        _write_scene(split_root / f"{s:06d}", source, pair.scene.target, views, depth_scale)
     return split_root
+
+
+def _more_views(source: SyntheticPairSource, pair, index: int, views: int, clutter) -> list:
+    """Views 2..views-1 of pair `index`'s scene, cameras from their own seed stream;
+    clutter: `source.clutter_assets()`."""
+    cfg = source.config
+    obj = pair.scene.target
+    rng = np.random.default_rng(
+        np.random.SeedSequence([cfg.seed, BOP_VIEWS_STREAM, SPLITS[source.split], index])
+    )
+    more = []
+    for _ in range(views - 2):
+        cam = sample_camera(rng, cfg, obj.diameter_m, random_unit(rng))
+        more.append(render_view(rng, source.renderer, pair.scene, cam, cfg, *clutter))
+    return more
+
+
+def _write_scene(scene_dir: Path, source, obj, views: list, depth_scale: float) -> None:
+    """One BOP scene folder: each view's images and the three scene annotation files."""
+    for sub in ("rgb", "depth", "mask", "mask_visib"):
+        (scene_dir / sub).mkdir(parents=True, exist_ok=True)
+    cams, gts, infos = {}, {}, {}
+    for im, rv in enumerate(views):
+        view = rv.view
+        amodal = _amodal_mask(source, Placed(obj.mesh, np.eye(4)), view.pose, view.K)
+        depth_units = np.round(np.asarray(view.depth, np.float64) * 1e3 / depth_scale)
+        if depth_units.max() > 65535:
+            raise ValueError(
+                f"depth_scale: {depth_scale} mm overflows uint16 at {view.depth.max():.2f} m"
+            )
+        _write_images(scene_dir, f"{im:06d}", view, amodal, depth_units)
+        cams[str(im)] = {
+            "cam_K": [float(x) for x in np.asarray(view.K).reshape(-1)],
+            "depth_scale": float(depth_scale),
+        }
+        gts[str(im)] = [_gt_entry(obj.obj_id, view.pose)]
+        infos[str(im)] = [_gt_info(amodal, view.mask, depth_units)]
+    for fname, content in (
+        ("scene_camera.json", cams),
+        ("scene_gt.json", gts),
+        ("scene_gt_info.json", infos),
+    ):
+        with open(scene_dir / fname, "w") as f:
+            json.dump(content, f, indent=1)
+
+
+def _write_images(scene_dir: Path, name: str, view, amodal: np.ndarray, depth_units) -> None:
+    """rgb, depth (uint16 `depth_units`), mask (amodal) and mask_visib PNGs of one view."""
+    cv2.imwrite(str(scene_dir / "rgb" / f"{name}.png"), view.rgb[:, :, ::-1])
+    cv2.imwrite(str(scene_dir / "depth" / f"{name}.png"), depth_units.astype(np.uint16))
+    cv2.imwrite(str(scene_dir / "mask" / f"{name}_000000.png"), amodal.astype(np.uint8) * 255)
+    cv2.imwrite(
+        str(scene_dir / "mask_visib" / f"{name}_000000.png"), view.mask.astype(np.uint8) * 255
+    )
+
+
+def _gt_entry(obj_id: int, pose) -> dict:
+    """A scene_gt.json entry: the model -> camera rotation and translation (mm)."""
+    pose = np.asarray(pose, np.float64)
+    return {
+        "obj_id": int(obj_id),
+        "cam_R_m2c": [float(x) for x in pose[:3, :3].reshape(-1)],
+        "cam_t_m2c": [float(x) for x in pose[:3, 3] * 1e3],
+    }
+
+
+def _gt_info(amodal: np.ndarray, visible: np.ndarray, depth_units: np.ndarray) -> dict:
+    """A scene_gt_info.json entry from the amodal and visible (H, W) bool masks."""
+    n_all, n_vis = int(amodal.sum()), int(visible.sum())
+    return {
+        "bbox_obj": _bbox(amodal),
+        "bbox_visib": _bbox(visible),
+        "px_count_all": n_all,
+        "px_count_valid": int((amodal & (depth_units > 0)).sum()),
+        "px_count_visib": n_vis,
+        "visib_fract": float(n_vis / n_all) if n_all else 0.0,
+    }
 
 
 def _amodal_mask(source, placed: Placed, cam_pose: np.ndarray, K: np.ndarray) -> np.ndarray:
