@@ -289,9 +289,9 @@ def make_gradient_step(
 
     `batch` is a global batch split over every device (see sharding.host_to_global); `rng` is
     replicated and `state` laid out as `state_shardings(state, mesh,
-    train_cfg.shard_optimizer_state)` (host_initial_state and checkpoint restores give that
-    layout; the new state keeps it). Gradients per device under shard_map over both mesh axes
-    (`device_gradients`, which never sees the optimizer state), then `apply_gradients`.
+    train_cfg.shard_optimizer_state)` (train.state's first states and checkpoint restores give
+    that layout; the new state keeps it). Gradients per device under shard_map over both mesh
+    axes (`device_gradients`, which never sees the optimizer state), then `apply_gradients`.
     FSDP (`fsdp` size > 1): each device all-gathers the parameters from its blocks at the
     start and the gradients are reduce-scattered back to the `fsdp` blocks. With
     `train_cfg.shard_optimizer_state` on more than one device this is ZeRO stage 2: gradients
@@ -319,7 +319,7 @@ def make_gradient_step(
         per_device = functools.partial(
             device_gradients, model=model, train_cfg=train_cfg, layout=layout
         )
-        state_specs = TrainState(P(), param_specs, P(), P(), P(), P())  # step, params, ...
+        state_specs = TrainState(P(), param_specs, P(), P(), P(), P())  # all but params: P()
         gradients = sharding.data_parallel(
             per_device, mesh, out_specs=(P(), grad_specs, P(), P()), state_specs=state_specs
         )
