@@ -4,7 +4,8 @@ and report.md is recomputed in float64 numpy from the per-pair results.
 
 One of the slowest tests of the suite (two subprocesses, each compiling the tiny model); it is
 the only one running the two command lines back to back. The model has no UNet attention
-(about half the compile time of both programs on CPU): nothing checked here depends on it.
+(about half the compile time of both programs on CPU) and both compile with XLA's
+`JAX_DISABLE_MOST_OPTIMIZATIONS`: nothing checked here depends on either.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ def _python(
     env = dict(
         os.environ,
         JAX_PLATFORMS="cpu",
+        JAX_DISABLE_MOST_OPTIMIZATIONS="1",
         XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
     )
     out = subprocess.run(
