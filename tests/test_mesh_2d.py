@@ -36,15 +36,6 @@ SIZE, BATCH = 8, 8
 MODEL = FakeOne2Any()
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _fast_compiles():
-    """XLA without most optimizations for this module (a third of the compile time on CPU)."""
-    before = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
-    yield
-    jax.config.update("jax_disable_most_optimizations", before)
-
-
 @pytest.fixture(scope="module")
 def mesh42():
     return sharding.make_mesh(shape={"data": 4, "fsdp": 2})
