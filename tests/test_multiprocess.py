@@ -22,6 +22,7 @@ def _env(devices, cache):
     return dict(
         os.environ,
         JAX_PLATFORMS="cpu",
+        JAX_DISABLE_MOST_OPTIMIZATIONS="1",
         XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
         JAX_COMPILATION_CACHE_DIR=str(cache),
     )
