@@ -41,6 +41,7 @@ UNOPTIMIZED_XLA = {
     "test_mesh_2d.py": "2-D mesh steps vs the 1-D mesh and one device (equalities)",
     "test_model_shapes.py": "tiny forward shapes, split call vs full call, remat = no remat",
     "test_parallel_step.py": "data-parallel steps vs one device / full batch (tolerances)",
+    "test_train_loop_host_sync.py": "when the loop reads from and dispatches to the devices",
 }
 
 
