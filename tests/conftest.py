@@ -37,11 +37,13 @@ def pytest_collection_modifyitems(items):
 # analysis, or kernel-choice tests: their figures are the optimized program's.
 UNOPTIMIZED_XLA = {
     "test_dinov2_train.py": "one step: DINOv2 kept bitwise, the other groups move",
+    "test_keep_epochs.py": "which states are kept; resumed = uninterrupted (same programs)",
     "test_latents_model.py": "stored latents vs the encoder, two train steps agree (tolerance)",
     "test_mesh_2d.py": "2-D mesh steps vs the 1-D mesh and one device (equalities)",
     "test_model_shapes.py": "tiny forward shapes, split call vs full call, remat = no remat",
     "test_parallel_step.py": "data-parallel steps vs one device / full batch (tolerances)",
     "test_train_loop_host_sync.py": "when the loop reads from and dispatches to the devices",
+    "test_validation_loss.py": "val_loss vs a host loss (tolerance), training unchanged by it",
 }
 
 
