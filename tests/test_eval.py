@@ -42,8 +42,9 @@ from tests.eval_helpers import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
+SYNTHETIC_BOP_CSV = "o2a_synthetic-heldout.csv"  # METHOD_DATASET-SPLIT.csv of the default run
 EXPECTED_FILES = (
-    [reports.RESULTS_JSON, reports.REPORT_MD, reports.BOP_CSV]
+    [reports.RESULTS_JSON, reports.REPORT_MD, SYNTHETIC_BOP_CSV]
     + list(reports.CURVE_FILES)
     + list(reports.HIST_FILES)
 )
@@ -179,7 +180,7 @@ def test_unsolvable_and_unbuildable_queries_are_failures_in_every_metric(tmp_pat
         adds = [np.inf if p["adds_m"] is None else p["adds_m"] for p in mine]
         assert row["values"]["ADD-S AUC"] == pytest.approx(vocap_ref(adds), abs=1e-12)
     csv_rows = list(
-        csv.DictReader(io.StringIO((tmp_path / "invalid" / reports.BOP_CSV).read_text()))
+        csv.DictReader(io.StringIO((tmp_path / "invalid" / SYNTHETIC_BOP_CSV).read_text()))
     )
     assert len(csv_rows) == 4  # a failed target has no estimate in the BOP results
     report = (tmp_path / "invalid" / reports.REPORT_MD).read_text()
@@ -279,7 +280,7 @@ def test_eval_cli_on_tiny_checkpoint_writes_every_file_and_its_numbers_recompute
             ]
         )
     )
-    with open(out / reports.BOP_CSV) as f:
+    with open(out / SYNTHETIC_BOP_CSV) as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 5
     for row, p in zip(rows, pairs, strict=True):

@@ -50,9 +50,7 @@ from tests.eval_helpers import (
 
 OBJECTS = (16, 21)
 EXPECTED_FILES = (
-    [reports.RESULTS_JSON, reports.REPORT_MD, reports.BOP_CSV]
-    + list(reports.CURVE_FILES)
-    + list(reports.HIST_FILES)
+    [reports.RESULTS_JSON, reports.REPORT_MD] + list(reports.CURVE_FILES) + list(reports.HIST_FILES)
 )
 THETAS = np.arange(1, 11) * 0.05  # MSSD / VSD thresholds (fractions of the diameter)
 MSPD_PX = np.arange(1, 11) * 5.0  # px at a 640-pixel-wide image
@@ -267,7 +265,7 @@ def _read_outputs(out: Path, summary: dict) -> tuple[list[dict], dict[str, dict]
     assert len(overlays) == min(2, len(pairs))
     assert data["summary"]["num_pairs"] == summary["num_pairs"] == len(pairs)
     assert data["summary"]["num_invalid"] == 0 and data["summary"]["num_failed"] == 0
-    with open(out / reports.BOP_CSV) as f:
+    with open(out / reports.bop_csv_name(get_protocol(summary["dataset"]))) as f:
         rows = list(csv.DictReader(f))
     assert [(int(r["scene_id"]), int(r["im_id"]), int(r["obj_id"])) for r in rows] == [
         (p["scene_id"], p["im_id"], p["obj_id"]) for p in pairs

@@ -28,6 +28,7 @@ from o2a_jax.experiment import ExperimentConfig
 from tests.eval_helpers import add_ref, adds_ref, rotation_deg_ref, transform, vocap_ref
 
 REPO = Path(__file__).resolve().parents[1]
+BOP_CSV = "o2a_synthetic-heldout.csv"  # METHOD_DATASET-SPLIT.csv of the default run
 STEPS = 3
 MAX_PAIRS = 8
 NUM_OVERLAYS = 6  # eval.py's default
@@ -153,7 +154,7 @@ def test_train_py_checkpoint_evaluated_by_eval_py_writes_every_file_and_numbers_
     written = sorted(p for p in out.rglob("*") if p.is_file())
     assert f"reports written to {out}: {len(written)} files" in printed
     expected = (
-        [reports.RESULTS_JSON, reports.REPORT_MD, reports.BOP_CSV]
+        [reports.RESULTS_JSON, reports.REPORT_MD, BOP_CSV]
         + list(reports.CURVE_FILES)
         + list(reports.HIST_FILES)
     )
@@ -199,7 +200,7 @@ def test_train_py_checkpoint_evaluated_by_eval_py_writes_every_file_and_numbers_
         assert f"| {shown} | {count} | {cells} |" in report, label
     assert re.search(r"^- checkpoint: train work dir .* step 3$", "\n".join(report), re.M)
 
-    with open(out / reports.BOP_CSV) as f:
+    with open(out / BOP_CSV) as f:
         csv_rows = list(csv.DictReader(f))
     scored = [p for p in pairs if p["scored"]]
     assert len(csv_rows) == len(scored)

@@ -5,8 +5,8 @@
         --workdir eval_out/lm --metrics-mode official --batch-size 8 --max-pairs 500
 
 Datasets: synthetic, linemod, lmo, ycbv, ycbv_tracking, tless, real275, tyol (an unknown name
-lists them). Reports (results.json, report.md, results_bop.csv, recall_*.png, hist_*.png, overlays/)
-go to --workdir.
+lists them). Reports (results.json, report.md, the BOP results METHOD_DATASET-SPLIT.csv, e.g.
+o2a_lmo-test.csv, recall_*.png, hist_*.png, overlays/) go to --workdir.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from o2a_jax.cli.common import EXIT_OK, bad_input, run_main, setup_logging
 from o2a_jax.eval.failures import UNSCORABLE_POLICIES
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
 from o2a_jax.eval.protocols import get_protocol, known_protocols
+from o2a_jax.eval.reports import DEFAULT_METHOD_NAME
 from o2a_jax.eval.sources import DatasetOptions
 from o2a_jax.inference.loading import load_experiment_config
 from o2a_jax.inference.solver import SolverSettings
@@ -59,6 +60,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "fallback pose T_ref, as the official code does); default: the metrics mode's own",
     )
     p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument(
+        "--method-name",
+        default=DEFAULT_METHOD_NAME,
+        help="METHOD of the BOP results file METHOD_DATASET-SPLIT.csv (non-empty, no '_': the "
+        "BOP toolkit splits the name at '_')",
+    )
     p.add_argument(
         "--all-targets",
         action="store_true",
@@ -122,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
             batch_size=args.batch_size,
             dataset_options=dataset_options(args),
             unscorable=args.unscorable,
+            method_name=args.method_name,
             solver=None
             if args.solver is None
             else SolverSettings(official=args.solver == "official"),

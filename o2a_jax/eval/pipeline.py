@@ -46,6 +46,7 @@ class EvalRequest:
     unscorable: what an unsolvable query counts as (`failures.UNSCORABLE_POLICIES`): "failure"
     in every metric, or "official" (scored with the fallback pose T_ref, as the official code
     does); None = the metrics mode's (`failures.default_policy`).
+    method_name: the METHOD of the BOP results file METHOD_DATASET-SPLIT.csv (no `_`).
     """
 
     dataset: str = "synthetic"
@@ -61,6 +62,7 @@ class EvalRequest:
     solver: SolverSettings | None = None
     dataset_options: DatasetOptions = DatasetOptions()
     unscorable: str | None = None
+    method_name: str = reports.DEFAULT_METHOD_NAME
 
 
 def _unscorable(request: EvalRequest) -> str:
@@ -114,6 +116,7 @@ def evaluate(
     protocol = protocol or get_protocol(request.dataset)
     mode = check_mode(request.metrics_mode)
     unscorable = _unscorable(request)
+    reports.check_method_name(request.method_name)
     if request.batch_size < 1:
         raise ValueError(f"--batch-size: expected >= 1, got {request.batch_size}")
     loaded = _load(request, config, predictor)
@@ -135,6 +138,7 @@ def evaluate(
         models=models,
         protocol=protocol,
         num_overlays=request.num_overlays,
+        method_name=request.method_name,
     )
     summary["files"] = sorted(str(p) for p in files.values())
     return summary

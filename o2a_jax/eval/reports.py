@@ -4,8 +4,9 @@ Files written by `write_reports(out_dir, ...)`:
   results.json        {"summary": ..., "pairs": [per-pair dicts of `scoring.score_outcomes`]}
   report.md           the paper-style table (paper numbers alongside where the paper has them),
                       the full per-object table, counts, protocol settings and the metric mode
-  results_bop.csv     BOP results format: scene_id,im_id,obj_id,score,R,t,time (R row-major 9
-                      numbers, t in mm, space separated; time in seconds per image)
+  METHOD_DATASET-SPLIT.csv  BOP results format, named as the BOP toolkit parses it (`bop_csv_name`):
+                      scene_id,im_id,obj_id,score,R,t,time (R row-major 9 numbers, t in mm, space
+                      separated; time in seconds per image)
   recall_*.png        accuracy-vs-threshold curves (ADD family, rotation, translation)
   hist_*.png          error histograms
   overlays/*.png      a few query crops with the predicted (green) and GT (pink) poses, beside
@@ -33,7 +34,9 @@ from .scoring import PAPER_METRIC, ObjectModel
 
 RESULTS_JSON = "results.json"
 REPORT_MD = "report.md"
-BOP_CSV = "results_bop.csv"
+DEFAULT_METHOD_NAME = "o2a"
+BOP_DATASET_NAMES = {"linemod": "lm", "ycbv_tracking": "ycbv"}
+"""Protocol name -> BOP dataset name where they differ (others: the protocol name)."""
 CURVE_FILES = (
     "recall_add.png",
     "recall_add_diameter.png",
@@ -56,6 +59,25 @@ def _json_ready(value: Any) -> Any:
     if isinstance(value, list | tuple):
         return [_json_ready(v) for v in value]
     return value
+
+
+def check_method_name(name: str) -> str:
+    """`name` if the BOP toolkit can parse it from a results file name (it splits the name at
+    `_`: the method name must be non-empty and hold no `_`); else ValueError."""
+    if not name or "_" in name:
+        raise ValueError(
+            f"--method-name: expected a non-empty name without '_' (the BOP toolkit splits "
+            f"METHOD_DATASET-SPLIT.csv at '_'), got {name!r}"
+        )
+    return name
+
+
+def bop_csv_name(protocol: EvalProtocol, method: str = DEFAULT_METHOD_NAME) -> str:
+    """The BOP results file name `METHOD_DATASET-SPLIT.csv` of `protocol` (e.g. o2a_lm-test.csv;
+    T-LESS: o2a_tless-test-primesense.csv, the toolkit's split type after a second `-`)."""
+    dataset = BOP_DATASET_NAMES.get(protocol.name, protocol.name)
+    split = protocol.split.replace("_", "-")
+    return f"{check_method_name(method)}_{dataset}-{split}.csv"
 
 
 def write_results_json(path: Path, summary: Mapping[str, Any], results: Sequence[Mapping]) -> None:
@@ -380,14 +402,17 @@ def write_reports(
     models: Mapping[int, ObjectModel],
     protocol: EvalProtocol,
     num_overlays: int = 6,
+    method_name: str = DEFAULT_METHOD_NAME,
 ) -> dict[str, Path]:
-    """Write every output file into `out_dir` (created); returns {name: path}."""
+    """Write every output file into `out_dir` (created); returns {name: path}. The BOP CSV is
+    named `bop_csv_name(protocol, method_name)`."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {RESULTS_JSON: out / RESULTS_JSON, REPORT_MD: out / REPORT_MD, BOP_CSV: out / BOP_CSV}
+    bop_csv = bop_csv_name(protocol, method_name)
+    paths = {RESULTS_JSON: out / RESULTS_JSON, REPORT_MD: out / REPORT_MD, bop_csv: out / bop_csv}
     write_results_json(paths[RESULTS_JSON], summary, results)
     paths[REPORT_MD].write_text(markdown_report(summary, table, protocol))
-    write_bop_csv(paths[BOP_CSV], results)
+    write_bop_csv(paths[bop_csv], results)
     for name, image in _curve_charts(results).items():
         paths[name] = drawing.write_png(out / name, image)
     with_roc = [o for o in outcomes if o.pred_roc is not None][:num_overlays]
