@@ -6,12 +6,16 @@ written from the BOP results format's documentation (the BOP toolkit is not a de
 - header `scene_id,im_id,obj_id,score,R,t,time`; R 9 numbers row-major, a proper rotation
   (orthonormal, det +1); t 3 numbers in mm; time in seconds, the same on every row of an image;
 - one row per target instance: `inst_count` rows for each entry of test_targets_bop19.json.
+
+The time is the compiled program's: the first batch runs once before, discarded, and the
+compilation is reported apart (results.json, report.md).
 """
 
 from __future__ import annotations
 
 import csv
 import json
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -23,8 +27,11 @@ from o2a_jax.cli.common import EXIT_BAD_INPUT
 from o2a_jax.eval import reports
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
 from o2a_jax.eval.protocols import get_protocol, known_protocols
+from o2a_jax.eval.runner import run_pairs
+from o2a_jax.eval.sources import open_dataset_source
 from o2a_jax.inference.predictors import oracle_predictor
-from tests.test_eval_folders_targets import CROWDED, write_bop_folder, write_targets
+from o2a_jax.inference.session import InferenceSession
+from tests.test_eval_folders_targets import CROWDED, KW, write_bop_folder, write_targets
 
 BOP_HEADER = ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
 BOP_DATASETS = {"lm", "lmo", "tless", "ycbv", "tyol", "synthetic", "real275"}
@@ -122,3 +129,49 @@ def test_every_protocol_names_a_file_the_bop_toolkit_parses():
     assert names["ycbv_tracking"] == names["ycbv"] == "o2a_ycbv-test.csv"
     assert parsed["tless"] == ("o2a", "tless", "test", "primesense")  # split test_primesense
     assert names["tyol"] == "o2a_tyol-test.csv"
+
+
+def _slow_first_call_step(calls: list[int], first_s: float, then_s: float):
+    """A stand-in pose step whose first call takes `first_s` (a compile), later `then_s`."""
+
+    def step(variables, batch, key):
+        time.sleep(first_s if not calls else then_s)
+        calls.append(batch["ref_pose"].shape[0])
+        b = batch["ref_pose"].shape[0]
+        return {
+            "pred_roc": batch["query_roc"],
+            "pred_rel_pose": np.broadcast_to(np.eye(4), (b, 4, 4)),
+            "pred_pose": batch["ref_pose"],
+            "inlier_ratio": np.ones(b),
+            "num_points": np.full(b, 100),
+            "valid": np.ones(b, bool),
+        }
+
+    return step
+
+
+def test_pair_times_exclude_the_first_calls_compilation_which_is_reported_apart(tmp_path):
+    root = write_bop_folder(tmp_path / "lm", CROWDED)
+    write_targets(root / "test_targets_bop19.json", TARGETS)
+    pairs, _ = open_dataset_source(get_protocol("linemod"), root, settings=KW)
+    calls: list[int] = []
+    session = InferenceSession(_slow_first_call_step(calls, 0.5, 0.02), batch_size=2)
+    run = run_pairs(pairs, session, progress=False)
+    assert len(calls) == -(-len(pairs) // 2) + 1  # the first batch once more, as the warm-up
+    assert len(run.outcomes) == len(pairs)
+    assert all(0.01 <= o.time_s < 0.2 for o in run.outcomes)  # 0.02 s per call of 2 pairs
+    assert run.warmup_s >= 0.5 and run.compile_s == pytest.approx(
+        run.warmup_s - 2 * run.outcomes[0].time_s
+    )
+    assert run.compile_s >= 0.4
+
+
+def test_results_json_and_report_give_the_compilation_apart_from_the_pair_times(tmp_path):
+    summary, out = _evaluate_crowded(tmp_path)
+    saved = json.loads((out / reports.RESULTS_JSON).read_text())["summary"]
+    assert saved["warmup_s"] == summary["warmup_s"] > 0
+    assert saved["compile_s"] == summary["compile_s"] >= 0
+    assert saved["warmup_s"] >= saved["compile_s"]
+    report = (out / reports.REPORT_MD).read_text()
+    assert "the compiled program, compilation excluded" in report
+    assert f"of which compilation {1000 * saved['compile_s']:.1f} ms" in report

@@ -525,7 +525,8 @@ def test_tracking_runner_gives_every_batch_the_inputs_of_its_own_sequence(
             assert np.allclose(row, gt_pose[tuple(int(v) for v in tokens)], atol=1e-5)
     assert len(run.outcomes) == len(expected)
     if batch_size == 1:
-        assert len(batches) == len(expected)  # a 2-frame video spans 2 batches
+        # a 2-frame video spans 2 batches; one more call: the warm-up of the first batch
+        assert len(batches) == len(expected) + 1
 
 
 def test_real275_pair_list_is_evaluated_cross_scene_with_ar_and_add_recomputed(

@@ -86,7 +86,6 @@ def failure_row(
         "inlier_ratio": 0.0,
         "num_points": 0,
         "time_s": None,
-        "first_batch": False,
         "diameter_m": None,
         "symmetric": False,
         "pred_rel_pose": None,

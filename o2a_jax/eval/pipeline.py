@@ -231,8 +231,9 @@ def _run_facts(request: EvalRequest, loaded, predictor, run, crop_size: int) -> 
         "crop_size": crop_size,
         "solver": _solver_settings(request).__dict__,
         "wall_s": run.wall_s,
-        "first_batch_s": run.first_batch_s,
-        "steady_pairs_per_s": run.pairs_per_s,
+        "warmup_s": run.warmup_s,
+        "compile_s": run.compile_s,
+        "pairs_per_s": run.pairs_per_s,
         "num_invalid_runner": run.num_invalid,
     }
 

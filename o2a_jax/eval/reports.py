@@ -89,9 +89,10 @@ def write_results_json(path: Path, summary: Mapping[str, Any], results: Sequence
 def write_bop_csv(path: Path, results: Sequence[Mapping[str, Any]]) -> None:
     """BOP results CSV of the predicted absolute poses (t converted m -> mm).
 
-    The BOP toolkit requires one time per image: the per-pair times of an image are summed and
-    written on each of its rows. score = the solver's inlier ratio. Failed targets have no
-    estimate and no row (the BOP toolkit counts a missing estimate as an error).
+    The BOP toolkit requires one time per image: the per-pair times of an image (the compiled
+    program's, `runner.PairOutcome.time_s`) are summed and written on each of its rows.
+    score = the solver's inlier ratio. Failed targets have no estimate and no row (the BOP
+    toolkit counts a missing estimate as an error).
     """
     per_image: dict[tuple[int, int], float] = {}
     for r in results:
@@ -127,10 +128,20 @@ def _reasons(counts: Mapping[str, int]) -> str:
     return ": " + ", ".join(f"{reason} {n}" for reason, n in counts.items())
 
 
-def _ms(seconds: float | None, note: str, missing: str = "n/a") -> str:
-    if seconds is None:
-        return missing
-    return f"{1000.0 * seconds:.1f} ms" + (f" {note}" if note else "")
+def _ms(seconds: float | None) -> str:
+    return "n/a" if seconds is None else f"{1000.0 * seconds:.1f} ms"
+
+
+def _timing_line(summary: Mapping[str, Any]) -> str:
+    """The report's timing line: the compiled program's time per pair (the BOP time of an image
+    is the sum of its pairs'), then the warm-up and its compilation share, apart."""
+    return (
+        "- time per pair (crop excluded; model + solver, batched; the compiled program, "
+        f"compilation excluded): mean {_ms(summary['time_per_pair_s'])}; BOP time of an image "
+        "= the sum of its pairs' times (each pair: its batch's time / pairs in the batch); "
+        f"warm-up (the first batch once more, result discarded): {_ms(summary.get('warmup_s'))}, "
+        f"of which compilation {_ms(summary.get('compile_s'))} (warm-up less the timed call)"
+    )
 
 
 def _fmt(value: float | None) -> str:
@@ -287,10 +298,7 @@ def markdown_report(summary: Mapping[str, Any], table: MetricsTable, protocol: E
             if summary["unscorable"] == "official"
             else "counted as failures (`--unscorable failure`)"
         ),
-        "- time per pair (crop excluded; model + solver, batched): mean "
-        + _ms(summary["mean_time_per_pair_s"], "including compilation")
-        + ", steady "
-        + _ms(summary.get("steady_time_per_pair_s"), "", missing="n/a (one batch)"),
+        _timing_line(summary),
     ]
     if summary.get("index_skips"):
         lines.append(

@@ -1,7 +1,10 @@
 """Batched evaluation runs: an `inference.session.InferenceSession` over a pair source.
 
 Each batch is one `session.predict` call (an evaluation session pads every batch to its
-`batch_size`, so one shape compiles; the padding is dropped).
+`batch_size`, so one shape compiles; the padding is dropped). The first batch is predicted once
+before the run (a warm-up whose result is discarded; its wall time, compilation included, is
+`RunOutput.warmup_s`), so every timed call runs the compiled program: the run's batch j uses the
+session's solver key of batch j + 1.
 
 A query is *invalid* when it has fewer than `min_points` mask pixels or the solver reports a
 failure; its relative pose is then the identity (the official fallback, so its prediction is
@@ -82,8 +85,8 @@ class PairOutcome:
     inlier_ratio: the solver's inlier ratio (the confidence / BOP score), 0 if invalid.
     num_points: query mask pixels used by the solver.
     valid: the solver succeeded with at least `min_points` points.
-    time_s: this pair's share of its batch's wall time (prediction + solver).
-    first_batch: the pair was in the first batch (its time includes compilation).
+    time_s: this pair's share of its batch's wall time (prediction + solver, seconds; the
+      compiled program's: compilation excluded).
     """
 
     index: int
@@ -95,7 +98,6 @@ class PairOutcome:
     num_points: int
     valid: bool
     time_s: float
-    first_batch: bool = False
     query_view: View | None = None
     pred_roc: np.ndarray | None = None
 
@@ -103,14 +105,20 @@ class PairOutcome:
 @dataclass
 class RunOutput:
     """All outcomes plus counters: invalid queries, skipped pairs by reason (and each skipped
-    pair's (index, reason, detail) in `skipped`), timing."""
+    pair's (index, reason, detail) in `skipped`), timing.
+
+    wall_s: the whole run (warm-up included); warmup_s: the discarded first call (compilation
+    and one run of the first batch); compile_s: warmup_s less the timed call of the same batch
+    (the compilation's share); pairs_per_s: pairs over the timed calls' seconds.
+    """
 
     outcomes: list[PairOutcome]
     skips: dict[str, int]
     skipped: list[tuple[int, str, str]]
     num_invalid: int
     wall_s: float
-    first_batch_s: float
+    warmup_s: float
+    compile_s: float
     pairs_per_s: float
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -137,7 +145,8 @@ def run_pairs(
       sequence_inputs: tracking: `sequence_inputs(pair)` on the first pair of each sequence
         (`PairMeta.sequence`) -> the reference inputs shared by all its pairs (the session's
         `encode_reference`), computed once per sequence and given to each of its batches; the
-        time is counted in the sequence's first batch.
+        time is counted in the sequence's first batch (the first sequence's: in the warm-up).
+      The first batch is also predicted once before, untimed in the outcomes (module docstring).
     Returns:
       RunOutput with one `PairOutcome` per evaluated (non-skipped) pair, in source order.
     """
@@ -149,6 +158,8 @@ def run_pairs(
     shared = _SequenceInputs(sequence_inputs)
     start = time.perf_counter()
     for batch in _batches(_readable_pairs(source, order, tally), session.batch_size):
+        if tally.batches == 0:
+            tally.warmup_s = _warm_up(batch, session, shared)
         t0 = time.perf_counter()
         reference = shared.of(batch[0][1])
         out = session.predict([pair.record for _, pair in batch], reference)
@@ -156,7 +167,16 @@ def run_pairs(
     tally.bar.close()
     if tally.skips.total:
         log.warning(tally.skips.summary("pairs"))
-    return tally.output(time.perf_counter() - start, session.batch_size)
+    return tally.output(time.perf_counter() - start)
+
+
+def _warm_up(batch, session: InferenceSession, shared: _SequenceInputs) -> float:
+    """Seconds of one discarded prediction of `batch`, so the compilation falls outside the
+    timed calls (the first sequence's reference inputs are computed here, once)."""
+    t0 = time.perf_counter()
+    reference = shared.of(batch[0][1])
+    session.predict([pair.record for _, pair in batch], reference)
+    return time.perf_counter() - t0
 
 
 def _readable_pairs(source, order: list[int], tally: _Tally) -> Iterator[tuple[int, EvalPair]]:
@@ -212,7 +232,9 @@ class _Tally:
         self.skipped: list[tuple[int, str, str]] = []
         self.num_invalid = 0
         self.batches = 0
+        self.warmup_s = 0.0
         self.first_batch_s = 0.0
+        self.timed_s = 0.0
 
     def skip(self, index: int, skip: SampleSkipped) -> None:
         self.skips.add(skip.reason, f"pair {index}: {skip.detail}")
@@ -224,6 +246,7 @@ class _Tally:
         if self.batches == 0:
             self.first_batch_s = dt
         self.batches += 1
+        self.timed_s += dt
         for row, (index, pair) in enumerate(batch):
             keep = len(self.outcomes) < self.keep_roc
             self.outcomes.append(
@@ -237,7 +260,6 @@ class _Tally:
                     num_points=int(out["num_points"][row]),
                     valid=bool(out["valid"][row]),
                     time_s=dt / len(batch),
-                    first_batch=self.batches == 1,
                     query_view=pair.query_view,
                     pred_roc=out["pred_roc"][row] if keep else None,
                 )
@@ -245,18 +267,17 @@ class _Tally:
             self.num_invalid += int(not out["valid"][row])
         self.bar.update(len(batch), invalid=self.num_invalid, skipped=self.skips.total)
 
-    def output(self, wall_s: float, batch_size: int) -> RunOutput:
-        """The RunOutput of a run of `wall_s` seconds (steady rate: after the first batch)."""
-        steady = wall_s - self.first_batch_s
-        n_steady = len(self.outcomes) - min(batch_size, len(self.outcomes))
+    def output(self, wall_s: float) -> RunOutput:
+        """The RunOutput of a run of `wall_s` seconds."""
         return RunOutput(
             outcomes=self.outcomes,
             skips=self.skips.as_dict(),
             skipped=self.skipped,
             num_invalid=self.num_invalid,
             wall_s=wall_s,
-            first_batch_s=self.first_batch_s,
-            pairs_per_s=(n_steady / steady) if steady > 0 and n_steady > 0 else 0.0,
+            warmup_s=self.warmup_s,
+            compile_s=max(0.0, self.warmup_s - self.first_batch_s),
+            pairs_per_s=len(self.outcomes) / self.timed_s if self.timed_s > 0 else 0.0,
         )
 
 

@@ -156,7 +156,6 @@ def _pose_fields(o: PairOutcome) -> dict[str, Any]:
     return {
         "num_points": o.num_points,
         "time_s": o.time_s,
-        "first_batch": o.first_batch,
         "pred_rel_pose": o.pred_rel_pose.tolist(),
         "gt_rel_pose": relative_pose(np.asarray(o.record["ref_pose"], np.float64), gt).tolist(),
         "pred_pose": np.asarray(o.pred_pose).tolist(),
@@ -303,7 +302,6 @@ def summarize(
     )
     timed = [r for r in results if r.get("time_s") is not None]
     times = np.asarray([r["time_s"] for r in timed])
-    steady = np.asarray([r["time_s"] for r in timed if not r.get("first_batch")])
     return {
         "dataset": protocol.name,
         "title": protocol.title,
@@ -318,8 +316,7 @@ def summarize(
         "ar_without_vsd": ar_without_vsd(protocol, table.columns),
         "ar_columns": ar_column_parts(table.columns),
         "ar_note": next(iter(ar_notes(protocol, table.columns, results)), None),
-        "mean_time_per_pair_s": float(times.mean()) if times.size else None,
-        "steady_time_per_pair_s": float(steady.mean()) if steady.size else None,
+        "time_per_pair_s": float(times.mean()) if times.size else None,
         "protocol": protocol.settings(),
         "protocol_notes": list(protocol.notes),
         "table": table.to_dict(),
