@@ -71,6 +71,20 @@ def real275_folder(tmp_path: Path, info: bool = True) -> Path:
     return root
 
 
+def reference_pose_outputs(batch) -> dict[str, np.ndarray]:
+    """A stand-in pose step's outputs for `batch`: the GT ROC, identity relative pose (so the
+    reference pose), every query valid with 100 points and inlier ratio 1."""
+    b = batch["ref_pose"].shape[0]
+    return {
+        "pred_roc": batch["query_roc"],
+        "pred_rel_pose": np.broadcast_to(np.eye(4), (b, 4, 4)),
+        "pred_pose": batch["ref_pose"],
+        "inlier_ratio": np.ones(b),
+        "num_points": np.full(b, 100),
+        "valid": np.ones(b, bool),
+    }
+
+
 # --------------------------------------------------------------- float64 reference metrics
 def transform(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     pose = np.asarray(pose, np.float64)

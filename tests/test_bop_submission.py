@@ -31,6 +31,7 @@ from o2a_jax.eval.runner import run_pairs
 from o2a_jax.eval.sources import open_dataset_source
 from o2a_jax.inference.predictors import oracle_predictor
 from o2a_jax.inference.session import InferenceSession
+from tests.eval_helpers import reference_pose_outputs
 from tests.test_eval_folders_targets import CROWDED, KW, write_bop_folder, write_targets
 
 BOP_HEADER = ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
@@ -137,15 +138,7 @@ def _slow_first_call_step(calls: list[int], first_s: float, then_s: float):
     def step(variables, batch, key):
         time.sleep(first_s if not calls else then_s)
         calls.append(batch["ref_pose"].shape[0])
-        b = batch["ref_pose"].shape[0]
-        return {
-            "pred_roc": batch["query_roc"],
-            "pred_rel_pose": np.broadcast_to(np.eye(4), (b, 4, 4)),
-            "pred_pose": batch["ref_pose"],
-            "inlier_ratio": np.ones(b),
-            "num_points": np.full(b, 100),
-            "valid": np.ones(b, bool),
-        }
+        return reference_pose_outputs(batch)
 
     return step
 

@@ -42,6 +42,7 @@ from o2a_jax.models.one2any import One2Any
 from tests.eval_helpers import (
     add_ref,
     adds_ref,
+    reference_pose_outputs,
     small_experiment,
     transform,
     vocap_ref,
@@ -497,15 +498,7 @@ def test_tracking_runner_gives_every_batch_the_inputs_of_its_own_sequence(
 
     def step(variables, batch, key):
         batches.append((batch["ref_tokens"], batch["ref_pose"]))
-        b = batch["ref_pose"].shape[0]
-        return {
-            "pred_roc": batch["query_roc"],
-            "pred_rel_pose": np.broadcast_to(np.eye(4), (b, 4, 4)),
-            "pred_pose": batch["ref_pose"],
-            "inlier_ratio": np.ones(b),
-            "num_points": np.full(b, 100),
-            "valid": np.ones(b, bool),
-        }
+        return reference_pose_outputs(batch)
 
     session = InferenceSession(step, batch_size=batch_size)
     run = run_pairs(source, session, progress=False, sequence_inputs=sequence_inputs)
