@@ -18,6 +18,7 @@ import json
 import time
 from collections import Counter
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -25,7 +26,8 @@ import pytest
 from o2a_jax.cli import evaluate as evaluate_cli
 from o2a_jax.cli.common import EXIT_BAD_INPUT
 from o2a_jax.eval import reports
-from o2a_jax.eval.pipeline import EvalRequest, evaluate
+from o2a_jax.eval.metric_registry import AR_WITHOUT_VSD, metric_intrinsics
+from o2a_jax.eval.pipeline import EvalRequest, evaluate, with_metrics
 from o2a_jax.eval.protocols import get_protocol, known_protocols
 from o2a_jax.eval.runner import run_pairs
 from o2a_jax.eval.sources import open_dataset_source
@@ -168,3 +170,29 @@ def test_results_json_and_report_give_the_compilation_apart_from_the_pair_times(
     report = (out / reports.REPORT_MD).read_text()
     assert "the compiled program, compilation excluded" in report
     assert f"of which compilation {1000 * saved['compile_s']:.1f} ms" in report
+
+
+def test_metrics_flag_adds_the_bop_ar_to_linemod_and_the_report_columns_follow(tmp_path):
+    summary, out = _evaluate_crowded(tmp_path, metrics=("ar", "add_01d"))
+    columns = summary["table"]["columns"]
+    assert "ADD(S)-0.1d" in columns and AR_WITHOUT_VSD.name in columns  # cubes: no mesh, no VSD
+    pairs = json.loads((out / reports.RESULTS_JSON).read_text())["pairs"]
+    assert all(p["mspd_px"] is not None and p["ar_mssd"] == 1.0 for p in pairs)  # the oracle
+    report = (out / reports.REPORT_MD).read_text()
+    assert f"| {AR_WITHOUT_VSD.name} |" in report
+    assert with_metrics(get_protocol("lmo"), ("ar", "ar")).metrics == ("add_01d", "ar")
+    with pytest.raises(ValueError, match=r"--metrics: unknown metric\(s\) \['vsd'\]; known"):
+        with_metrics(get_protocol("lmo"), ("vsd",))
+    with pytest.raises(SystemExit):
+        evaluate_cli.parse_args(["--metrics", "vsd"])
+    assert evaluate_cli.parse_args(["--metrics", "ar", "nm_cm"]).metrics == ["ar", "nm_cm"]
+
+
+@pytest.mark.parametrize(("mode", "key"), [("default", "query_K_full"), ("official", "ref_K_full")])
+def test_mspd_and_vsd_project_with_the_query_k_by_default_and_the_reference_k_in_official(
+    mode, key
+):
+    """The BOP toolkit uses each image's own K; the official evaluator the reference's."""
+    record = {"query_K_full": np.diag([600.0, 610.0, 1.0]), "ref_K_full": np.diag([500.0, 510, 1])}
+    outcome = SimpleNamespace(record=record)
+    np.testing.assert_array_equal(metric_intrinsics(outcome, mode), record[key])

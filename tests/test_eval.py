@@ -490,7 +490,7 @@ def test_official_mode_renders_vsd_from_the_float16_poses(monkeypatch):
     view = View(np.zeros((48, 64, 3)), np.ones((48, 64)), np.ones((48, 64), bool), K, np.eye(4))
     group = [SimpleNamespace(query_view=view, record={"query_K_full": K, "ref_K_full": K})] * 2
     model = scoring.ObjectModel(1, rng.uniform(-0.05, 0.05, (30, 3)), 0.1, None, mesh=object())
-    protocol = SimpleNamespace(metrics=("ar",), query_intrinsics="query")
+    protocol = SimpleNamespace(metrics=("ar",))
     for mode in ("official", "default"):
         seen.clear()
         pairs = metric_registry.ObjectPairs(group, est, gt, model, protocol, mode, object())

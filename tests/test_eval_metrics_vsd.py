@@ -122,7 +122,7 @@ def _object_pairs(mesh: Mesh, renderer, mode="default", est_t=CENTRE + [0, 0, DZ
     model = ObjectModel(obj_id=1, points=mesh.vertices, diameter_m=SIDE * np.sqrt(3), mesh=mesh)
     est = translation(est_t)[None]
     gt = translation(CENTRE)[None]
-    protocol = SimpleNamespace(query_intrinsics="query")
+    protocol = SimpleNamespace()
     return ObjectPairs([outcome], est, gt, model, protocol, mode, renderer)
 
 

@@ -34,7 +34,7 @@ def _pairs(shift_m: float, mode: str = "default") -> reg.ObjectPairs:
     model = scoring.ObjectModel(1, points, 0.1)
     record = {"query_K_full": K, "ref_K_full": K}
     outcomes = [SimpleNamespace(record=record, query_view=None)] * 2
-    protocol = SimpleNamespace(metrics=tuple(reg.METRICS), query_intrinsics="query")
+    protocol = SimpleNamespace(metrics=tuple(reg.METRICS))
     return reg.ObjectPairs(outcomes, est, gt, model, protocol, mode, None)
 
 

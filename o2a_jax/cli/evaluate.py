@@ -16,6 +16,7 @@ import argparse
 from o2a_jax.checkpoint import CheckpointError
 from o2a_jax.cli.common import EXIT_OK, bad_input, run_main, setup_logging
 from o2a_jax.eval.failures import UNSCORABLE_POLICIES
+from o2a_jax.eval.metric_registry import METRICS
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
 from o2a_jax.eval.protocols import get_protocol, known_protocols
 from o2a_jax.eval.reports import DEFAULT_METHOD_NAME
@@ -60,6 +61,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "fallback pose T_ref, as the official code does); default: the metrics mode's own",
     )
     p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument(
+        "--metrics",
+        nargs="+",
+        default=(),
+        choices=tuple(METRICS),
+        metavar="METRIC",
+        help=f"metrics added to the protocol's, one or more of: {', '.join(METRICS)} (e.g. "
+        "`--metrics ar` for the BOP AR on linemod / lmo)",
+    )
     p.add_argument(
         "--method-name",
         default=DEFAULT_METHOD_NAME,
@@ -130,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
             dataset_options=dataset_options(args),
             unscorable=args.unscorable,
             method_name=args.method_name,
+            metrics=tuple(args.metrics),
             solver=None
             if args.solver is None
             else SolverSettings(official=args.solver == "official"),

@@ -110,10 +110,10 @@ def image_width(outcome: Any) -> int | None:
     return None if view is None else int(np.asarray(view.rgb).shape[1])
 
 
-def metric_intrinsics(outcome: Any, protocol: Any) -> np.ndarray:
-    """The 3x3 K the image-space metrics project with (the reference's for protocols whose
-    query intrinsics are the reference's)."""
-    key = "ref_K_full" if protocol.query_intrinsics == "reference" else "query_K_full"
+def metric_intrinsics(outcome: Any, mode: MetricsMode) -> np.ndarray:
+    """The 3x3 K that MSPD and VSD project with: each query image's own (default mode, as the
+    BOP toolkit), the reference image's in official mode (as the official evaluator)."""
+    key = "ref_K_full" if mode == "official" else "query_K_full"
     return np.asarray(outcome.record[key], np.float64)
 
 
@@ -122,7 +122,7 @@ def _ar(p: ObjectPairs) -> dict[str, Sequence[Any]]:
     model, mode = p.model, p.mode
     info = model.models_info if model.models_info is not None else {}
     sym, count = symmetry_transforms(info, max_sym_disc_step=max_sym_disc_step(mode))
-    K = np.stack([metric_intrinsics(o, p.protocol) for o in p.outcomes])
+    K = np.stack([metric_intrinsics(o, mode) for o in p.outcomes])
     mssd = bop.mssd_error(p.est, p.gt, model.points, sym, count, mode=mode)
     mspd = bop.mspd_error(p.est, p.gt, model.points, K, sym, count, mode=mode)
     mssd_ok = bop.mssd_correct(mssd, model.diameter_m)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,6 +22,7 @@ from ..inference.solver import SolverSettings
 from ..metrics.mode import check_mode
 from . import reports, scoring
 from .failures import FailedTarget, check_policy, default_policy
+from .metric_registry import METRICS
 from .protocols import EvalProtocol, get_protocol
 from .runner import run_pairs
 from .sources import DatasetOptions, open_dataset_source
@@ -47,6 +49,8 @@ class EvalRequest:
     in every metric, or "official" (scored with the fallback pose T_ref, as the official code
     does); None = the metrics mode's (`failures.default_policy`).
     method_name: the METHOD of the BOP results file METHOD_DATASET-SPLIT.csv (no `_`).
+    metrics: metrics added to the protocol's (`metric_registry.METRICS` keys, e.g. ("ar",) on
+    linemod); the report's columns follow.
     """
 
     dataset: str = "synthetic"
@@ -63,6 +67,17 @@ class EvalRequest:
     dataset_options: DatasetOptions = DatasetOptions()
     unscorable: str | None = None
     method_name: str = reports.DEFAULT_METHOD_NAME
+    metrics: tuple[str, ...] = ()
+
+
+def with_metrics(protocol: EvalProtocol, extra: Sequence[str]) -> EvalProtocol:
+    """`protocol` also reporting the metrics `extra` (those it lists keep their place);
+    ValueError naming the known metrics for an unknown one."""
+    unknown = sorted(set(extra) - set(METRICS))
+    if unknown:
+        raise ValueError(f"--metrics: unknown metric(s) {unknown}; known: {sorted(METRICS)}")
+    added = tuple(dict.fromkeys(m for m in extra if m not in protocol.metrics))
+    return dataclasses.replace(protocol, metrics=protocol.metrics + added)
 
 
 def _unscorable(request: EvalRequest) -> str:
@@ -113,7 +128,7 @@ def evaluate(
     Returns:
       The summary dict (also in results.json), with "files" listing the written paths.
     """
-    protocol = protocol or get_protocol(request.dataset)
+    protocol = with_metrics(protocol or get_protocol(request.dataset), request.metrics)
     mode = check_mode(request.metrics_mode)
     unscorable = _unscorable(request)
     reports.check_method_name(request.method_name)

@@ -3,7 +3,7 @@
 One frozen `EvalProtocol` per benchmark of the paper (docs/evaluation.md §7) plus the embedded
 synthetic held-out set. Preprocessing settings that differ between the training loader and the
 official test loaders (crop enlargement 1.2 vs 1.5, zero padding, ROC out-of-range rule, depth
-outlier filter, which intrinsics back-project the query) are fields whose defaults are the
+outlier filter) are fields whose defaults are the
 official test values; every report prints them.
 
 `get_protocol(name)` raises ValueError listing the known names for an unknown one.
@@ -65,9 +65,6 @@ class EvalProtocol:
       resizes the clipped window (training loader).
     roc_rule: query ROC values outside [0, 1]: "clip" (test loaders) or "drop" (training).
     depth_outlier_m: official LM/YCB-V filter, keep |z - mean z| <= this (m); None = off.
-    query_intrinsics: the K of MSPD and VSD: "reference" (the official evaluator passes the
-      reference image's K) or "query" (identical for single-camera datasets). Back-projection
-      always uses each view's own K.
     metrics: what the summary reports (see `Metric`).
     objects: object id -> name for per-object tables (empty = ids as names).
     groups: category name -> object ids (YCB-V).
@@ -94,7 +91,6 @@ class EvalProtocol:
     crop_mode: Literal["test", "train"] = "test"
     roc_rule: Literal["clip", "drop"] = "clip"
     depth_outlier_m: float | None = None
-    query_intrinsics: Literal["reference", "query"] = "reference"
     objects: dict[int, str] = field(default_factory=dict)
     groups: dict[str, tuple[int, ...]] = field(default_factory=dict)
     paper_table: str | None = None
@@ -136,7 +132,7 @@ class EvalProtocol:
         """The preprocessing / protocol settings printed in every report."""
         keys = (
             "reference_rule", "tracking", "include_reference_query", "crop_ratio", "crop_mode",
-            "roc_rule", "depth_outlier_m", "query_intrinsics", "split", "bop_targets",
+            "roc_rule", "depth_outlier_m", "split", "bop_targets",
         )  # fmt: skip
         return {k: getattr(self, k) for k in keys}
 
@@ -157,7 +153,6 @@ PROTOCOLS: dict[str, EvalProtocol] = {
             include_reference_query=False,
             crop_ratio=1.2,
             crop_mode="train",
-            query_intrinsics="query",
             split="heldout",
             notes=(
                 "objects never seen in training; each pair = two renders of one scene",
@@ -220,7 +215,6 @@ PROTOCOLS: dict[str, EvalProtocol] = {
             reference_rule="first_view",
             metrics=("ar", "add_01d"),
             depth_outlier_m=0.1,
-            query_intrinsics="query",
             split="test_primesense",
             vsd_mesh_dir="models_cad",
             notes=(
@@ -228,7 +222,8 @@ PROTOCOLS: dict[str, EvalProtocol] = {
                 "object per scene is the reference, also a query) and the LM/YCB-V test "
                 "preprocessing are assumed",
                 "BOP AR: VSD on models_cad/, MSSD / MSPD on models_eval/ with each query's own "
-                "K (the Primesense K varies per image); objects 1-4 carry a continuous and a "
+                "K in the default mode (the Primesense K varies per image; official mode: the "
+                "reference's); objects 1-4 carry a continuous and a "
                 "discrete symmetry (126 transforms at the official step 0.05)",
             ),
         ),
