@@ -76,6 +76,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="METHOD of the BOP results file METHOD_DATASET-SPLIT.csv (non-empty, no '_': the "
         "BOP toolkit splits the name at '_')",
     )
+    _add_dataset_flags(p)
+    return p.parse_args(argv)
+
+
+def _add_dataset_flags(p: argparse.ArgumentParser) -> None:
+    """The flags of `DatasetOptions`: targets, pair list, models_info and unit checks."""
     p.add_argument(
         "--all-targets",
         action="store_true",
@@ -109,7 +115,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="evaluate a dataset whose unit plausibility checks fail (model extent vs diameter, "
         "GT depth vs depth map, 8-bit depth PNG), with a warning",
     )
-    return p.parse_args(argv)
 
 
 def dataset_options(args: argparse.Namespace) -> DatasetOptions:
