@@ -42,6 +42,7 @@ from o2a_jax.models.one2any import One2Any
 from tests.eval_helpers import (
     add_ref,
     adds_ref,
+    reference_pose_outputs,
     small_experiment,
     transform,
     vocap_ref,
@@ -50,9 +51,7 @@ from tests.eval_helpers import (
 
 OBJECTS = (16, 21)
 EXPECTED_FILES = (
-    [reports.RESULTS_JSON, reports.REPORT_MD, reports.BOP_CSV]
-    + list(reports.CURVE_FILES)
-    + list(reports.HIST_FILES)
+    [reports.RESULTS_JSON, reports.REPORT_MD] + list(reports.CURVE_FILES) + list(reports.HIST_FILES)
 )
 THETAS = np.arange(1, 11) * 0.05  # MSSD / VSD thresholds (fractions of the diameter)
 MSPD_PX = np.arange(1, 11) * 5.0  # px at a 640-pixel-wide image
@@ -267,7 +266,7 @@ def _read_outputs(out: Path, summary: dict) -> tuple[list[dict], dict[str, dict]
     assert len(overlays) == min(2, len(pairs))
     assert data["summary"]["num_pairs"] == summary["num_pairs"] == len(pairs)
     assert data["summary"]["num_invalid"] == 0 and data["summary"]["num_failed"] == 0
-    with open(out / reports.BOP_CSV) as f:
+    with open(out / reports.bop_csv_name(get_protocol(summary["dataset"]))) as f:
         rows = list(csv.DictReader(f))
     assert [(int(r["scene_id"]), int(r["im_id"]), int(r["obj_id"])) for r in rows] == [
         (p["scene_id"], p["im_id"], p["obj_id"]) for p in pairs
@@ -499,15 +498,7 @@ def test_tracking_runner_gives_every_batch_the_inputs_of_its_own_sequence(
 
     def step(variables, batch, key):
         batches.append((batch["ref_tokens"], batch["ref_pose"]))
-        b = batch["ref_pose"].shape[0]
-        return {
-            "pred_roc": batch["query_roc"],
-            "pred_rel_pose": np.broadcast_to(np.eye(4), (b, 4, 4)),
-            "pred_pose": batch["ref_pose"],
-            "inlier_ratio": np.ones(b),
-            "num_points": np.full(b, 100),
-            "valid": np.ones(b, bool),
-        }
+        return reference_pose_outputs(batch)
 
     session = InferenceSession(step, batch_size=batch_size)
     run = run_pairs(source, session, progress=False, sequence_inputs=sequence_inputs)
@@ -527,7 +518,8 @@ def test_tracking_runner_gives_every_batch_the_inputs_of_its_own_sequence(
             assert np.allclose(row, gt_pose[tuple(int(v) for v in tokens)], atol=1e-5)
     assert len(run.outcomes) == len(expected)
     if batch_size == 1:
-        assert len(batches) == len(expected)  # a 2-frame video spans 2 batches
+        # a 2-frame video spans 2 batches; one more call: the warm-up of the first batch
+        assert len(batches) == len(expected) + 1
 
 
 def test_real275_pair_list_is_evaluated_cross_scene_with_ar_and_add_recomputed(

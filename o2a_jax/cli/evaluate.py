@@ -5,8 +5,8 @@
         --workdir eval_out/lm --metrics-mode official --batch-size 8 --max-pairs 500
 
 Datasets: synthetic, linemod, lmo, ycbv, ycbv_tracking, tless, real275, tyol (an unknown name
-lists them). Reports (results.json, report.md, results_bop.csv, recall_*.png, hist_*.png, overlays/)
-go to --workdir.
+lists them). Reports (results.json, report.md, the BOP results METHOD_DATASET-SPLIT.csv, e.g.
+o2a_lmo-test.csv, recall_*.png, hist_*.png, overlays/) go to --workdir.
 """
 
 from __future__ import annotations
@@ -16,8 +16,10 @@ import argparse
 from o2a_jax.checkpoint import CheckpointError
 from o2a_jax.command import EXIT_OK, bad_input, run_main, setup_logging
 from o2a_jax.eval.failures import UNSCORABLE_POLICIES
+from o2a_jax.eval.metric_registry import METRICS
 from o2a_jax.eval.pipeline import EvalRequest, evaluate
 from o2a_jax.eval.protocols import get_protocol, known_protocols
+from o2a_jax.eval.reports import DEFAULT_METHOD_NAME
 from o2a_jax.eval.sources import DatasetOptions
 from o2a_jax.inference.loading import load_experiment_config
 from o2a_jax.inference.solver import SolverSettings
@@ -60,6 +62,27 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument(
+        "--metrics",
+        nargs="+",
+        default=(),
+        choices=tuple(METRICS),
+        metavar="METRIC",
+        help=f"metrics added to the protocol's, one or more of: {', '.join(METRICS)} (e.g. "
+        "`--metrics ar` for the BOP AR on linemod / lmo)",
+    )
+    p.add_argument(
+        "--method-name",
+        default=DEFAULT_METHOD_NAME,
+        help="METHOD of the BOP results file METHOD_DATASET-SPLIT.csv (non-empty, no '_': the "
+        "BOP toolkit splits the name at '_')",
+    )
+    _add_dataset_flags(p)
+    return p.parse_args(argv)
+
+
+def _add_dataset_flags(p: argparse.ArgumentParser) -> None:
+    """The flags of `DatasetOptions`: targets, pair list, models_info and unit checks."""
+    p.add_argument(
         "--all-targets",
         action="store_true",
         help="every annotated instance, even where test_targets_bop19.json lists the targets "
@@ -92,7 +115,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="evaluate a dataset whose unit plausibility checks fail (model extent vs diameter, "
         "GT depth vs depth map, 8-bit depth PNG), with a warning",
     )
-    return p.parse_args(argv)
 
 
 def dataset_options(args: argparse.Namespace) -> DatasetOptions:
@@ -122,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
             batch_size=args.batch_size,
             dataset_options=dataset_options(args),
             unscorable=args.unscorable,
+            method_name=args.method_name,
+            metrics=tuple(args.metrics),
             solver=None
             if args.solver is None
             else SolverSettings(official=args.solver == "official"),
