@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from o2a_jax.cli import evaluate as evaluate_cli
-from o2a_jax.cli.common import EXIT_BAD_INPUT
+from o2a_jax.command import EXIT_BAD_INPUT
 from o2a_jax.eval import reports
 from o2a_jax.eval.metric_registry import AR_WITHOUT_VSD, metric_intrinsics
 from o2a_jax.eval.pipeline import EvalRequest, evaluate, with_metrics
