@@ -17,7 +17,7 @@ transposed once at load, inside "host init + transfer"); `--kernel-layout params
 training ("params", Flax) layout instead, and with --torch `--kernel-layout both` times both
 layouts side by side with torch.
 
-Torch: by default the torch numbers are QUOTED from the reference material's torch_baseline.md
+Torch: by default the torch numbers are QUOTED from benchmarks/torch_baseline.md
 (official PyTorch One2Any, fp32 eager, 2 threads: 2787 ms at batch 1, 8386 ms at batch 4),
 measured on an Intel Xeon with AVX-512/AMX, not here. `--torch` instead times the baseline side
 by side on this machine: o2a_jax/parity/torch_model.py, an eager-torch port of the official

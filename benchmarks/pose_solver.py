@@ -1,6 +1,6 @@
 """Pose solver benchmark: jitted batched RANSAC-Umeyama vs a per-sample numpy loop.
 
-Problem (as in shared/reference/torch_baseline.md, "Pose solver"): N correspondences, source =
+Problem (as in benchmarks/torch_baseline.md, "Pose solver"): N correspondences, source =
 points on the surface of a 0.16 x 0.10 x 0.06 m box (object frame, metres), target = R source + t
 (t = (0.03, -0.02, 0.70) m, random R) plus 2 mm Gaussian noise, 10 % of the targets replaced by
 outliers uniform within +-0.15 m of the object centre; a different problem per sample.
