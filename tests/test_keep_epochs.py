@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from array_source import ArraySource
 from fake_model import FakeOne2Any
+from loop_config import loop_test_config
 
 from configs.sd15 import get_config as sd15_config
 from configs.sd15_official import get_config as sd15_official_config
-from configs.tiny import get_config
 from o2a_jax.checkpoint import Checkpointer, restore_variables
-from o2a_jax.config import ConfigError, apply_overrides
+from o2a_jax.config import ConfigError
 from o2a_jax.run_config import TrainConfig
 from o2a_jax.train import loop as loop_module
 from o2a_jax.train.loop import train
@@ -24,17 +24,8 @@ EPOCHS = 4
 
 
 def _config(cache, *overrides):
-    base = [
-        f"train.compile_cache_dir={cache}",
-        "data.prefetch=0",
-        "train.warmup_steps=0",
-        "train.async_checkpoint=false",
-        f"train.epochs={EPOCHS}",
-        "train.max_to_keep=1",
-        "train.checkpoint_every=100",
-        "train.log_every=1",
-    ]
-    return apply_overrides(get_config(), base + list(overrides))
+    epochs = [f"train.epochs={EPOCHS}", "train.max_to_keep=1", "train.checkpoint_every=100"]
+    return loop_test_config(cache, *epochs, *overrides)
 
 
 def _train(cfg, workdir, **kwargs):

@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 from array_source import ArraySource
 from fake_model import FakeOne2Any
+from loop_config import loop_test_config
 from test_train_loop_host_sync import _DispatchSpy, _spy_reads
 
 from configs.sd15_official import get_config as sd15_official_config
-from configs.tiny import get_config
 from o2a_jax.checkpoint import restore_variables
-from o2a_jax.config import ConfigError, apply_overrides
+from o2a_jax.config import ConfigError
 from o2a_jax.data.record import stack_records
 from o2a_jax.data.source_factory import open_source
 from o2a_jax.models.inputs import model_inputs, query_options
@@ -33,15 +33,6 @@ BATCH = 8
 HELDOUT = '[{"source": "synthetic", "split": "heldout", "max_pairs": 20}]'  # 2 batches + 4
 
 
-def _config(cache, *overrides):
-    base = [
-        f"train.compile_cache_dir={cache}",
-        "data.prefetch=0",
-        "train.warmup_steps=0",
-        "train.async_checkpoint=false",
-        "train.log_every=1",
-    ]
-    return apply_overrides(get_config(), base + list(overrides))
 
 
 def _train(cfg, workdir):
@@ -84,7 +75,7 @@ def _independent_loss(cfg, variables, normalization: str) -> float:
     ],  # fmt: skip
 )
 def test_validation_loss_is_the_saved_states_loss_on_the_pairs(tmp_path, normalization, mesh):
-    cfg = _config(
+    cfg = loop_test_config(
         tmp_path / "cache",
         "train.epochs=2",
         "train.keep_epochs=[1, 2]",
@@ -103,8 +94,8 @@ def test_validation_loss_is_the_saved_states_loss_on_the_pairs(tmp_path, normali
 
 
 def test_validation_changes_no_state(tmp_path):
-    plain = _config(tmp_path / "cache", "train.steps=4")
-    validated = _config(tmp_path / "cache", "train.steps=4", "train.validation_every=1",
+    plain = loop_test_config(tmp_path / "cache", "train.steps=4")
+    validated = loop_test_config(tmp_path / "cache", "train.steps=4", "train.validation_every=1",
                         f"data.validation={HELDOUT}")  # fmt: skip
     a = _train(plain, tmp_path / "plain")["state"]
     b = _train(validated, tmp_path / "validated")["state"]
@@ -123,24 +114,25 @@ def _no_step(monkeypatch):
 def test_an_unreadable_validation_source_is_refused_before_the_first_step(tmp_path, monkeypatch):
     _no_step(monkeypatch)
     missing = tmp_path / "no_such_dataset"
-    cfg = _config(tmp_path / "cache", f'data.validation=[{{"source": "bop", "root": "{missing}"}}]')
+    validation = f'data.validation=[{{"source": "bop", "root": "{missing}"}}]'
+    cfg = loop_test_config(tmp_path / "cache", validation)
     with pytest.raises(Exception, match="no_such_dataset") as info:
         _train(cfg, tmp_path / "run")
     assert "config key 'data.validation'" in "".join(getattr(info.value, "__notes__", []))
-    small = _config(
+    small = loop_test_config(
         tmp_path / "cache",
         """data.validation=[{"source": "synthetic", "split": "heldout", "max_pairs": 7}]""",
     )
     with pytest.raises(ConfigError, match="'data.validation': 7 pairs, fewer than one"):
         _train(small, tmp_path / "small")
     with pytest.raises(ConfigError, match="'train.validation_every'"):
-        _train(_config(tmp_path / "cache", "train.validation_every=2"), tmp_path / "every")
+        _train(loop_test_config(tmp_path / "cache", "train.validation_every=2"), tmp_path / "every")
 
 
 def test_validation_reads_the_host_once_per_validation_step(tmp_path, monkeypatch):
     # as tests/test_train_loop_host_sync.py (10 steps, log every 4, checkpoint every 6), with
     # a validation every 5 steps: its one fetch after steps 5 and 10, nothing else added
-    cfg = _config(
+    cfg = loop_test_config(
         tmp_path / "cache",
         "train.steps=10",
         "train.log_every=4",
