@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from o2a_jax.data import skips
-from o2a_jax.data.config import READER_NAMES, DataConfig
-from o2a_jax.data.readers import READERS, BopReader, DatasetLayoutError, open_reader
+from o2a_jax.data.config import DataConfig
+from o2a_jax.data.reader_registry import reader_class, reader_names
+from o2a_jax.data.readers import BopReader, DatasetLayoutError, PairReader, open_reader
 from o2a_jax.data.readers.foundationpose import FoundationPoseReader
 from o2a_jax.data.readers.obj import read_obj
 from o2a_jax.data.readers.ply import read_ply, write_ply
@@ -317,8 +318,12 @@ def test_bop_layout_errors_name_the_path(tmp_path):
         BopReader(tmp_path / "ds", "test")
 
 
-def test_registry_matches_config_and_open_reader(bop_root):
-    assert tuple(READERS) == READER_NAMES
+def test_registry_names_the_readers_that_config_and_open_reader_use(bop_root):
+    assert reader_names() == ("bop", "foundationpose", "real275")
+    classes = [reader_class(name) for name in reader_names()]
+    assert classes == [BopReader, FoundationPoseReader, Real275Reader]
+    for cls, name in zip(classes, reader_names(), strict=True):
+        assert issubclass(cls, PairReader) and cls.name == name
     cfg = DataConfig(source="bop", root=str(bop_root), split="test", crop_size=16,
                      max_symmetries=64, roc_rule="clip", min_query_pixels=10)  # fmt: skip
     reader = open_reader(cfg)

@@ -12,13 +12,11 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from o2a_jax.config import ConfigError, FieldCheck, check_fields
+from o2a_jax.data.reader_registry import source_names
 from o2a_jax.data.record import QUERY_INPUTS
 from o2a_jax.data.record_settings import RecordSettings
 from o2a_jax.data.synthetic.config import SyntheticConfig, check_symmetry_capacity
 
-READER_NAMES = ("bop", "foundationpose", "real275")
-"""Dataset readers (o2a_jax.data.readers registry)."""
-SOURCES = ("synthetic", "shards", *READER_NAMES)
 REFERENCE_POOLS = ("filtered", "all_views")
 """`random_in_scene` reference pools (o2a_jax.data.readers.bop)."""
 
@@ -125,8 +123,8 @@ def _check_members(key: str, members: tuple[SourceConfig, ...]) -> None:
     """ConfigError naming `DataConfig.<key>[i]`'s first invalid field, or repeated names."""
     for i, member in enumerate(members):
         where = f"DataConfig.{key}[{i}]"
-        if member.source not in SOURCES:
-            raise ConfigError(f"{where}.source: {member.source!r} is not one of {SOURCES}")
+        if member.source not in source_names():
+            raise ConfigError(f"{where}.source: {member.source!r} is not one of {source_names()}")
         if member.source != "synthetic" and not member.root:
             raise ConfigError(f"{where}.root: a dataset / shard folder for {member.source!r}")
         check_fields(member, _selection_checks(member), owner=where)
@@ -141,7 +139,8 @@ class DataConfig(SourceSelection, RecordSettings):
     every source; `record_settings()` gives them alone).
 
     source: "synthetic" (embedded generator, `synthetic` settings), "shards" (shard files under
-      `root`, see o2a_jax.data.shards) or a reader name (`READER_NAMES`, dataset under `root`).
+      `root`, see o2a_jax.data.shards) or a reader name (o2a_jax.data.reader_registry, dataset
+      under `root`).
     split: the reader's split folder ("test", "train", "real_test"...) or the synthetic split
       ("train" / "heldout").
     crop_*, roc_rule, max_symmetries, max_sym_disc_step, min_*_pixels, depth_outlier_filter:
@@ -201,7 +200,7 @@ class DataConfig(SourceSelection, RecordSettings):
         check_fields(
             self,
             [
-                ("source", self.source in SOURCES, f"one of {SOURCES}"),
+                ("source", self.source in source_names(), f"one of {source_names()}"),
                 (
                     "root",
                     self.source == "synthetic" or bool(self.root) or bool(self.sources),

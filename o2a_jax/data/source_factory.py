@@ -1,7 +1,7 @@
 """`open_source(cfg)`: the pair source a `DataConfig` names, one place for every kind.
 
 The synthetic generator, a shard folder (o2a_jax.data.shards), a dataset reader
-(o2a_jax.data.readers, by `READERS` name) or the concatenation of `cfg.sources`
+(o2a_jax.data.readers, by its name in data.reader_registry) or the concatenation of `cfg.sources`
 (o2a_jax.data.combined); each yields pair records by index (`loader.PairSource`), cut with the
 config's record settings. The loader (o2a_jax.data.loader) only batches them.
 """

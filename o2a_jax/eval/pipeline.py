@@ -268,7 +268,7 @@ def _given_or_opened(given, protocol, request, experiment, synthetic_data):
 def _open_source(protocol: EvalProtocol, request: EvalRequest, experiment, synthetic_data):
     """(source, models, protocol) of the run; the protocol carries the source's `deviations`
     (departures it was allowed to make) as extra notes."""
-    if protocol.name == "synthetic":
+    if protocol.layout == "synthetic":
         data = synthetic_data
         if data is None and experiment is not None:
             data = experiment.data

@@ -6,7 +6,9 @@ official test loaders (crop enlargement 1.2 vs 1.5, zero padding, ROC out-of-ran
 outlier filter) are fields whose defaults are the
 official test values; every report prints them.
 
-`get_protocol(name)` raises ValueError listing the known names for an unknown one.
+`get_protocol(name)` raises ValueError listing the known names for an unknown one; a new
+benchmark is one `EvalProtocol` in `PROTOCOLS` (or `register_protocol`), its dataset folder
+opened by the `eval.sources.DATASET_OPENERS` entry its `layout` names.
 """
 
 from __future__ import annotations
@@ -76,6 +78,8 @@ class EvalProtocol:
     official_vsd_mesh_dir: the folder the official evaluator renders for VSD in official mode
       (TYO-L: "models_eval"); None = `vsd_mesh_dir` in both modes.
     split: the dataset split folder the readers use.
+    layout: how the dataset folder is opened: the key of `eval.sources.DATASET_OPENERS` ("bop",
+      "real275"); "synthetic" is the embedded generator (no folder).
     bop_targets: a `test_targets_bop19.json` at the data root chooses the queries (BOP
       datasets scored on every target). False for the pair-list protocols (Real275, TYO-L:
       the Oryon list is the benchmark; `--targets FILE` opts in), docs/evaluation.md §7.6.
@@ -99,6 +103,7 @@ class EvalProtocol:
     vsd_mesh_dir: str = "models"
     official_vsd_mesh_dir: str | None = None
     split: str = "test"
+    layout: str = "bop"
     bop_targets: bool = True
     notes: tuple[str, ...] = ()
 
@@ -150,6 +155,7 @@ PROTOCOLS: dict[str, EvalProtocol] = {
             name="synthetic",
             title="Synthetic held-out objects (embedded generator)",
             reference_rule="synthetic",
+            layout="synthetic",
             metrics=("add_01d", "auc_add", "auc_adds", "nm_cm", "ar"),
             include_reference_query=False,
             crop_ratio=1.2,
@@ -237,6 +243,7 @@ PROTOCOLS: dict[str, EvalProtocol] = {
             paper_table="real275",
             pair_mean=True,
             split="real_test",
+            layout="real275",
             bop_targets=False,
             notes=(
                 "GT masks (oracle); AR per pair with the query depth as test depth, VSD on the "
@@ -261,6 +268,13 @@ PROTOCOLS: dict[str, EvalProtocol] = {
         ),
     )
 }
+
+
+def register_protocol(protocol: EvalProtocol) -> None:
+    """Add `protocol` under its name (a `--dataset` value); a taken name is refused."""
+    if protocol.name in PROTOCOLS:
+        raise ValueError(f"protocol {protocol.name!r}: the name is taken")
+    PROTOCOLS[protocol.name] = protocol
 
 
 def known_protocols() -> tuple[str, ...]:

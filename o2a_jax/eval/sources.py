@@ -3,13 +3,14 @@
 `open_dataset_source(protocol, data_root, ...)` returns `(source, models)`: a random-access
 source of `runner.EvalPair` (ids, pair record, full query view for VSD) and `scoring.ObjectModel`
 per object id (model points, diameter, models_info, mesh). The readers are built with the
-protocol's preprocessing settings, which cut their records.
+protocol's preprocessing settings, which cut their records. `DATASET_OPENERS` maps each
+`EvalProtocol.layout` to the function that opens such a folder (one entry per layout).
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Collection, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -54,11 +55,14 @@ __all__ = [
     "MISSING_TARGET",
     "OUTSIDE_PROTOCOL",
     "TARGETS_FILE",
+    "DATASET_OPENERS",
     "BopEvalSource",
+    "DatasetOpener",
     "DatasetOptions",
     "Real275EvalSource",
     "open_dataset_source",
     "read_bop_targets",
+    "register_dataset_opener",
 ]
 
 
@@ -407,16 +411,26 @@ def open_dataset_source(
     in official mode from the protocol's `official_vsd_mesh_dir` if set. Raises
     FileNotFoundError / `DatasetLayoutError` (a ValueError) naming what is missing or wrong.
     """
+    if protocol.layout not in DATASET_OPENERS:
+        raise ValueError(
+            f"dataset {protocol.name!r}: layout {protocol.layout!r} has no opener; known "
+            f"layouts: {', '.join(DATASET_OPENERS)} (eval.sources.DATASET_OPENERS)"
+        )
     root = Path(data_root)
     if not root.is_dir():
         raise FileNotFoundError(f"--data-root: {root} is not a directory ({protocol.title})")
-    if protocol.name == "real275":
-        return _open_real275(root, settings, options)
-    return _open_bop(protocol, root, settings, options, metrics_mode)
+    return DATASET_OPENERS[protocol.layout](protocol, root, settings, options, metrics_mode)
 
 
-def _open_real275(root: Path, settings: RecordSettings, options: DatasetOptions):
-    """(source, object models) of the Real275 pair list under `root`."""
+def _open_real275(
+    protocol: EvalProtocol,
+    root: Path,
+    settings: RecordSettings,
+    options: DatasetOptions,
+    metrics_mode: str,
+):
+    """(source, object models) of the Real275 pair list under `root` (the protocol and the
+    metrics mode change nothing here)."""
     if options.targets_file or options.all_targets:
         raise ValueError("--targets / --all-targets: Real275 has no BOP targets (pair list)")
     default = f"fixed_split/{DEFAULT_SPLIT}/{DEFAULT_LIST_NAME}"
@@ -479,3 +493,21 @@ def _open_bop(
     queries = [reader.pair_instances(i)[1] for i in source.indices]
     reader.probe_units(queries)
     return source, models
+
+
+DatasetOpener = Callable[
+    [EvalProtocol, Path, RecordSettings, DatasetOptions, str], tuple[ViewEvalSource, dict]
+]
+"""`opener(protocol, root, settings, options, metrics_mode) -> (source, object models)`: a
+dataset folder (an existing directory) as an evaluation source, its records cut with
+`settings`; raises FileNotFoundError / ValueError naming what is missing or wrong."""
+
+DATASET_OPENERS: dict[str, DatasetOpener] = {"bop": _open_bop, "real275": _open_real275}
+"""`EvalProtocol.layout` -> the function that opens such a dataset folder."""
+
+
+def register_dataset_opener(layout: str, opener: DatasetOpener) -> None:
+    """Add the opener of dataset folders of `layout`; a taken layout is refused."""
+    if layout in DATASET_OPENERS or layout == "synthetic":
+        raise ValueError(f"dataset layout {layout!r}: the name is taken")
+    DATASET_OPENERS[layout] = opener
