@@ -33,7 +33,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry.pose import transform_points
-from .arrays import DEFAULT_CHUNK_ELEMENTS, chunk, model_points, pose_pair, run_kernel
+from .arrays import (
+    DEFAULT_CHUNK_ELEMENTS,
+    check_chunk_elements,
+    chunk,
+    model_points,
+    pose_pair,
+    run_kernel,
+)
 from .mode import MetricsMode, Precision, check_mode, round_float16
 
 AddsDirection = Literal["gt_to_est", "est_to_gt"]
@@ -115,9 +122,30 @@ def _mean_distance(
     )
 
 
-def _check_chunk_elements(chunk_elements: int) -> None:
-    if int(chunk_elements) < 1:
-        raise ValueError(f"chunk_elements: expected a positive integer, got {chunk_elements}")
+def _pair_distance(
+    pose_est, pose_gt, points, direction, *, nearest, mode, precision, chunk_elements
+) -> np.ndarray:
+    """ADD (`nearest` False) or ADD-S of checked inputs, float64 of the pose batch shape,
+    metres; the queries are the GT-posed points for "gt_to_est", else the estimate-posed ones."""
+    check_mode(mode)
+    check_chunk_elements(chunk_elements)
+    if direction not in ADDS_DIRECTIONS:
+        raise ValueError(f"direction: expected one of {ADDS_DIRECTIONS}, got {direction!r}")
+    est, gt, batch = pose_pair(pose_est, pose_gt)
+    points = model_points(points)
+    if est.shape[0] == 0:
+        return np.zeros(batch)
+    queries, targets = (gt, est) if direction == "gt_to_est" else (est, gt)
+    out = _mean_distance(
+        queries,
+        targets,
+        points,
+        nearest=nearest,
+        mode=mode,
+        precision=precision,
+        chunk_elements=chunk_elements,
+    )
+    return out.reshape(batch)
 
 
 def add_error(
@@ -140,22 +168,8 @@ def add_error(
     Returns:
       float64 numpy of the batch shape, metres.
     """
-    check_mode(mode)
-    _check_chunk_elements(chunk_elements)
-    est, gt, batch = pose_pair(pose_est, pose_gt)
-    points = model_points(points)
-    if est.shape[0] == 0:
-        return np.zeros(batch)
-    out = _mean_distance(
-        gt,
-        est,
-        points,
-        nearest=False,
-        mode=mode,
-        precision=precision,
-        chunk_elements=chunk_elements,
-    )
-    return out.reshape(batch)
+    options = dict(mode=mode, precision=precision, chunk_elements=chunk_elements)
+    return _pair_distance(pose_est, pose_gt, points, "gt_to_est", nearest=False, **options)
 
 
 def adds_error(
@@ -179,25 +193,8 @@ def adds_error(
     Returns:
       float64 numpy of the batch shape, metres.
     """
-    check_mode(mode)
-    _check_chunk_elements(chunk_elements)
-    if direction not in ADDS_DIRECTIONS:
-        raise ValueError(f"direction: expected one of {ADDS_DIRECTIONS}, got {direction!r}")
-    est, gt, batch = pose_pair(pose_est, pose_gt)
-    points = model_points(points)
-    if est.shape[0] == 0:
-        return np.zeros(batch)
-    queries, targets = (gt, est) if direction == "gt_to_est" else (est, gt)
-    out = _mean_distance(
-        queries,
-        targets,
-        points,
-        nearest=True,
-        mode=mode,
-        precision=precision,
-        chunk_elements=chunk_elements,
-    )
-    return out.reshape(batch)
+    options = dict(mode=mode, precision=precision, chunk_elements=chunk_elements)
+    return _pair_distance(pose_est, pose_gt, points, direction, nearest=True, **options)
 
 
 def add_or_adds_error(

@@ -119,6 +119,12 @@ def symmetry_set(sym_transforms, sym_count) -> np.ndarray:
     return sym
 
 
+def check_chunk_elements(chunk_elements: int) -> None:
+    """ValueError unless `chunk_elements` (a kernel step's point-pair budget) is >= 1."""
+    if int(chunk_elements) < 1:
+        raise ValueError(f"chunk_elements: expected a positive integer, got {chunk_elements}")
+
+
 def chunk(total: int, per_item: int, budget: int) -> int:
     """Items per kernel step so that `chunk * per_item <= budget` (at least 1, at most total)."""
     return max(1, min(total, budget // max(per_item, 1)))

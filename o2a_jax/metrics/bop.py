@@ -39,6 +39,7 @@ from ..geometry.camera import project_points, validate_intrinsics
 from ..geometry.pose import compose, transform_points
 from .arrays import (
     DEFAULT_CHUNK_ELEMENTS,
+    check_chunk_elements,
     chunk,
     model_points,
     pose_pair,
@@ -126,8 +127,7 @@ def _bop_error(
     chunk_elements,
 ) -> np.ndarray:
     check_mode(mode)
-    if int(chunk_elements) < 1:
-        raise ValueError(f"chunk_elements: expected a positive integer, got {chunk_elements}")
+    check_chunk_elements(chunk_elements)
     est, gt, batch = pose_pair(pose_est, pose_gt)
     points = model_points(points) * MM_PER_M
     sym = symmetry_set(sym_transforms, sym_count)
