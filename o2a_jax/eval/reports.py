@@ -43,6 +43,12 @@ CURVE_FILES = (
     "recall_rotation.png",
     "recall_translation.png",
 )
+_RECALL_LABELS = (  # (title, x label) of each CURVE_FILES chart
+    ("accuracy vs ADD / ADD-S threshold (AUC range 0-10 cm)", "threshold (cm)"),
+    ("accuracy vs ADD(S) threshold / diameter (ADD-0.1d at 0.1)", "threshold / diameter"),
+    ("accuracy vs rotation threshold", "threshold (deg)"),
+    ("accuracy vs translation threshold", "threshold (cm)"),
+)
 HIST_FILES = ("hist_add.png", "hist_rotation.png", "hist_translation.png")
 OVERLAY_DIR = "overlays"
 OVERLAY_MIN_SIDE = 192
@@ -321,6 +327,15 @@ def markdown_report(summary: Mapping[str, Any], table: MetricsTable, protocol: E
     return "\n".join(lines)
 
 
+def _recall_chart(
+    errors: Mapping[str, np.ndarray], thresholds: np.ndarray, title: str, xlabel: str
+) -> np.ndarray:
+    """A recall-vs-threshold chart (RGB uint8): one curve per {label: errors (P,)}, the errors
+    in the unit of `thresholds` (T,)."""
+    series = {k: (thresholds, curves.accuracy_curve(v, thresholds)) for k, v in errors.items()}
+    return drawing.line_chart(series, title=title, xlabel=xlabel, ylabel="recall")
+
+
 def _curve_charts(results: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]:
     add = np.asarray([r["add_m"] for r in results])
     adds = np.asarray([r["adds_m"] for r in results])
@@ -329,38 +344,15 @@ def _curve_charts(results: Sequence[Mapping[str, Any]]) -> dict[str, np.ndarray]
     )
     rot = np.asarray([r["rot_deg"] for r in results])
     trans = np.asarray([r["trans_cm"] for r in results])
-    cm = np.linspace(0.0, 10.0, 201)
-    frac = np.linspace(0.0, 0.5, 201)
-    deg = np.linspace(0.0, 180.0, 361)
-    tcm = np.linspace(0.0, 20.0, 201)
+    recall = (  # per CURVE_FILES entry: {label: errors}, thresholds (cm, / diameter, deg, cm)
+        ({"ADD": add * 100.0, "ADD-S": adds * 100.0}, np.linspace(0.0, 10.0, 201)),
+        ({"ADD(S)": rel}, np.linspace(0.0, 0.5, 201)),
+        ({"rotation": rot}, np.linspace(0.0, 180.0, 361)),
+        ({"translation": trans}, np.linspace(0.0, 20.0, 201)),
+    )
+    axes = zip(CURVE_FILES, recall, _RECALL_LABELS, strict=True)
     return {
-        CURVE_FILES[0]: drawing.line_chart(
-            {
-                "ADD": (cm, curves.accuracy_curve(add * 100.0, cm)),
-                "ADD-S": (cm, curves.accuracy_curve(adds * 100.0, cm)),
-            },
-            title="accuracy vs ADD / ADD-S threshold (AUC range 0-10 cm)",
-            xlabel="threshold (cm)",
-            ylabel="recall",
-        ),
-        CURVE_FILES[1]: drawing.line_chart(
-            {"ADD(S)": (frac, curves.accuracy_curve(rel, frac))},
-            title="accuracy vs ADD(S) threshold / diameter (ADD-0.1d at 0.1)",
-            xlabel="threshold / diameter",
-            ylabel="recall",
-        ),
-        CURVE_FILES[2]: drawing.line_chart(
-            {"rotation": (deg, curves.accuracy_curve(rot, deg))},
-            title="accuracy vs rotation threshold",
-            xlabel="threshold (deg)",
-            ylabel="recall",
-        ),
-        CURVE_FILES[3]: drawing.line_chart(
-            {"translation": (tcm, curves.accuracy_curve(trans, tcm))},
-            title="accuracy vs translation threshold",
-            xlabel="threshold (cm)",
-            ylabel="recall",
-        ),
+        **{name: _recall_chart(errors, x, *labels) for name, (errors, x), labels in axes},
         HIST_FILES[0]: drawing.histogram_chart(
             rel, value_range=(0.0, 1.0), title="ADD(S) / diameter", xlabel="ADD(S) / d"
         ),
