@@ -10,6 +10,7 @@ imports it.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import sys
 from collections.abc import Callable
@@ -37,6 +38,18 @@ def bad_input(err: BaseException, label: str = "error") -> int:
     logging.getLogger(__name__).debug("%s: %r", label, err, exc_info=err)
     print(f"{label}: {err}", file=sys.stderr)
     return EXIT_BAD_INPUT
+
+
+def run_refusing_bad_input(
+    run: Callable[[argparse.Namespace], int], args: argparse.Namespace
+) -> int:
+    """`run(args)`'s exit status after `setup_logging()`; a FileNotFoundError or ValueError
+    (input it cannot use) is `bad_input`'s line and status instead."""
+    setup_logging()
+    try:
+        return run(args)
+    except (FileNotFoundError, ValueError) as err:
+        return bad_input(err)
 
 
 def run_main(main: Callable[[], int], *, huge_pages: bool = False) -> NoReturn:

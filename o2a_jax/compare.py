@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from o2a_jax.command import EXIT_MISMATCH, EXIT_OK, bad_input, run_main, setup_logging
+from o2a_jax.command import EXIT_MISMATCH, EXIT_OK, run_main, run_refusing_bad_input
 from o2a_jax.convert.formats import load_state_dict
 from o2a_jax.convert.torch_layout import torch_state_dict_to_flax
 from o2a_jax.models.config import ModelConfig, load_model_config
@@ -114,12 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         from o2a_jax.parity import train_step
 
         return train_step.main([a for a in argv if a != "--train-step"])
-    args = _parse(argv)
-    setup_logging()
-    try:
-        return _compare_forward(args)
-    except (FileNotFoundError, ValueError) as err:
-        return bad_input(err)
+    return run_refusing_bad_input(_compare_forward, _parse(argv))
 
 
 def _compare_forward(args: argparse.Namespace) -> int:

@@ -47,7 +47,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from o2a_jax.command import EXIT_MISMATCH, EXIT_OK, bad_input, setup_logging
+from o2a_jax.command import EXIT_MISMATCH, EXIT_OK, run_refusing_bad_input
 from o2a_jax.convert.torch_layout import flax_to_torch_state_dict, torch_state_dict_to_flax
 from o2a_jax.models.config import ModelConfig, load_model_config
 from o2a_jax.models.inputs import model_inputs
@@ -327,12 +327,7 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parse(argv)
-    setup_logging()
-    try:
-        return _compare_steps(args)
-    except (FileNotFoundError, ValueError) as err:
-        return bad_input(err)
+    return run_refusing_bad_input(_compare_steps, _parse(argv))
 
 
 def _compare_steps(args: argparse.Namespace) -> int:
