@@ -5,7 +5,8 @@
 the first JAX device unless given (e.g. "none (TPU compile only)"); `with_jax=False` leaves jax
 out (a benchmark that never imports it reports "jax": None, "device": None). `cpu_model()` and
 `machine_busy_s()` (CPU seconds of all processes since boot, to tell a loaded host) serve the
-benchmarks that time CPU work. Benchmarks import it as `common` (their folder is sys.path[0]).
+benchmarks that time CPU work; `run_cpu_benchmark(main)` is their script entry. Benchmarks
+import it as `common` (their folder is sys.path[0]).
 
 The compile benchmarks (tpu_compile, gpu_compile) and train_step share the rest: one row per
 subprocess (`run_worker`, the script's `--worker` flag: `dispatch_worker`), the compile CLI
@@ -28,10 +29,11 @@ import sys
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
+from o2a_jax import host_memory
 from o2a_jax.platforms import choose_quiet_platforms
 
 choose_quiet_platforms()
@@ -80,6 +82,15 @@ def machine(*, with_jax: bool = True, device: str | None = None, **extra: Any) -
 
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def run_cpu_benchmark(main: Callable[[], int | None]) -> NoReturn:
+    """Exit with `main()`'s status (None: 0), run as a CPU benchmark's script: JAX on the CPU
+    unless JAX_PLATFORMS says otherwise (no TPU probe where libtpu is installed), after one
+    re-exec with transparent huge pages (before any XLA buffer exists)."""
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    host_memory.reexec_with_huge_pages()
+    sys.exit(main())
 
 
 def run_worker(script: str, spec: dict, env: dict, timeout: int) -> dict:

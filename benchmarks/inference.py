@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import time
 
@@ -213,6 +212,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    os.environ.setdefault("JAX_PLATFORMS", "cpu")  # CPU benchmark: no TPU probe (libtpu in dev)
-    host_memory.reexec_with_huge_pages()  # once, before any XLA buffer exists
-    main()
+    common.run_cpu_benchmark(main)

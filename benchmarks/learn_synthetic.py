@@ -44,7 +44,6 @@ import argparse
 import dataclasses
 import json
 import logging
-import os
 import sys
 import tempfile
 import time
@@ -299,6 +298,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    os.environ.setdefault("JAX_PLATFORMS", "cpu")  # CPU benchmark: no TPU probe (libtpu in dev)
-    host_memory.reexec_with_huge_pages()  # once, before any XLA buffer exists
-    sys.exit(main())
+    common.run_cpu_benchmark(main)

@@ -515,6 +515,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    os.environ.setdefault("JAX_PLATFORMS", "cpu")  # CPU benchmark: no TPU probe (libtpu in dev)
-    host_memory.reexec_with_huge_pages()  # once, before any XLA buffer exists
-    main()
+    common.run_cpu_benchmark(main)
