@@ -14,6 +14,7 @@ instead of K transformed copies of the cloud.
 from __future__ import annotations
 
 import functools
+import inspect
 from typing import NamedTuple
 
 import jax
@@ -249,30 +250,19 @@ def _invalid(fit: RansacFit) -> RansacFit:
     )
 
 
-@functools.partial(
-    jax.jit,
-    static_argnames=(
-        "num_hypotheses",
-        "sample_size",
-        "threshold_mode",
-        "with_scale",
-        "refit_iterations",
-    ),
-)
-def _ransac_impl(
-    key,
-    source,
-    target,
-    valid,
-    inlier_threshold,
-    scale_reference,
-    *,
-    num_hypotheses,
-    sample_size,
-    threshold_mode,
-    with_scale,
-    refit_iterations,
-):
+class _Static(NamedTuple):
+    """`_ransac_impl`'s static options (hashable: one compiled program per value)."""
+
+    num_hypotheses: int
+    sample_size: int
+    threshold_mode: str
+    with_scale: bool
+    refit_iterations: int
+
+
+@functools.partial(jax.jit, static_argnames=("static",))
+def _ransac_impl(key, source, target, valid, inlier_threshold, scale_reference, *, static):
+    num_hypotheses, sample_size, threshold_mode, with_scale, refit_iterations = static
     dtype = jnp.result_type(source, target, jnp.float32)
     source, target = source.astype(dtype), target.astype(dtype)
     valid = valid & jnp.all(jnp.isfinite(source), -1) & jnp.all(jnp.isfinite(target), -1)
@@ -367,19 +357,20 @@ def ransac_umeyama(
     source, target, valid = jnp.asarray(source), jnp.asarray(target), jnp.asarray(valid)
     _check_inputs(source, target, valid, batched=False)
     _check_options(num_hypotheses, sample_size, inlier_threshold, threshold_mode)
-    return _ransac_impl(
-        key,
-        source,
-        target,
-        valid,
-        inlier_threshold,
-        scale_reference,
-        num_hypotheses=num_hypotheses,
-        sample_size=sample_size,
-        threshold_mode=threshold_mode,
-        with_scale=with_scale,
-        refit_iterations=refit_iterations if refit else 0,
+    static = _Static(
+        num_hypotheses, sample_size, threshold_mode, with_scale, refit_iterations if refit else 0
     )
+    return _ransac_impl(
+        key, source, target, valid, inlier_threshold, scale_reference, static=static
+    )
+
+
+_OPTIONS = frozenset(
+    name
+    for name, p in inspect.signature(ransac_umeyama).parameters.items()
+    if p.kind is p.KEYWORD_ONLY
+)
+"""The keyword options of `ransac_umeyama` (those `batched_ransac_umeyama` passes on)."""
 
 
 def _batch_keys(key, batch: int):
@@ -407,24 +398,13 @@ def batched_ransac_umeyama(keys, source, target, valid, *, vectorize=None, **opt
     source, target, valid = jnp.asarray(source), jnp.asarray(target), jnp.asarray(valid)
     _check_inputs(source, target, valid, batched=True)
     keys = _batch_keys(keys, source.shape[0])
+    unknown = sorted(set(options) - _OPTIONS)
+    if unknown:
+        raise ValueError(f"options: unknown keyword arguments {unknown}")
     scale_reference = options.pop("scale_reference", None)
-    static = {
-        "num_hypotheses": options.pop("num_hypotheses", 100),
-        "sample_size": options.pop("sample_size", 5),
-        "threshold_mode": options.pop("threshold_mode", "relative"),
-        "with_scale": options.pop("with_scale", False),
-    }
-    refit = options.pop("refit", True)
-    static["refit_iterations"] = options.pop("refit_iterations", DEFAULT_REFIT_ITERATIONS) * refit
-    inlier_threshold = options.pop("inlier_threshold", DEFAULT_RELATIVE_THRESHOLD)
-    if options:
-        raise ValueError(f"options: unknown keyword arguments {sorted(options)}")
-    _check_options(
-        static["num_hypotheses"], static["sample_size"], inlier_threshold, static["threshold_mode"]
-    )
     if vectorize is None:
         vectorize = jax.default_backend() != "cpu"
-    fn = functools.partial(_ransac_impl, inlier_threshold=inlier_threshold, **static)
+    fn = functools.partial(ransac_umeyama, **options)
     if scale_reference is None or jnp.ndim(scale_reference) == 0:
         per_sample = functools.partial(fn, scale_reference=scale_reference)
         args = (keys, source, target, valid)
