@@ -170,30 +170,15 @@ def _axis_map(
     return start, side, np.where(inside, src, -1)
 
 
-def crop_window(
-    mask,
-    *,
-    ratio: float,
-    out_size: int,
-    mode: CropMode = "train",
-    max_side: int = MAX_SIDE,
-    jitter: CropJitter | None = None,
-) -> CropWindow:
-    """The crop of the view whose processed object mask is `mask` (H, W) bool.
+def crop_window(mask, **options) -> CropWindow:
+    """The crop of the view whose processed object mask is `mask` (H, W) bool; `options`
+    (ratio, out_size, mode, max_side, jitter) as for `bbox_window`.
 
     Raises ValueError if the mask is empty or the window has no pixel inside the image (only a
     jittered centre can move it out); callers turn that into a counted sample skip.
     """
     mask = np.asarray(mask)
-    return bbox_window(
-        mask_bbox(mask),
-        mask.shape[:2],
-        ratio=ratio,
-        out_size=out_size,
-        mode=mode,
-        max_side=max_side,
-        jitter=jitter,
-    )
+    return bbox_window(mask_bbox(mask), mask.shape[:2], **options)
 
 
 def bbox_window(
