@@ -118,9 +118,7 @@ def vsd_error(
     depth_test_m: np.ndarray,
     K: np.ndarray,
     diameter_m: float,
-    *,
-    taus=VSD_TAUS,
-    delta_mm: float = VSD_DELTA_MM,
+    **tolerances,
 ) -> np.ndarray:
     """VSD errors (len(taus),) of one estimate: renders `mesh` in both poses, then compares.
 
@@ -131,7 +129,7 @@ def vsd_error(
       pose_est, pose_gt: (4, 4) object-to-camera poses, metres.
       depth_test_m: (H, W) test depth in metres (0 = missing); sets the render size.
       K: (3, 3) intrinsics of the test depth, pixels.
-      diameter_m, taus, delta_mm: as for `vsd_from_depths`.
+      diameter_m, tolerances (taus, delta_mm): as for `vsd_from_depths`.
     """
     check_vsd_renderer(renderer)
     height, width = np.asarray(depth_test_m).shape
@@ -139,6 +137,4 @@ def vsd_error(
     for pose in (pose_est, pose_gt):
         out = renderer.render([mesh], [np.asarray(pose, np.float64)], K, int(width), int(height))
         rendered.append(out.depth)
-    return vsd_from_depths(
-        rendered[0], rendered[1], depth_test_m, K, diameter_m, taus=taus, delta_mm=delta_mm
-    )
+    return vsd_from_depths(rendered[0], rendered[1], depth_test_m, K, diameter_m, **tolerances)
