@@ -33,14 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry.pose import transform_points
-from .arrays import (
-    DEFAULT_CHUNK_ELEMENTS,
-    check_chunk_elements,
-    chunk,
-    model_points,
-    pose_pair,
-    run_kernel,
-)
+from .arrays import DEFAULT_CHUNK_ELEMENTS, chunk, kernel_inputs, run_kernel
 from .mode import MetricsMode, Precision, check_mode, round_float16
 
 AddsDirection = Literal["gt_to_est", "est_to_gt"]
@@ -127,12 +120,9 @@ def _pair_distance(
 ) -> np.ndarray:
     """ADD (`nearest` False) or ADD-S of checked inputs, float64 of the pose batch shape,
     metres; the queries are the GT-posed points for "gt_to_est", else the estimate-posed ones."""
-    check_mode(mode)
-    check_chunk_elements(chunk_elements)
     if direction not in ADDS_DIRECTIONS:
         raise ValueError(f"direction: expected one of {ADDS_DIRECTIONS}, got {direction!r}")
-    est, gt, batch = pose_pair(pose_est, pose_gt)
-    points = model_points(points)
+    est, gt, batch, points = kernel_inputs(pose_est, pose_gt, points, mode, chunk_elements)
     if est.shape[0] == 0:
         return np.zeros(batch)
     queries, targets = (gt, est) if direction == "gt_to_est" else (est, gt)

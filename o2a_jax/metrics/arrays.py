@@ -15,7 +15,7 @@ import numpy as np
 
 from ..geometry.pose import bottom_row_defects, rotation_defects
 from ..geometry.symmetry import ORTHONORMAL_TOL
-from .mode import Precision, check_precision
+from .mode import Precision, check_mode, check_precision
 
 # Largest number of float elements (x 3 coordinates) one kernel step materialises: 2^22 point
 # pairs are 48 MiB of float32 differences, so memory stays bounded for 20k-vertex models.
@@ -96,6 +96,19 @@ def model_points(points, name: str = "points") -> np.ndarray:
     return points
 
 
+def kernel_inputs(
+    pose_est, pose_gt, points, mode: str, chunk_elements: int
+) -> tuple[np.ndarray, np.ndarray, tuple[int, ...], np.ndarray]:
+    """The checks every point-kernel metric (ADD family, MSSD, MSPD) runs first: `mode`, the
+    budget `chunk_elements` (>= 1), `pose_pair` and `model_points`. Returns est, gt (P, 4, 4)
+    float64, the batch shape and the points (N, 3) float64, in their input unit."""
+    check_mode(mode)
+    if int(chunk_elements) < 1:
+        raise ValueError(f"chunk_elements: expected a positive integer, got {chunk_elements}")
+    est, gt, batch = pose_pair(pose_est, pose_gt)
+    return est, gt, batch, model_points(points)
+
+
 def symmetry_set(sym_transforms, sym_count) -> np.ndarray:
     """Check a padded symmetry set (S, 4, 4) + count; return the valid (count, 4, 4) float64.
 
@@ -117,12 +130,6 @@ def symmetry_set(sym_transforms, sym_count) -> np.ndarray:
     # models_info rotations are rounded: the tolerance of geometry.symmetry's file check
     check_rotations(sym[:, :3, :3], "sym_transforms", "transform {i}", ORTHONORMAL_TOL)
     return sym
-
-
-def check_chunk_elements(chunk_elements: int) -> None:
-    """ValueError unless `chunk_elements` (a kernel step's point-pair budget) is >= 1."""
-    if int(chunk_elements) < 1:
-        raise ValueError(f"chunk_elements: expected a positive integer, got {chunk_elements}")
 
 
 def chunk(total: int, per_item: int, budget: int) -> int:

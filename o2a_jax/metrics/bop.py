@@ -37,15 +37,7 @@ import numpy as np
 
 from ..geometry.camera import project_points, validate_intrinsics
 from ..geometry.pose import compose, transform_points
-from .arrays import (
-    DEFAULT_CHUNK_ELEMENTS,
-    check_chunk_elements,
-    chunk,
-    model_points,
-    pose_pair,
-    run_kernel,
-    symmetry_set,
-)
+from .arrays import DEFAULT_CHUNK_ELEMENTS, chunk, kernel_inputs, run_kernel, symmetry_set
 from .mode import OFFICIAL_VERTEX_COUNT, MetricsMode, Precision, check_mode
 
 MM_PER_M = 1000.0
@@ -126,10 +118,8 @@ def _bop_error(
     precision,
     chunk_elements,
 ) -> np.ndarray:
-    check_mode(mode)
-    check_chunk_elements(chunk_elements)
-    est, gt, batch = pose_pair(pose_est, pose_gt)
-    points = model_points(points) * MM_PER_M
+    est, gt, batch, points = kernel_inputs(pose_est, pose_gt, points, mode, chunk_elements)
+    points = points * MM_PER_M
     sym = symmetry_set(sym_transforms, sym_count)
     sym[:, :3, 3] *= MM_PER_M
     pairs = est.shape[0]
