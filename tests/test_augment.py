@@ -1,7 +1,7 @@
 """Training augmentation: deterministic in its generator, contract-preserving, consistent."""
 
 import numpy as np
-from test_shards_loader import CROP, NSYM, _real_record
+from helpers.records import CROP, NSYM, real_record
 
 from o2a_jax.data.augment import Augmenter, crop_jitter, ref_depth_noise, ref_mask_noise
 from o2a_jax.data.config import AugmentConfig
@@ -16,7 +16,7 @@ ALL = AugmentConfig(
 
 
 def test_augmentation_is_a_pure_function_of_the_generator():
-    record = _real_record(1)
+    record = real_record(1)
     before = {k: v.copy() for k, v in record.items()}
     aug = Augmenter(ALL)
     a = aug(record, np.random.default_rng([0, 1, 2]))
@@ -30,7 +30,7 @@ def test_augmentation_is_a_pure_function_of_the_generator():
 
 
 def test_ref_depth_noise_keeps_roc_consistent_with_points_and_scale():
-    record = _real_record(2)
+    record = real_record(2)
     out = ref_depth_noise(
         record, np.random.default_rng(0), AugmentConfig(ref_depth_noise_std=0.003)
     )
@@ -46,7 +46,7 @@ def test_ref_depth_noise_keeps_roc_consistent_with_points_and_scale():
 
 
 def test_ref_mask_noise_zeroes_roc_and_points_off_the_new_mask():
-    record = _real_record(3)
+    record = real_record(3)
     out = ref_mask_noise(record, np.random.default_rng(5), AugmentConfig(ref_mask_noise_px=2))
     assert out["ref_mask"].sum() != record["ref_mask"].sum()
     assert not out["ref_roc"][~out["ref_mask"]].any()
@@ -60,7 +60,7 @@ def _window(lo_hi_side, centre):
 
 
 def test_crop_jitter_resamples_maps_and_intrinsics_consistently():
-    record = _real_record(4)
+    record = real_record(4)
     cfg = AugmentConfig(crop_shift=0.1, crop_scale=0.4)
     out = crop_jitter(record, "query", np.random.default_rng(1), cfg)
     draws = np.random.default_rng(1)  # the same draws, in crop_jitter's order

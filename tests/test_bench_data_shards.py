@@ -4,7 +4,7 @@ The benchmark is a script, not package code: loaded by `benchmark_module.load_be
 """
 
 import pytest
-from benchmark_module import load_benchmark
+from helpers.benchmark_module import load_benchmark
 
 bench = load_benchmark("bench_data_shards")
 

@@ -9,7 +9,7 @@ independent, an activation-sized one is all per pair.
 import json
 
 import pytest
-from benchmark_module import load_benchmark
+from helpers.benchmark_module import load_benchmark
 
 bench = load_benchmark("hlo_batch_split")
 

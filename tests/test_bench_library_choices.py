@@ -10,7 +10,7 @@ outliers and inliers on the box surface.
 
 import jax
 import numpy as np
-from benchmark_module import load_benchmark
+from helpers.benchmark_module import load_benchmark
 
 from o2a_jax.nn import winograd
 from o2a_jax.nn.norm import GroupNorm

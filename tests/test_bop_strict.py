@@ -14,7 +14,7 @@ import json
 import logging
 
 import pytest
-from test_readers import _write_bop
+from helpers.dataset_folders import write_bop
 
 from o2a_jax.data import skips
 from o2a_jax.data.readers import BopReader, DatasetLayoutError
@@ -38,7 +38,7 @@ def _keys(reader):
 
 
 def test_missing_depth_scale_skips_that_frame_with_the_file_and_field(tmp_path, caplog):
-    root = _write_bop(tmp_path / "d", broken_frame=False)
+    root = write_bop(tmp_path / "d", broken_frame=False)
     before = _keys(_reader(root))
     cams = root / "test" / "000001" / "scene_camera.json"
     _edit(cams, lambda d: d["7"].pop("depth_scale"))
@@ -50,7 +50,7 @@ def test_missing_depth_scale_skips_that_frame_with_the_file_and_field(tmp_path, 
 
 
 def test_an_image_without_a_camera_entry_is_counted(tmp_path, caplog):
-    root = _write_bop(tmp_path / "d", broken_frame=False)
+    root = write_bop(tmp_path / "d", broken_frame=False)
     _edit(root / "test" / "000002" / "scene_camera.json", lambda d: d.pop("2"))
     with caplog.at_level(logging.WARNING):
         reader = _reader(root)
@@ -60,7 +60,7 @@ def test_an_image_without_a_camera_entry_is_counted(tmp_path, caplog):
 
 
 def test_one_broken_annotation_skips_only_its_instance(tmp_path):
-    root = _write_bop(tmp_path / "d", broken_frame=False)
+    root = write_bop(tmp_path / "d", broken_frame=False)
     before = _keys(_reader(root))
     _edit(root / "test" / "000001" / "scene_gt.json", lambda d: d["3"][0].update(cam_t_m2c=[1]))
     reader = _reader(root)
@@ -70,12 +70,12 @@ def test_one_broken_annotation_skips_only_its_instance(tmp_path):
 
 
 def test_an_object_missing_from_models_info_is_an_error_naming_file_and_object(tmp_path):
-    root = _write_bop(tmp_path / "d", broken_frame=False)
+    root = write_bop(tmp_path / "d", broken_frame=False)
     info = root / "models_eval" / "models_info.json"
     _edit(info, lambda d: d.pop("2"))
     with pytest.raises(DatasetLayoutError, match=r"models_info\.json: objects \[2\] have no entry"):
         _reader(root)
-    _write_bop(tmp_path / "e", broken_frame=False)
+    write_bop(tmp_path / "e", broken_frame=False)
     info = tmp_path / "e" / "models_eval" / "models_info.json"
     _edit(info, lambda d: d["1"].pop("diameter"))
     with pytest.raises(DatasetLayoutError, match=r"objects \[1\] no 'diameter'"):

@@ -22,6 +22,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from helpers.bop_folders import CROWDED, KW, write_bop_folder, write_targets
+from helpers.eval_helpers import reference_pose_outputs
 
 from o2a_jax.cli import evaluate as evaluate_cli
 from o2a_jax.command import EXIT_BAD_INPUT
@@ -33,8 +35,6 @@ from o2a_jax.eval.runner import run_pairs
 from o2a_jax.eval.sources import open_dataset_source
 from o2a_jax.inference.predictors import oracle_predictor
 from o2a_jax.inference.session import InferenceSession
-from tests.eval_helpers import reference_pose_outputs
-from tests.test_eval_folders_targets import CROWDED, KW, write_bop_folder, write_targets
 
 BOP_HEADER = ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
 BOP_DATASETS = {"lm", "lmo", "tless", "ycbv", "tyol", "synthetic", "real275"}

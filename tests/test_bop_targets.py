@@ -16,7 +16,8 @@ import json
 import cv2
 import numpy as np
 import pytest
-from test_readers import _box_mask, _write_bop
+from helpers.dataset_folders import box_mask, write_bop
+from helpers.eval_helpers import evaluate_folder
 
 from o2a_jax.data.record_settings import RecordSettings
 from o2a_jax.eval import reports
@@ -27,7 +28,6 @@ from o2a_jax.eval.sources import (
     open_dataset_source,
     read_bop_targets,
 )
-from tests.eval_helpers import evaluate_folder
 
 KW = RecordSettings(crop_size=16, max_symmetries=128, roc_rule="clip", min_query_pixels=1)
 
@@ -48,7 +48,7 @@ def _queries(source):
 
 
 def test_targets_restrict_the_queries_and_all_targets_lifts_it(tmp_path):
-    root = _write_bop(tmp_path / "lm")
+    root = write_bop(tmp_path / "lm")
     protocol = get_protocol("linemod")
     everything, _ = open_dataset_source(protocol, root, settings=KW)
     _targets(root, [
@@ -66,7 +66,7 @@ def test_targets_restrict_the_queries_and_all_targets_lifts_it(tmp_path):
 
 
 def test_index_skips_and_missing_targets_reach_the_report(tmp_path):
-    root = _write_bop(tmp_path / "lm")  # scene 2 frame 5 has a broken camera entry
+    root = write_bop(tmp_path / "lm")  # scene 2 frame 5 has a broken camera entry
     _targets(root, [
         {"scene_id": 1, "im_id": 0, "obj_id": 1, "inst_count": 1},
         {"scene_id": 2, "im_id": 1, "obj_id": 2, "inst_count": 2},  # one instance only
@@ -81,10 +81,10 @@ def test_index_skips_and_missing_targets_reach_the_report(tmp_path):
 
 
 def test_small_and_empty_queries_count_and_recall_is_over_all_targets(tmp_path):
-    root = _write_bop(tmp_path / "lm")  # scene 2 frame 5 (object 2): broken camera entry
+    root = write_bop(tmp_path / "lm")  # scene 2 frame 5 (object 2): broken camera entry
     masks = root / "test" / "000001" / "mask_visib"
-    cv2.imwrite(str(masks / "000007_000000.png"), _box_mask(6, 8, 10, 13))  # 20 pixels
-    cv2.imwrite(str(masks / "000003_000001.png"), _box_mask(0, 0, 0, 0))  # no pixel
+    cv2.imwrite(str(masks / "000007_000000.png"), box_mask(6, 8, 10, 13))  # 20 pixels
+    cv2.imwrite(str(masks / "000003_000001.png"), box_mask(0, 0, 0, 0))  # no pixel
     summary, saved = evaluate_folder("linemod", root, tmp_path / "out")
     pairs = {(p["scene_id"], p["im_id"], p["obj_id"]): p for p in saved["pairs"]}
     # six annotated instances with a pair + the instance of the broken frame

@@ -9,20 +9,15 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 import pytest
-from fake_model import FakeOne2Any
+from helpers.fake_state import abstract_train_state, fake_train_state
+from helpers.reference_paths import REPO, TESTS
 
 from o2a_jax.checkpoint import Checkpointer, CheckpointError
-from o2a_jax.run_config import TrainConfig
 from o2a_jax.train import sharding
-from o2a_jax.train.optim import make_optimizer
-from o2a_jax.train.state import make_init_fn
 
-REPO = Path(__file__).resolve().parents[1]
-TESTS = REPO / "tests"
 STEPS = 4
 # train.py on the tiny config, without UNet attention (halves its compile time on CPU)
 FLAGS = [
@@ -55,6 +50,14 @@ def _train(workdir, cache, *extra):
     return cmd
 
 
+def _run_train(workdir, cache, *extra, timeout):
+    """train.py run to its end on one CPU device (captured output)."""
+    cmd = _train(workdir, cache, *extra)
+    return subprocess.run(
+        cmd, cwd=REPO, env=_env(), capture_output=True, text=True, timeout=timeout
+    )
+
+
 def _restore_numpy(step_dir: Path):
     tree = ocp.StandardCheckpointer().restore(step_dir / "state")
     return jax.tree.map(np.asarray, tree)
@@ -64,14 +67,7 @@ def _restore_numpy(step_dir: Path):
 def killed_and_resumed(tmp_path_factory):
     root = tmp_path_factory.mktemp("resume")
     cache = root / "cache"
-    full = subprocess.run(
-        _train(root / "full", cache),
-        cwd=REPO,
-        env=_env(),
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
+    full = _run_train(root / "full", cache, timeout=900)
     assert full.returncode == 0, full.stderr[-3000:]
 
     proc = subprocess.Popen(
@@ -89,14 +85,7 @@ def killed_and_resumed(tmp_path_factory):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     steps_at_kill = sorted(int(p.name) for p in ckpts.iterdir() if p.name.isdigit())
-    resumed = subprocess.run(
-        _train(root / "killed", cache, "--resume"),
-        cwd=REPO,
-        env=_env(),
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
+    resumed = _run_train(root / "killed", cache, "--resume", timeout=900)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     return root, steps_at_kill, resumed.stderr
 
@@ -127,48 +116,24 @@ def test_sigkill_then_resume_is_bitwise_equal_to_an_uninterrupted_run(killed_and
 
 
 def test_resume_without_a_checkpoint_fails_loudly(tmp_path):
-    out = subprocess.run(
-        _train(tmp_path / "empty", tmp_path / "cache", "--resume"),
-        cwd=REPO,
-        env=_env(),
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    out = _run_train(tmp_path / "empty", tmp_path / "cache", "--resume", timeout=300)
     assert out.returncode != 0
     assert "no checkpoint" in out.stderr
     assert not list((tmp_path / "empty" / "checkpoints").glob("[0-9]*"))
 
 
-def _fake_state(mesh):
-    model = FakeOne2Any()
-    params = jax.eval_shape(
-        lambda r: model.init(r, jnp.zeros((1, 8, 8, 3)), jnp.zeros((1, 8, 8, 7)), train=False),
-        jax.random.PRNGKey(0),
-    )["params"]
-    opt = make_optimizer(TrainConfig(), params)
-    init = make_init_fn(model, opt, 8)
-    state = jax.jit(init, out_shardings=sharding.replicated(mesh))(jax.random.PRNGKey(3))
-    return init, state
-
-
-def _abstract(init, mesh):
-    shapes = jax.eval_shape(init, jax.random.PRNGKey(0))
-    return sharding.structs(shapes, sharding.replicated(mesh))
-
-
 RESTORE_ON_4 = """
 import sys, jax, numpy as np
 sys.path.insert(0, {tests!r})
-from test_checkpoint_resume import _abstract, _fake_state
+from helpers.fake_state import abstract_train_state, fake_train_state
 from o2a_jax.train import sharding
 from o2a_jax.checkpoint import Checkpointer
 assert jax.device_count() == 4
 mesh = sharding.make_mesh()
-init, _ = _fake_state(mesh)
+init, _ = fake_train_state(mesh)
 ck = Checkpointer({path!r}, max_to_keep=2, async_save=False)
-tree, data, cfg = ck.restore({{"train": _abstract(init, mesh), "rng": jax.ShapeDtypeStruct(
-    (2,), np.uint32, sharding=sharding.replicated(mesh))}})
+rng = jax.ShapeDtypeStruct((2,), np.uint32, sharding=sharding.replicated(mesh))
+tree, data, cfg = ck.restore({{"train": abstract_train_state(init, mesh), "rng": rng}})
 leaf = tree["train"].params["decoder"]["kernel"]
 assert len(leaf.sharding.device_set) == 4
 np.save({out!r}, np.asarray(leaf))
@@ -179,7 +144,7 @@ print(data["position"], cfg["name"])
 def test_save_on_8_devices_restore_on_4(tmp_path):
     mesh = sharding.make_mesh()
     assert mesh.size == 8
-    _, state = _fake_state(mesh)
+    _, state = fake_train_state(mesh)
     ck = Checkpointer(tmp_path / "ck", max_to_keep=2, async_save=True)
     ck.save(5, {"train": state, "rng": jax.random.PRNGKey(1)}, {"position": 17}, {"name": "x"})
     ck.close()
@@ -198,13 +163,13 @@ def test_save_on_8_devices_restore_on_4(tmp_path):
 
 def test_restore_failures_raise_and_never_reinitialise(tmp_path):
     mesh = sharding.make_mesh()
-    init, state = _fake_state(mesh)
+    init, state = fake_train_state(mesh)
     empty = Checkpointer(tmp_path / "none", max_to_keep=2)
     with pytest.raises(CheckpointError, match="no complete checkpoint"):
-        empty.restore({"train": _abstract(init, mesh)})
+        empty.restore({"train": abstract_train_state(init, mesh)})
     ck = Checkpointer(tmp_path / "ck", max_to_keep=2, async_save=False)
     ck.save(1, {"train": state, "rng": jax.random.PRNGKey(1)}, {}, {})
-    wrong = _abstract(init, mesh)
+    wrong = abstract_train_state(init, mesh)
     kernel = wrong.params["decoder"]["kernel"]
     wrong.params["decoder"]["kernel"] = jax.ShapeDtypeStruct(
         kernel.shape[:-1] + (kernel.shape[-1] + 1,), kernel.dtype, sharding=kernel.sharding
@@ -216,7 +181,13 @@ def test_restore_failures_raise_and_never_reinitialise(tmp_path):
 
 def test_sigterm_saves_the_current_step_and_exits_cleanly(tmp_path):
     env = _env(2)
-    cmd = [sys.executable, str(TESTS / "fake_train.py"), str(tmp_path / "run"), "--steps", "500"]
+    cmd = [
+        sys.executable,
+        str(TESTS / "helpers" / "fake_train.py"),
+        str(tmp_path / "run"),
+        "--steps",
+        "500",
+    ]
     proc = subprocess.Popen(
         cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
     )

@@ -12,7 +12,7 @@ import logging
 
 import numpy as np
 import pytest
-from test_readers import _write_bop, _write_fp
+from helpers.dataset_folders import write_bop, write_fp
 
 from o2a_jax.config import ConfigError, apply_overrides
 from o2a_jax.data.combined import CombinedSource
@@ -29,7 +29,7 @@ def _config(tmp_path, members: str) -> DataConfig:
 
 
 def test_members_concatenate_in_order_with_counts_in_the_log(tmp_path, caplog):
-    bop, fp = _write_bop(tmp_path / "oo3d"), _write_fp(tmp_path / "gso")[0]
+    bop, fp = write_bop(tmp_path / "oo3d"), write_fp(tmp_path / "gso")[0]
     members = (
         f'[{{"source": "bop", "root": "{bop}", "split": "test", "max_pairs": 3}},'
         f' {{"source": "foundationpose", "root": "{fp}", "name": "gso"}}]'
@@ -60,7 +60,7 @@ def test_members_concatenate_in_order_with_counts_in_the_log(tmp_path, caplog):
 
 
 def test_the_official_oo3d_filters_reach_the_bop_reader(tmp_path):
-    bop = _write_bop(tmp_path / "oo3d")
+    bop = write_bop(tmp_path / "oo3d")
     plain = _config(tmp_path, f'[{{"source": "bop", "root": "{bop}", "split": "test"}}]')
     strict = _config(
         tmp_path,

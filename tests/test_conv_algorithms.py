@@ -13,10 +13,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers.conv_reference import direct_correlation
 from jax import lax
 
 from o2a_jax.nn import conv as conv_module
-from tests.conv_reference import direct_correlation
 
 RNG = np.random.default_rng(5)
 

@@ -7,7 +7,7 @@ import sys
 import ml_dtypes
 import numpy as np
 import pytest
-from reference_paths import FIXTURE_DIR
+from helpers.reference_paths import FIXTURE_DIR
 
 from o2a_jax.convert import formats
 

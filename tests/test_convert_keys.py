@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from reference_paths import STATE_DICT_TSV
+from helpers.reference_paths import STATE_DICT_TSV
 
 from o2a_jax.convert import keys
 from o2a_jax.convert.torch_layout import LEAF_RULES

@@ -5,7 +5,8 @@ official file -> Flax -> orbax -> Flax -> official file is bit-exact; Stable-Dif
 import numpy as np
 import pytest
 from flax import traverse_util
-from reference_paths import FIXTURE_DIR
+from helpers.reference_paths import FIXTURE_DIR
+from helpers.tree_asserts import assert_flat_identical
 
 from o2a_jax.convert import __main__ as cli
 from o2a_jax.convert import checkpoint, formats, pipeline
@@ -50,13 +51,6 @@ def fresh(cfg):
     return {"params": variables["params"], "batch_stats": variables["batch_stats"]}
 
 
-def _identical(a, b):
-    assert sorted(a) == sorted(b)
-    for k in a:
-        assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
-        assert a[k].tobytes() == b[k].tobytes(), k
-
-
 def test_fixture_config_json_resolves_to_the_preset(cfg):
     assert cli.resolve_config(str(FIXTURE_DIR / "config.json"), []) == cfg
     assert cli.resolve_config("parity_tiny_a", ["timestep=3"]).timestep == 3
@@ -70,7 +64,9 @@ def test_official_file_round_trips_through_orbax_bit_exact(tmp_path, fixture_sd,
               "--out", str(ckpt)])  # fmt: skip
     out = tmp_path / "back.safetensors"
     cli.main(["--to", "torch", "--input", str(ckpt), "--out", str(out)])
-    _identical(formats.load_state_dict(out), fixture_sd)  # all 869 entries, int64 counters too
+    assert_flat_identical(
+        formats.load_state_dict(out), fixture_sd
+    )  # all 869 entries, int64 counters too
 
     # The orbax variables are the fixture in Flax layout (Conv2d OIHW -> HWIO).
     loaded = checkpoint.load_converted(ckpt)
@@ -90,7 +86,7 @@ def test_load_converted_is_strict_about_the_variable_tree(tmp_path, fixture_vari
     leaves, _ = model_structure(cfg)
     abstract = _nest(dict(leaves))
     restored = checkpoint.load_converted(ckpt, abstract)
-    _identical(_flat(restored.variables), _flat(fixture_variables))
+    assert_flat_identical(_flat(restored.variables), _flat(fixture_variables))
     assert restored.torch_extras == {}
 
     other, _ = model_structure(parity_tiny_a(unet_context_dim=32, roe_text_dim=32))
@@ -130,7 +126,9 @@ def test_compvis_merge_replaces_exactly_vae_and_unet(
         assert merged["params"][name] is fresh["params"][name]
     assert merged["batch_stats"] == fresh["batch_stats"]
     for name in pipeline.SD_TOP_LEVEL:
-        _identical(_flat(merged["params"][name]), _flat(fixture_variables["params"][name]))
+        assert_flat_identical(
+            _flat(merged["params"][name]), _flat(fixture_variables["params"][name])
+        )
         fresh_leaf = next(iter(_flat(fresh["params"][name]).values()))
         assert not np.array_equal(fresh_leaf, next(iter(_flat(merged["params"][name]).values())))
     assert sorted(extras) == ["encoder.encoder_vq.post_quant_conv.bias",
@@ -157,10 +155,12 @@ def test_diffusers_cli_fills_sd_parts_and_reverses_to_torch(
     cli.main(["--to", "torch", "--input", str(ckpt), "--out", str(out)])
     back = formats.load_state_dict(out)
     sd_keys = L.select_sd_keys(fixture_sd)
-    _identical({k: back[k] for k in sd_keys}, sd_keys)  # post_quant_conv carried as an extra
+    assert_flat_identical(
+        {k: back[k] for k in sd_keys}, sd_keys
+    )  # post_quant_conv carried as an extra
     fresh_torch = pipeline.variables_to_official(fresh, cfg)
     non_sd = {k: v for k, v in fresh_torch.items() if not k.startswith(L.ONE2ANY_SD_PREFIXES)}
-    _identical({k: v for k, v in back.items() if k not in sd_keys}, non_sd)
+    assert_flat_identical({k: v for k, v in back.items() if k not in sd_keys}, non_sd)
 
 
 def test_merge_pretrained_lists_every_offender(fresh, fixture_variables):

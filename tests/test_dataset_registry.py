@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from eval_helpers import evaluate_folder
+from helpers.eval_helpers import evaluate_folder
 
 from o2a_jax.config import ConfigError
 from o2a_jax.data import reader_registry

@@ -3,7 +3,7 @@
 
 import numpy as np
 import pytest
-from dinov2_weights import hub_state_dict, tiny_dinov2
+from helpers.dinov2_weights import hub_state_dict, tiny_dinov2
 
 from o2a_jax.convert import keys, pipeline
 from o2a_jax.convert.dinov2 import (

@@ -4,7 +4,7 @@ leave the frozen ViT (or the rest) at its initialisation are refused."""
 
 import numpy as np
 import pytest
-from dinov2_weights import TINY_DINOV2, hub_state_dict, tiny_dinov2
+from helpers.dinov2_weights import TINY_DINOV2, hub_state_dict, tiny_dinov2
 
 from o2a_jax.convert import __main__ as convert_cli
 from o2a_jax.convert import formats, sd_layouts

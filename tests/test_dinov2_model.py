@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
-from dinov2_weights import (
+from helpers.dinov2_weights import (
     attention_block,
     bicubic,
     grid_sample,

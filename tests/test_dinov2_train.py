@@ -6,8 +6,8 @@ import dataclasses
 
 import jax
 import numpy as np
-from dinov2_weights import tiny_dinov2
-from fake_model import random_batch
+from helpers.dinov2_weights import tiny_dinov2
+from helpers.fake_model import random_batch
 
 from configs.tiny import get_config
 from o2a_jax.train import sharding

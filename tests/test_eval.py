@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers.eval_helpers import small_experiment, write_config_json, write_random_checkpoint
+from helpers.metric_refs import add_ref, adds_ref, rotation_deg_ref, vocap_ref
 
 from o2a_jax.checkpoint import Checkpointer
 from o2a_jax.config import to_dict
@@ -31,15 +33,6 @@ from o2a_jax.inference.predictors import oracle_predictor
 from o2a_jax.inference.solver import SolverSettings
 from o2a_jax.models.config import tiny
 from o2a_jax.models.structure import host_init
-from tests.eval_helpers import (
-    add_ref,
-    adds_ref,
-    rotation_deg_ref,
-    small_experiment,
-    vocap_ref,
-    write_config_json,
-    write_random_checkpoint,
-)
 
 REPO = Path(__file__).resolve().parents[1]
 SYNTHETIC_BOP_CSV = "o2a_synthetic-heldout.csv"  # METHOD_DATASET-SPLIT.csv of the default run

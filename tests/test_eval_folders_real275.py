@@ -19,6 +19,7 @@ import pickle
 
 import numpy as np
 import pytest
+from helpers.eval_helpers import REAL275_INFO, evaluate_folder, real275_folder
 
 from o2a_jax.data.readers import DatasetLayoutError
 from o2a_jax.data.record_settings import RecordSettings
@@ -27,10 +28,11 @@ from o2a_jax.eval import reports
 from o2a_jax.eval.protocols import get_protocol
 from o2a_jax.eval.sources import DatasetOptions, open_dataset_source
 from o2a_jax.geometry.pose import remove_scale
-from tests.eval_helpers import REAL275_INFO, evaluate_folder, real275_folder
 
 KW = RecordSettings(crop_size=16, max_symmetries=128, roc_rule="clip", min_query_pixels=1)
 PROTOCOL = get_protocol("real275")
+
+
 def _edit_gt(root, scene, image, change):
     path = root / "gts" / "real_test" / f"results_real_test_scene_{scene}_{image:04d}.pkl"
     gts = pickle.loads(path.read_bytes())

@@ -18,15 +18,20 @@ the data root; else an error naming both) and are refused where they would do no
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
-import cv2
-import numpy as np
 import pytest
+from helpers.bop_folders import (
+    CROWDED,
+    KW,
+    REF_BOX,
+    REF_T,
+    instance,
+    write_bop_folder,
+    write_targets,
+)
+from helpers.eval_helpers import evaluate_folder
 
 from o2a_jax.data.readers import DatasetLayoutError
-from o2a_jax.data.readers.ply import write_ply
-from o2a_jax.data.record_settings import RecordSettings
 from o2a_jax.eval import reports
 from o2a_jax.eval.protocols import get_protocol
 from o2a_jax.eval.sources import (
@@ -36,69 +41,6 @@ from o2a_jax.eval.sources import (
     open_dataset_source,
     read_bop_targets,
 )
-from tests.eval_helpers import evaluate_folder
-
-H, W = 48, 64
-K = [500.0, 0.0, 32.0, 0.0, 510.0, 24.0, 0.0, 0.0, 1.0]
-KW = RecordSettings(crop_size=16, max_symmetries=128, roc_rule="clip", min_query_pixels=1)
-HALF_MM = 25.0  # cube models: extent 50 mm, box diagonal 86.6 mm
-DIAMETER_MM = 80.0
-
-
-def instance(obj, box, t_mm, visib=0.9, rotvec=(0.1, 0.2, 0.0)):
-    """One annotation: object id, mask box (y0, x0, y1, x1), translation (mm), visib_fract."""
-    return {"obj": obj, "box": box, "t": t_mm, "visib": visib, "rotvec": rotvec}
-
-
-def write_bop_folder(root: Path, frames, *, objects=(1, 2), depth_scale=1.0, info=True) -> Path:
-    """A BOP folder: frames {(scene, im_id): [instance(...), ...]}; the depth map holds each
-    instance's GT depth inside its mask box (1.5 m elsewhere), so the units are consistent."""
-    models = root / "models_eval"
-    models.mkdir(parents=True)
-    cube = HALF_MM * np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
-    for obj in objects:
-        write_ply(models / f"obj_{obj:06d}.ply", cube)
-    models_info = {str(o): {"diameter": DIAMETER_MM} for o in objects}
-    (models / "models_info.json").write_text(json.dumps(models_info))
-    for scene in sorted({s for s, _ in frames}):
-        sdir = root / "test" / f"{scene:06d}"
-        for sub in ("rgb", "depth", "mask_visib"):
-            (sdir / sub).mkdir(parents=True)
-        cams, gts, infos = {}, {}, {}
-        for (s, im), insts in sorted(frames.items()):
-            if s != scene:
-                continue
-            cams[str(im)] = {"cam_K": K, "depth_scale": depth_scale}
-            gts[str(im)], infos[str(im)] = [], []
-            depth_mm = np.full((H, W), 1500.0)
-            for k, a in enumerate(insts):
-                R, _ = cv2.Rodrigues(np.asarray(a["rotvec"], np.float64))
-                gts[str(im)].append(
-                    {"obj_id": a["obj"], "cam_R_m2c": R.reshape(-1).tolist(), "cam_t_m2c": a["t"]}
-                )
-                y0, x0, y1, x1 = a["box"]
-                entry = {"bbox_visib": [x0, y0, x1 - x0, y1 - y0]}
-                if info:
-                    entry["visib_fract"] = a["visib"]
-                infos[str(im)].append(entry)
-                depth_mm[y0:y1, x0:x1] = a["t"][2]
-                mask = np.zeros((H, W), np.uint8)
-                mask[y0:y1, x0:x1] = 255
-                cv2.imwrite(str(sdir / "mask_visib" / f"{im:06d}_{k:06d}.png"), mask)
-            rgb = np.random.default_rng(im + 100 * scene).integers(0, 255, (H, W, 3), np.uint8)
-            cv2.imwrite(str(sdir / "rgb" / f"{im:06d}.png"), rgb)
-            png = np.round(depth_mm / depth_scale).astype(np.uint16)
-            cv2.imwrite(str(sdir / "depth" / f"{im:06d}.png"), png)
-        (sdir / "scene_camera.json").write_text(json.dumps(cams))
-        (sdir / "scene_gt.json").write_text(json.dumps(gts))
-        (sdir / "scene_gt_info.json").write_text(json.dumps(infos))
-    return root
-
-
-def write_targets(path: Path, entries) -> Path:
-    path.write_text(json.dumps([dict(zip(("scene_id", "im_id", "obj_id", "inst_count"), e,
-                                         strict=True)) for e in entries]))  # fmt: skip
-    return path
 
 
 def queries(source) -> list[tuple[int, int, int, int]]:
@@ -108,21 +50,6 @@ def queries(source) -> list[tuple[int, int, int, int]]:
         q = source.reader.pair_instances(i)[1]
         out.append((int(q.scene_dir.name), q.im_id, q.obj_id, q.k))
     return out
-
-
-# Object 1 three times in scene 1 image 4: barely visible first, then 0.8, then 0.5. The two
-# visible ones repeat the reference's box and pose (T_rel = I), so the ROC oracle solves them
-# exactly and a recall below 1 could only come from a wrong row.
-REF_BOX, REF_T = (5, 5, 25, 30), (0, 0, 800)
-CROWDED = {
-    (1, 0): [instance(1, REF_BOX, REF_T)],
-    (1, 4): [
-        instance(1, (30, 40, 34, 44), (5, 0, 900), visib=0.004),
-        instance(1, REF_BOX, REF_T, visib=0.8),
-        instance(1, REF_BOX, REF_T, visib=0.5),
-    ],
-    (1, 6): [instance(2, (8, 8, 40, 50), (0, 0, 760))],
-}
 
 
 def test_pair_list_protocol_ignores_the_root_targets_unless_given_with_targets(tmp_path):

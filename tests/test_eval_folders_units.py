@@ -19,19 +19,16 @@ import pickle
 import cv2
 import numpy as np
 import pytest
-from test_eval_folders_targets import DIAMETER_MM, HALF_MM, REF_BOX, REF_T, instance
-from test_eval_folders_targets import write_bop_folder as _write_bop_folder
+from helpers.bop_folders import DIAMETER_MM, HALF_MM, KW, REF_BOX, REF_T, instance, write_bop_folder
+from helpers.eval_helpers import real275_folder
 
 from o2a_jax.cli.evaluate import dataset_options, parse_args
 from o2a_jax.data.readers.ply import write_ply
 from o2a_jax.data.readers.validate import UnitMismatch
-from o2a_jax.data.record_settings import RecordSettings
 from o2a_jax.data.skips import DEPTH_NOT_16_BIT, SampleSkipped
 from o2a_jax.eval.protocols import get_protocol
 from o2a_jax.eval.sources import DatasetOptions, open_dataset_source
-from tests.eval_helpers import real275_folder
 
-KW = RecordSettings(crop_size=16, max_symmetries=128, roc_rule="clip", min_query_pixels=1)
 FRAMES = {
     (1, 0): [instance(1, REF_BOX, REF_T)],
     (1, 2): [instance(1, REF_BOX, REF_T)],
@@ -60,7 +57,7 @@ def _refused_then_accepted(root, match, caplog, dataset="linemod"):
 
 
 def test_translation_in_metres_is_named_against_the_depth_map(tmp_path, caplog):
-    root = _write_bop_folder(tmp_path / "lm", FRAMES)
+    root = write_bop_folder(tmp_path / "lm", FRAMES)
     gt = root / "test" / "000001" / "scene_gt.json"
 
     def to_metres(d):
@@ -83,14 +80,14 @@ def test_translation_in_metres_is_named_against_the_depth_map(tmp_path, caplog):
 def test_depth_scale_off_by_ten_is_named(tmp_path, caplog):
     """YCB-V stores depth at 0.1 mm: a PNG written at 0.1 with depth_scale 1.0 reads 10x too
     shallow."""
-    root = _write_bop_folder(tmp_path / "ycbv", FRAMES, depth_scale=0.1)
+    root = write_bop_folder(tmp_path / "ycbv", FRAMES, depth_scale=0.1)
     cams = root / "test" / "000001" / "scene_camera.json"
     _edit(cams, lambda d: [v.__setitem__("depth_scale", 1.0) for v in d.values()])
     _refused_then_accepted(root, r"depth_scale 1\).*median depth 8 m.*factor of 10", caplog)
 
 
 def test_a_model_in_metres_against_a_diameter_in_mm_is_named(tmp_path, caplog):
-    root = _write_bop_folder(tmp_path / "lm", FRAMES)
+    root = write_bop_folder(tmp_path / "lm", FRAMES)
     cube = HALF_MM / 1000 * np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
     write_ply(root / "models_eval" / "obj_000001.ply", cube)
     _refused_then_accepted(
@@ -101,14 +98,14 @@ def test_a_model_in_metres_against_a_diameter_in_mm_is_named(tmp_path, caplog):
 
 
 def test_a_diameter_in_metres_is_named(tmp_path, caplog):
-    root = _write_bop_folder(tmp_path / "lm", FRAMES)
+    root = write_bop_folder(tmp_path / "lm", FRAMES)
     info = root / "models_eval" / "models_info.json"
     _edit(info, lambda d: d["1"].__setitem__("diameter", DIAMETER_MM / 1000))
     _refused_then_accepted(root, r"diameter 0\.08 mm.*diameter is in metres", caplog)
 
 
 def test_an_8_bit_depth_png_is_named(tmp_path, caplog):
-    root = _write_bop_folder(tmp_path / "lm", FRAMES)
+    root = write_bop_folder(tmp_path / "lm", FRAMES)
     path = root / "test" / "000001" / "depth" / "000000.png"
     cv2.imwrite(str(path), np.full((48, 64), 200, np.uint8))
     assert cv2.imread(str(path), cv2.IMREAD_UNCHANGED).dtype == np.uint8
@@ -148,7 +145,7 @@ def _index_of_image(source, im_id):
 def test_an_8_bit_depth_png_past_the_probed_query_is_a_counted_skip(tmp_path):
     """depth_scale and the PNG are per image: image 2's 8-bit depth is found when it is read,
     though the units probe (image 0) passed."""
-    root = _write_bop_folder(tmp_path / "lm", FRAMES)
+    root = write_bop_folder(tmp_path / "lm", FRAMES)
     path = root / "test" / "000001" / "depth" / "000002.png"
     cv2.imwrite(str(path), np.full((48, 64), 200, np.uint8))
     source, _ = _open(root)
@@ -163,7 +160,7 @@ def test_an_8_bit_depth_png_past_the_probed_query_is_a_counted_skip(tmp_path):
 
 @pytest.mark.parametrize("first_unusable", ["rgb missing", "mask empty"])
 def test_the_units_probe_moves_to_the_next_query_of_the_scene(tmp_path, first_unusable):
-    root = _write_bop_folder(tmp_path / "lm", FRAMES)
+    root = write_bop_folder(tmp_path / "lm", FRAMES)
     scene = root / "test" / "000001"
     if first_unusable == "rgb missing":
         (scene / "rgb" / "000000.png").unlink()

@@ -20,17 +20,15 @@ import json
 
 import numpy as np
 import pytest
-from test_eval_folders_targets import REF_BOX, REF_T, instance, write_bop_folder
+from helpers.bop_folders import KW, REF_BOX, REF_T, instance, write_bop_folder
+from helpers.eval_helpers import evaluate_folder
 
 from o2a_jax.data.readers import DatasetLayoutError
 from o2a_jax.data.readers.ply import write_ply
-from o2a_jax.data.record_settings import RecordSettings
 from o2a_jax.eval.protocols import get_protocol
 from o2a_jax.eval.sources import DatasetOptions, open_dataset_source
 from o2a_jax.metrics.arrays import check_rotations
-from tests.eval_helpers import evaluate_folder
 
-KW = RecordSettings(crop_size=16, max_symmetries=128, roc_rule="clip", min_query_pixels=1)
 FRAMES = {
     (1, 0): [instance(1, REF_BOX, REF_T)],
     (1, 2): [instance(1, REF_BOX, REF_T), instance(2, (8, 30, 40, 60), (0, 0, 760))],

@@ -25,6 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers.eval_helpers import reference_pose_outputs, small_experiment, write_random_checkpoint
+from helpers.metric_refs import add_ref, adds_ref, transform, vocap_ref
 
 from o2a_jax.data.readers.ply import read_ply, write_ply
 from o2a_jax.data.readers.real275 import REAL275_K
@@ -39,15 +41,6 @@ from o2a_jax.geometry.pose import random_rotation, rotation_matrix
 from o2a_jax.inference.predictors import oracle_predictor
 from o2a_jax.inference.session import InferenceSession
 from o2a_jax.models.one2any import One2Any
-from tests.eval_helpers import (
-    add_ref,
-    adds_ref,
-    reference_pose_outputs,
-    small_experiment,
-    transform,
-    vocap_ref,
-    write_random_checkpoint,
-)
 
 OBJECTS = (16, 21)
 EXPECTED_FILES = (

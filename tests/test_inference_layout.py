@@ -16,6 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import traverse_util
+from helpers.conv_reference import direct_correlation
 from jax import lax
 
 from o2a_jax.inference.estimator import PoseEstimator
@@ -29,7 +30,6 @@ from o2a_jax.models.one2any import One2Any
 from o2a_jax.models.structure import host_init, model_structure
 from o2a_jax.nn import conv as conv_module
 from o2a_jax.nn.conv import INFERENCE_KERNELS, ConvTranspose2d, Linear
-from tests.conv_reference import direct_correlation
 
 RNG = np.random.default_rng(11)
 SAME = ((1, 1), (1, 1))

@@ -17,7 +17,7 @@ import jax
 import numpy as np
 import pytest
 from flax import traverse_util
-from reference_paths import FIXTURE_DIR
+from helpers.reference_paths import FIXTURE_DIR
 
 from o2a_jax.checkpoint import Checkpointer
 from o2a_jax.convert import formats, pipeline, sd_layouts

@@ -6,9 +6,9 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
-from array_source import ArraySource
-from fake_model import FakeOne2Any
-from loop_config import loop_test_config
+from helpers.array_source import ArraySource
+from helpers.fake_model import FakeOne2Any
+from helpers.loop_config import loop_test_config
 
 from configs.sd15 import get_config as sd15_config
 from configs.sd15_official import get_config as sd15_official_config

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers.conv_reference import direct_correlation
 from jax.sharding import Mesh
 from jax.sharding import PartitionSpec as P
 
@@ -31,7 +32,6 @@ from o2a_jax.nn.kernel_policy import (
     platform_of,
     resolve_conv_impl,
 )
-from tests.conv_reference import direct_correlation
 
 RNG = np.random.default_rng(11)
 

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from tree_asserts import assert_trees_close
+from helpers.tree_asserts import assert_trees_close
 
 from configs.tiny import get_config
 from o2a_jax.cli import shards as shards_cli

@@ -4,7 +4,7 @@ in milliseconds. The VAE itself: tests/test_latents_model.py."""
 
 import numpy as np
 import pytest
-from test_shards_loader import CROP, NSYM, _real_record
+from helpers.records import CROP, NSYM, real_record
 
 from o2a_jax.config import ConfigError
 from o2a_jax.data.config import AugmentConfig, DataConfig
@@ -61,7 +61,7 @@ def _write_shards(folder, seed=0):
         path = folder / f"pairs-{s:05d}-of-00002.o2ashard"
         with ShardWriter(path, crop_size=CROP, max_symmetries=NSYM) as writer:
             for i in range(count):
-                record = _real_record(seed + 10 * s + i)
+                record = real_record(seed + 10 * s + i)
                 writer.add(record)
                 records.append(record)
     return records
@@ -192,7 +192,7 @@ def test_a_rewritten_shard_makes_its_sidecar_stale(shard_dir):
     path.unlink()
     with ShardWriter(path, crop_size=CROP, max_symmetries=NSYM) as writer:
         for i in range(COUNTS[1]):
-            writer.add(_real_record(100 + i))
+            writer.add(real_record(100 + i))
     with pytest.raises(LatentSidecarError, match="another version of pairs-00001"):
         ShardedPairSource(folder, query_input="latents")
 

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from fake_model import random_batch
+from helpers.fake_model import random_batch
 
 from o2a_jax.train.losses import roc_loss, roc_loss_terms, smooth_l1, symmetric_roc_transforms
 

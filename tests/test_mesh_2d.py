@@ -15,9 +15,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from fake_model import FakeOne2Any, random_batch
+from helpers.fake_model import FakeOne2Any, random_batch
+from helpers.tree_asserts import assert_trees_close
 from jax.sharding import PartitionSpec as P
-from tree_asserts import assert_trees_close
 
 from configs.tiny import get_config
 from o2a_jax.checkpoint import Checkpointer

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from helpers.metric_refs import add_ref, adds_ref, pose
 
 from o2a_jax.geometry.pose import rotation_matrix
 from o2a_jax.metrics.add import (
@@ -13,35 +14,12 @@ from o2a_jax.metrics.add import (
 )
 
 
-def _pose(axis=(0.0, 0.0, 1.0), angle=0.0, t=(0.0, 0.0, 0.8)):
-    T = np.eye(4)
-    T[:3, :3] = rotation_matrix(np.asarray(axis, float), angle)
-    T[:3, 3] = t
-    return T
-
-
-def _posed(T, pts):
-    return pts @ T[:3, :3].T + T[:3, 3]
-
-
-def _np_add(est, gt, pts):
-    return np.linalg.norm(_posed(est, pts) - _posed(gt, pts), axis=1).mean()
-
-
-def _np_adds(est, gt, pts, direction):
-    q, t = (_posed(gt, pts), _posed(est, pts))
-    if direction == "est_to_gt":
-        q, t = t, q
-    dist = np.linalg.norm(q[:, None, :] - t[None, :, :], axis=-1)
-    return dist.min(axis=1).mean()
-
-
 def _random_poses(rng, count, max_angle):
     poses = []
     for _ in range(count):
         axis = rng.normal(size=3)
         t = np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), rng.uniform(0.6, 1.5)])
-        poses.append(_pose(axis, rng.uniform(0, max_angle), t))
+        poses.append(pose(axis, rng.uniform(0, max_angle), t))
     return np.stack(poses)
 
 
@@ -52,14 +30,14 @@ def model():
 
 
 def test_identity_pose_gives_zero_add_and_adds(model):
-    gt = _pose((1.0, 2.0, 3.0), 0.7, (0.1, -0.05, 0.9))
+    gt = pose((1.0, 2.0, 3.0), 0.7, (0.1, -0.05, 0.9))
     assert add_error(gt, gt, model) == 0.0
     assert adds_error(gt, gt, model, direction="gt_to_est") == 0.0
     assert adds_error(gt, gt, model, direction="est_to_gt") == 0.0
 
 
 def test_one_centimetre_translation_gives_add_one_centimetre(model):
-    gt = _pose((1.0, 0.0, 1.0), 0.4, (0.05, 0.02, 1.2))
+    gt = pose((1.0, 0.0, 1.0), 0.4, (0.05, 0.02, 1.2))
     est = gt.copy()
     est[:3, 3] += np.array([0.006, 0.0, 0.008])  # |shift| = 1 cm
     assert add_error(est, gt, model) == pytest.approx(0.01, abs=1e-9)
@@ -67,7 +45,7 @@ def test_one_centimetre_translation_gives_add_one_centimetre(model):
     for direction in ("gt_to_est", "est_to_gt"):
         adds = adds_error(est, gt, model, direction=direction)
         assert adds <= 0.01 + 1e-9
-        assert adds == pytest.approx(_np_adds(est, gt, model, direction), abs=1e-7)
+        assert adds == pytest.approx(adds_ref(est, gt, model, direction), abs=1e-7)
 
 
 def test_flip_symmetric_box_gives_zero_adds_but_positive_add():
@@ -75,11 +53,11 @@ def test_flip_symmetric_box_gives_zero_adds_but_positive_add():
     half = rng.uniform(-1, 1, size=(100, 3)) * np.array([0.06, 0.04, 0.02])
     flip = np.diag([-1.0, -1.0, 1.0])  # 180 deg about z maps the point set onto itself
     box = np.concatenate([half, half @ flip.T])
-    gt = _pose((0.3, 1.0, 0.2), 1.1, (0.0, 0.1, 0.7))
+    gt = pose((0.3, 1.0, 0.2), 1.1, (0.0, 0.1, 0.7))
     est = gt.copy()
     est[:3, :3] = gt[:3, :3] @ flip
     add = add_error(est, gt, box)
-    assert add == pytest.approx(_np_add(est, gt, box), rel=1e-6)
+    assert add == pytest.approx(add_ref(est, gt, box), rel=1e-6)
     assert add > 0.03
     for direction in ("gt_to_est", "est_to_gt"):
         assert adds_error(est, gt, box, direction=direction) < 1e-7
@@ -92,8 +70,8 @@ def test_adds_directions_differ_and_match_brute_force(model):
     est[:, :3, 3] = gt[:, :3, 3] + rng.normal(scale=0.02, size=(5, 3))
     g2e = adds_error(est, gt, model, direction="gt_to_est", precision="float64")
     e2g = adds_error(est, gt, model, direction="est_to_gt", precision="float64")
-    want_g2e = [_np_adds(e, g, model, "gt_to_est") for e, g in zip(est, gt, strict=True)]
-    want_e2g = [_np_adds(e, g, model, "est_to_gt") for e, g in zip(est, gt, strict=True)]
+    want_g2e = [adds_ref(e, g, model, "gt_to_est") for e, g in zip(est, gt, strict=True)]
+    want_e2g = [adds_ref(e, g, model, "est_to_gt") for e, g in zip(est, gt, strict=True)]
     np.testing.assert_allclose(g2e, want_g2e, rtol=1e-12)
     np.testing.assert_allclose(e2g, want_e2g, rtol=1e-12)
     assert np.all(np.abs(g2e - e2g) > 1e-5)
@@ -105,8 +83,8 @@ def test_adds_direction_hand_derived_on_an_uneven_line():
     # GT->est: (0,0)->(0,0) 0; (1,0)->(0,0) or (0,1) 1; (0,3)->(0,1) 2: mean 1 cm.
     # est->GT: (0,0)->(0,0) 0; (0,1)->(0,0) or (1,0) 1; (-3,0)->(0,0) 3: mean 4/3 cm.
     pts = np.array([[0.0, 0.0, 0.0], [0.01, 0.0, 0.0], [0.0, 0.03, 0.0]])
-    gt = _pose(t=(0.0, 0.0, 1.0))
-    est = _pose((0.0, 0.0, 1.0), np.pi / 2, (0.0, 0.0, 1.0))
+    gt = pose(t=(0.0, 0.0, 1.0))
+    est = pose((0.0, 0.0, 1.0), np.pi / 2, (0.0, 0.0, 1.0))
     g2e = adds_error(est, gt, pts, direction="gt_to_est", precision="float64")
     e2g = adds_error(est, gt, pts, direction="est_to_gt", precision="float64")
     assert g2e == pytest.approx(0.01, abs=1e-12)
@@ -126,8 +104,8 @@ def test_float32_kernel_agrees_with_float64_numpy_relative_to_object_size():
     est[0] = gt[0]
     add32 = add_error(est, gt, pts)
     adds32 = adds_error(est, gt, pts)
-    add64 = [_np_add(e, g, pts) for e, g in zip(est, gt, strict=True)]
-    adds64 = [_np_adds(e, g, pts, "gt_to_est") for e, g in zip(est, gt, strict=True)]
+    add64 = [add_ref(e, g, pts) for e, g in zip(est, gt, strict=True)]
+    adds64 = [adds_ref(e, g, pts, "gt_to_est") for e, g in zip(est, gt, strict=True)]
     np.testing.assert_allclose(add32, add64, rtol=0, atol=1e-6 * size)
     np.testing.assert_allclose(adds32, adds64, rtol=0, atol=1e-6 * size)
     np.testing.assert_allclose(adds_error(est, gt, pts, precision="float64"), adds64, rtol=1e-12)
@@ -155,7 +133,7 @@ def test_batch_shape_is_preserved(model):
     est = _random_poses(rng, 6, np.pi).reshape(2, 3, 4, 4)
     out = add_error(est, gt, model)
     assert out.shape == (2, 3)
-    assert out[1, 2] == pytest.approx(_np_add(est[1, 2], gt[1, 2], model), rel=1e-6)
+    assert out[1, 2] == pytest.approx(add_ref(est[1, 2], gt[1, 2], model), rel=1e-6)
     assert adds_error(est[:0].reshape(0, 4, 4), gt[:0].reshape(0, 4, 4), model).shape == (0,)
 
 
@@ -173,7 +151,7 @@ def test_official_mode_uses_float16_transform_and_default_does_not(model):
     est[:, :3, 3] += rng.normal(scale=0.003, size=(8, 3))
     default = add_error(est, gt, model, precision="float64")
     official = add_error(est, gt, model, mode="official", precision="float64")
-    exact = [_np_add(e, g, model) for e, g in zip(est, gt, strict=True)]
+    exact = [add_ref(e, g, model) for e, g in zip(est, gt, strict=True)]
     np.testing.assert_allclose(default, exact, rtol=1e-12)
     emulated = [
         np.linalg.norm(_np_half_posed(e, model) - _np_half_posed(g, model), axis=1).mean()

@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
+from helpers.metric_refs import K, mspd_ref, mssd_mm_ref, pose, project, transform
 
-from o2a_jax.geometry.pose import rotation_matrix
 from o2a_jax.geometry.symmetry import symmetry_transforms
 from o2a_jax.metrics.add import add_error
 from o2a_jax.metrics.bop import (
@@ -19,41 +19,14 @@ from o2a_jax.metrics.bop import (
     vsd_correct,
 )
 
-K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 IDENTITY_SYM = np.eye(4)[None].astype(np.float32)
-
-
-def _pose(axis=(0.0, 0.0, 1.0), angle=0.0, t=(0.0, 0.0, 0.8)):
-    T = np.eye(4)
-    T[:3, :3] = rotation_matrix(np.asarray(axis, float), angle)
-    T[:3, 3] = t
-    return T
-
-
-def _posed(T, pts):
-    return pts @ T[:3, :3].T + T[:3, 3]
-
-
-def _project(pts):
-    h = pts @ K.T
-    return h[:, :2] / h[:, 2:]
-
-
-def _np_mssd_mm(est, gt, pts, syms):
-    e = _posed(est, pts)
-    return 1000 * min(np.linalg.norm(e - _posed(gt @ s, pts), axis=1).max() for s in syms)
-
-
-def _np_mspd(est, gt, pts, syms):
-    e = _project(_posed(est, pts))
-    return min(np.linalg.norm(e - _project(_posed(gt @ s, pts)), axis=1).max() for s in syms)
 
 
 CUBE = np.array([[x, y, z] for x in (-0.05, 0.05) for y in (-0.05, 0.05) for z in (-0.05, 0.05)])
 
 
 def test_identity_pose_gives_zero_mssd_and_mspd():
-    gt = _pose((1.0, 1.0, 0.0), 0.5, (0.05, -0.02, 0.9))
+    gt = pose((1.0, 1.0, 0.0), 0.5, (0.05, -0.02, 0.9))
     assert mssd_error(gt, gt, CUBE, IDENTITY_SYM, 1) == 0.0
     # The two projections are evaluated by differently compiled code: rounding-level residue.
     assert mspd_error(gt, gt, CUBE, K, IDENTITY_SYM, 1, precision="float64") < 1e-9
@@ -63,8 +36,8 @@ def test_identity_pose_gives_zero_mssd_and_mspd():
 def test_one_centimetre_translation_hand_derived():
     # Cube corners at +-5 cm, centre 80 cm in front of the camera; shift 1 cm along x.
     # MSSD = 10 mm; MSPD = fx * 0.01 / z_min = 600 * 0.01 / 0.75 = 8 px (nearest corners).
-    gt = _pose()
-    est = _pose(t=(0.01, 0.0, 0.8))
+    gt = pose()
+    est = pose(t=(0.01, 0.0, 0.8))
     assert mssd_error(est, gt, CUBE, IDENTITY_SYM, 1) == pytest.approx(10.0, abs=1e-4)
     assert mssd_error(est, gt, CUBE, IDENTITY_SYM, 1, precision="float64") == pytest.approx(
         10.0, abs=1e-12
@@ -81,7 +54,7 @@ def test_flip_symmetric_box_gives_zero_mssd_mspd_but_positive_add():
     flip = np.diag([-1.0, -1.0, 1.0, 1.0])
     box = np.concatenate([half, half @ flip[:3, :3].T])
     syms = np.stack([np.eye(4), flip, np.eye(4)]).astype(np.float32)  # padded to 3
-    gt = _pose((0.2, 1.0, 0.1), 0.8, (0.02, 0.03, 0.7))
+    gt = pose((0.2, 1.0, 0.1), 0.8, (0.02, 0.03, 0.7))
     est = gt @ flip
     assert mssd_error(est, gt, box, syms, 2) < 1e-3
     assert mspd_error(est, gt, box, K, syms, 2) < 1e-3
@@ -100,14 +73,14 @@ def test_matches_brute_force_with_continuous_symmetry_and_padding():
     syms, count = symmetry_transforms(info, max_sym_disc_step=0.2, max_count=20, unit_scale=1e-3)
     assert count == 16
     gt = np.stack(
-        [_pose(rng.normal(size=3), rng.uniform(0, np.pi), (0.0, 0.05, 0.9)) for _ in range(4)]
+        [pose(rng.normal(size=3), rng.uniform(0, np.pi), (0.0, 0.05, 0.9)) for _ in range(4)]
     )
     est = gt @ np.stack(
-        [_pose(rng.normal(size=3), rng.uniform(0, 0.5), rng.normal(0, 0.01, 3)) for _ in range(4)]
+        [pose(rng.normal(size=3), rng.uniform(0, 0.5), rng.normal(0, 0.01, 3)) for _ in range(4)]
     )
     valid = syms[:count].astype(np.float64)
-    want_mssd = [_np_mssd_mm(e, g, cylinder, valid) for e, g in zip(est, gt, strict=True)]
-    want_mspd = [_np_mspd(e, g, cylinder, valid) for e, g in zip(est, gt, strict=True)]
+    want_mssd = [mssd_mm_ref(e, g, cylinder, valid) for e, g in zip(est, gt, strict=True)]
+    want_mspd = [mspd_ref(e, g, cylinder, valid) for e, g in zip(est, gt, strict=True)]
     got_mssd = mssd_error(est, gt, cylinder, syms, count, precision="float64")
     got_mspd = mspd_error(est, gt, cylinder, K, syms, count, precision="float64")
     np.testing.assert_allclose(got_mssd, want_mssd, rtol=1e-10)
@@ -128,8 +101,8 @@ def test_official_mode_uses_only_the_first_three_vertices_and_float16_poses():
     near = rng.uniform(-1, 1, size=(3, 3)) * 0.002
     far = rng.uniform(-1, 1, size=(200, 3)) * 0.08
     model = np.concatenate([near, far])
-    gt = _pose((0.3, 0.2, 1.0), 0.9, (0.03, -0.04, 0.85))
-    est = gt @ _pose((1.0, 0.0, 0.0), 0.15, (0.001, 0.0, 0.002))
+    gt = pose((0.3, 0.2, 1.0), 0.9, (0.03, -0.04, 0.85))
+    est = gt @ pose((1.0, 0.0, 0.0), 0.15, (0.001, 0.0, 0.002))
     default_mssd = mssd_error(est, gt, model, IDENTITY_SYM, 1, precision="float64")
     official_mssd = mssd_error(
         est, gt, model, IDENTITY_SYM, 1, mode="official", precision="float64"
@@ -138,7 +111,7 @@ def test_official_mode_uses_only_the_first_three_vertices_and_float16_poses():
     official_mspd = mspd_error(
         est, gt, model, K, IDENTITY_SYM, 1, mode="official", precision="float64"
     )
-    assert default_mssd == pytest.approx(_np_mssd_mm(est, gt, model, [np.eye(4)]), rel=1e-12)
+    assert default_mssd == pytest.approx(mssd_mm_ref(est, gt, model, [np.eye(4)]), rel=1e-12)
     assert official_mssd < default_mssd - 5.0
     assert official_mspd < default_mspd - 5.0
 
@@ -148,9 +121,9 @@ def test_official_mode_uses_only_the_first_three_vertices_and_float16_poses():
         return h.astype(np.float64)
 
     e16, g16, pts_mm = half_mm(est), half_mm(gt), 1000 * near
-    want_mssd = np.linalg.norm(_posed(e16, pts_mm) - _posed(g16, pts_mm), axis=1).max()
+    want_mssd = np.linalg.norm(transform(e16, pts_mm) - transform(g16, pts_mm), axis=1).max()
     want_mspd = np.linalg.norm(
-        _project(_posed(e16, pts_mm)) - _project(_posed(g16, pts_mm)), axis=1
+        project(transform(e16, pts_mm)) - project(transform(g16, pts_mm)), axis=1
     ).max()
     assert official_mssd == pytest.approx(want_mssd, rel=1e-12)
     assert official_mspd == pytest.approx(want_mspd, rel=1e-12)

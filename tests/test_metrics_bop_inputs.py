@@ -3,41 +3,15 @@ camera refused, an official-mode float16 overflow (and an unprojectable estimate
 
 import numpy as np
 import pytest
+from helpers.metric_refs import K, mspd_ref, mssd_mm_ref, pose, transform
 
 from o2a_jax.geometry.pose import rotation_defects, rotation_matrix
 from o2a_jax.geometry.symmetry import ORTHONORMAL_TOL, symmetry_transforms
 from o2a_jax.metrics import bop
 from o2a_jax.metrics.bop import mspd_correct, mspd_error, mssd_correct, mssd_error
 
-K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 RNG = np.random.default_rng(4)
 POINTS = RNG.uniform(-0.05, 0.05, size=(40, 3))
-
-
-def pose(axis=(0.0, 0.0, 1.0), angle=0.0, t=(0.0, 0.0, 0.8)) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = rotation_matrix(np.asarray(axis, float), angle)
-    T[:3, 3] = t
-    return T
-
-
-def posed(T, pts):
-    return pts @ T[:3, :3].T + T[:3, 3]
-
-
-def project(pts):
-    h = pts @ K.T
-    return h[:, :2] / h[:, 2:]
-
-
-def np_mssd_mm(est, gt, syms):
-    e = posed(est, POINTS)
-    return 1000 * min(np.linalg.norm(e - posed(gt @ s, POINTS), axis=1).max() for s in syms)
-
-
-def np_mspd(est, gt, syms):
-    e = project(posed(est, POINTS))
-    return min(np.linalg.norm(e - project(posed(gt @ s, POINTS)), axis=1).max() for s in syms)
 
 
 def test_a_symmetry_set_larger_than_the_record_padding_is_scored_in_full():
@@ -56,10 +30,10 @@ def test_a_symmetry_set_larger_than_the_record_padding_is_scored_in_full():
     # The estimate is the GT seen through transform 199 = discrete 3 after rotation 10 of 63:
     # an exact symmetric match, past the first 128 entries.
     est = gt @ sym[3 * 63 + 10].astype(np.float64)
-    want_mssd = np_mssd_mm(est, gt, sym.astype(np.float64))
-    want_mspd = np_mspd(est, gt, sym.astype(np.float64))
+    want_mssd = mssd_mm_ref(est, gt, POINTS, sym.astype(np.float64))
+    want_mspd = mspd_ref(est, gt, POINTS, sym.astype(np.float64))
     assert want_mssd < 1e-4 and want_mspd < 1e-4
-    assert np_mssd_mm(est, gt, sym[:128].astype(np.float64)) > 10.0  # a cut set misses it
+    assert mssd_mm_ref(est, gt, POINTS, sym[:128].astype(np.float64)) > 10.0  # a cut set misses it
     got = mssd_error(est, gt, POINTS, sym, count, precision="float64")
     np.testing.assert_allclose(got, want_mssd, atol=1e-6)
     got = mspd_error(est, gt, POINTS, K, sym, count, precision="float64")
@@ -90,13 +64,13 @@ def test_an_improper_symmetry_transform_is_refused_naming_its_index(bad, what):
 @pytest.mark.parametrize("z", [-0.8, 0.0, 0.02])
 def test_mspd_refuses_a_gt_pose_that_puts_model_points_at_or_behind_the_camera(z):
     gt = pose(t=(0.0, 0.0, z))  # points reach z - 0.05 <= 0 for every case
-    assert posed(gt, POINTS)[:, 2].min() <= 0
+    assert transform(gt, POINTS)[:, 2].min() <= 0
     with pytest.raises(ValueError, match="pose_gt: pose 1 .*behind the camera"):
         mspd_error(
             np.stack([pose(), pose()]), np.stack([pose(), gt]), POINTS, K, np.eye(4)[None], 1
         )
     # MSSD does not project: the same poses are scored
-    want = np_mssd_mm(pose(), gt, [np.eye(4)])
+    want = mssd_mm_ref(pose(), gt, POINTS, [np.eye(4)])
     np.testing.assert_allclose(mssd_error(pose(), gt, POINTS, np.eye(4)[None], 1), want, rtol=1e-5)
 
 
@@ -115,7 +89,7 @@ def test_official_mode_counts_a_float16_translation_overflow_as_a_miss():
     assert not mssd_correct(mssd, 0.1)[1:].any() and not mspd_correct(mspd, 640)[1:].any()
     # default mode has no float16: the far estimate gets its real, finite error
     got = mssd_error(far, gt, POINTS, sym, 1, precision="float64")
-    np.testing.assert_allclose(got, np_mssd_mm(far, gt, [np.eye(4)]), rtol=1e-9)
+    np.testing.assert_allclose(got, mssd_mm_ref(far, gt, POINTS, [np.eye(4)]), rtol=1e-9)
 
 
 def test_an_estimate_that_puts_a_point_on_the_camera_plane_is_an_mspd_miss():
@@ -145,7 +119,7 @@ def test_the_gt_depth_check_is_chunked_and_finds_the_pose_behind_the_camera(chun
     # 40 points: chunk_elements // 40 poses per block (at least 1); the bad pose lies in a later
     # block for every small budget
     gts = np.stack([pose(t=(0.0, 0.0, 0.5 + 0.01 * i)) for i in range(7)])
-    want = np.array([posed(g, POINTS)[:, 2].min() for g in gts]) * 1000
+    want = np.array([transform(g, POINTS)[:, 2].min() for g in gts]) * 1000
     gts_mm = gts.copy()
     gts_mm[:, :3, 3] *= 1000
     got = bop.min_z(gts_mm, POINTS * 1000, chunk_elements)

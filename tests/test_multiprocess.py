@@ -31,7 +31,7 @@ def _env(devices, cache):
 def _cmd(workdir, cache, *extra):
     return [
         sys.executable,
-        str(TESTS / "fake_train.py"),
+        str(TESTS / "helpers" / "fake_train.py"),
         str(workdir),
         "--steps",
         str(STEPS),

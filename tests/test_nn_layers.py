@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from reference_paths import FIXTURE_DIR
+from helpers.reference_paths import FIXTURE_DIR
 
 from o2a_jax.nn.attention import geglu, multi_head_attention
 from o2a_jax.nn.conv import Conv2d, ConvTranspose2d, Linear

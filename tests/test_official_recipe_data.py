@@ -17,15 +17,15 @@ import shutil
 
 import numpy as np
 import pytest
-from test_readers import (
+from helpers.dataset_folders import (
     PAIR_KW,
     H,
     W,
-    _cv_cam_in_world,
-    _fp_ob_in_world,
-    _write_bop,
-    _write_fp,
-    _write_fp_product,
+    cv_cam_in_world,
+    fp_ob_in_world,
+    write_bop,
+    write_fp,
+    write_fp_product,
 )
 
 from o2a_jax.config import ConfigError, apply_overrides
@@ -51,10 +51,10 @@ SYMMETRY_FILE = {  # the official file's symmetries: object 1 discrete, object 2
 
 
 def _oo3d(root, big=((1, 7), (2, 1), (2, 2))):
-    """`_write_bop` (scene 1: image 0 object 1, image 3 objects 2 and 1, image 7 object 1;
+    """`write_bop` (scene 1: image 0 object 1, image 3 objects 2 and 1, image 7 object 1;
     scene 2: images 1, 2 object 2) with a 60 x 60 visible box on the (scene, image) in `big`
     and the official symmetry file beside the BOP one."""
-    _write_bop(root, broken_frame=False)
+    write_bop(root, broken_frame=False)
     for scene in (1, 2):
         path = root / "test" / f"{scene:06d}" / "scene_gt_info.json"
         infos = json.loads(path.read_text())
@@ -159,13 +159,13 @@ OFFICIAL_PAIRS = ["can", "can_lid", "cup", "jar", "mug"]
 def _fp_cases(root):
     sub = root / "gso" / "scene_0" / "0"
     sub.mkdir(parents=True)
-    ob = _fp_ob_in_world().T.reshape(-1).tolist()
+    ob = fp_ob_in_world().T.reshape(-1).tolist()
     names = sorted(n for objs in FP_FRAMES.values() for n in objs)
     states = {"objects": {n: {"transform_matrix_world": ob, "scale": [0.5] * 3} for n in names}}
     (sub / "states.json").write_text(json.dumps(states))
     cams = {
-        QUERY_PRODUCT: _cv_cam_in_world((0.2, 0.1, 3.0), (0.3, 0.1, -1.2)),
-        REF_PRODUCT: _cv_cam_in_world((-0.3, 0.2, 0.5), (-0.4, 0.2, -1.0)),
+        QUERY_PRODUCT: cv_cam_in_world((0.2, 0.1, 3.0), (0.3, 0.1, -1.2)),
+        REF_PRODUCT: cv_cam_in_world((-0.3, 0.2, 0.5), (-0.4, 0.2, -1.0)),
     }
     for frame, objects in FP_FRAMES.items():
         ids = np.zeros((H, W), np.int64)
@@ -175,7 +175,7 @@ def _fp_cases(root):
             mapping[str(i + 2)] = f"/World/objects/gso_{name}/mesh"
         for view, product in enumerate((QUERY_PRODUCT, REF_PRODUCT)):
             ratios = {n: r[view] for n, r in objects.items() if r[view] is not None}
-            _write_fp_product(sub / frame / product, cams[product], ids, mapping, ratios)
+            write_fp_product(sub / frame / product, cams[product], ids, mapping, ratios)
     for product in (QUERY_PRODUCT, REF_PRODUCT):
         shutil.rmtree(sub / "000003" / product / "bounding_box_2d_loose")
     return root
@@ -204,7 +204,7 @@ def test_the_official_preset_opens_its_mix_under_one_data_root(tmp_path):
     data = tmp_path / "data"
     oo3d = _oo3d(data / "ov9d")
     (oo3d / "test").rename(oo3d / "train")
-    _write_fp(data)
+    write_fp(data)
     _, cfg = load_experiment("sd15_official")
     members = [(m.source, m.root, m.name) for m in cfg.data.sources]
     assert members == [("bop", "ov9d", "oo3d-9d"), ("foundationpose", ".", "gso+objaverse")]

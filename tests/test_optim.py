@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from fake_model import FakeOne2Any
+from helpers.fake_model import FakeOne2Any
 
 from o2a_jax.run_config import TrainConfig
 from o2a_jax.train.optim import decay_mask, make_optimizer, official_schedule

@@ -12,7 +12,7 @@ import json
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from reference_paths import FIXTURE_DIR
+from helpers.reference_paths import FIXTURE_DIR
 
 from o2a_jax import compare
 from o2a_jax.convert import keys

@@ -18,18 +18,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers.predict_inputs import (  # noqa: F401 (checkpoint, views: fixtures)
+    DEPTH_SCALE,
+    checkpoint,
+    predict_argv,
+    views,
+    write_files,
+)
 
 from o2a_jax.data.readers.ply import write_ply
 from o2a_jax.inference import predict
 from o2a_jax.inference.estimator import Frame, PoseEstimator
 from o2a_jax.inference.point_cloud_export import export_roc_clouds, roc_point_cloud
-from tests.test_predict import (  # noqa: F401 (checkpoint, views: fixtures)
-    DEPTH_SCALE,
-    _argv,
-    _write_files,
-    checkpoint,
-    views,
-)
 
 NAMES = ("x", "y", "z", "red", "green", "blue")
 
@@ -121,8 +121,11 @@ def test_bad_predictions_and_shapes_are_refused_with_the_field_named(tmp_path):
 
 def test_predict_export_ply_writes_the_reported_prediction(tmp_path, views, checkpoint):  # noqa: F811
     _, ref, query, _ = views
-    files = _write_files(tmp_path, ref, query)
-    argv = _argv(files, tmp_path / "out", checkpoint) + ["--export-ply", str(tmp_path / "ply")]
+    files = write_files(tmp_path, ref, query)
+    argv = predict_argv(files, tmp_path / "out", checkpoint) + [
+        "--export-ply",
+        str(tmp_path / "ply"),
+    ]
     doc = predict.run(argv)
     saved = json.loads((tmp_path / "out" / "pose.json").read_text())
     assert saved["point_clouds"] == doc["point_clouds"]

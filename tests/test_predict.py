@@ -4,7 +4,6 @@ estimation with the reference encoded once, oracle-exact poses, and bad input.""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import cv2
 import flax.linen as nn
@@ -12,29 +11,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers.metric_refs import rotation_deg_ref
+from helpers.predict_inputs import (  # noqa: F401 (checkpoint, views: fixtures)
+    DEPTH_SCALE,
+    checkpoint,
+    predict_argv,
+    views,
+    write_files,
+)
 
-from o2a_jax.data.synthetic.generator import SyntheticPairSource
 from o2a_jax.inference import predict
 from o2a_jax.inference.estimator import Frame, PoseEstimator
 from o2a_jax.inference.predictors import oracle_predictor
-from tests.eval_helpers import rotation_deg_ref, small_experiment, write_random_checkpoint
-
-DEPTH_SCALE = 0.1  # mm per PNG unit, as YCB-V
-
-
-@pytest.fixture(scope="module")
-def views():
-    """Reference and two query views of one held-out synthetic object (+ GT poses)."""
-    cfg = small_experiment(num_heldout_pairs=4)
-    source = SyntheticPairSource(cfg.data.synthetic, "heldout")
-    first = source.generate(0)
-    return cfg, first.ref.view, first.query.view, source.generate(1)
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory, views):
-    cfg = views[0]
-    return write_random_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny", cfg.model)
 
 
 def _frame(view, depth=None, mask=None) -> Frame:
@@ -46,47 +34,10 @@ def _frame(view, depth=None, mask=None) -> Frame:
     )
 
 
-def _write_files(tmp: Path, ref, query) -> dict[str, Path]:
-    files = {
-        "ref_rgb": tmp / "ref.png", "ref_depth": tmp / "ref_depth.png",
-        "ref_mask": tmp / "ref_mask.png", "query_rgb": tmp / "query.jpg.png",
-        "query_depth": tmp / "query_depth.npy", "query_mask": tmp / "query_mask.png",
-        "K": tmp / "K.json", "ref_pose": tmp / "ref_pose.json",
-        "query_pose": tmp / "query_pose.json",
-    }  # fmt: skip
-    cv2.imwrite(str(files["ref_rgb"]), ref.rgb[:, :, ::-1])
-    cv2.imwrite(str(files["query_rgb"]), query.rgb[:, :, ::-1])
-    png = np.round(ref.depth * 1000.0 / DEPTH_SCALE).astype(np.uint16)
-    cv2.imwrite(str(files["ref_depth"]), png)
-    np.save(files["query_depth"], query.depth.astype(np.float32))
-    cv2.imwrite(str(files["ref_mask"]), ref.mask.astype(np.uint8) * 255)
-    cv2.imwrite(str(files["query_mask"]), query.mask.astype(np.uint8) * 255)
-    files["K"].write_text(json.dumps({"cam_K": np.asarray(ref.K).reshape(-1).tolist()}))
-    files["ref_pose"].write_text(json.dumps(np.asarray(ref.pose).tolist()))
-    files["query_pose"].write_text(json.dumps(np.asarray(query.pose).tolist()))
-    return files
-
-
-def _argv(files, out: Path, checkpoint: Path) -> list[str]:
-    argv = [
-        "--checkpoint",
-        str(checkpoint),
-        "--crop-size",
-        "64",
-        "--out",
-        str(out),
-        "--depth-scale",
-        str(DEPTH_SCALE),
-    ]
-    for key, path in files.items():
-        argv += ["--" + key.replace("_", "-"), str(path)]
-    return argv
-
-
-def test_predict_cli_on_image_files_gives_the_api_pose(tmp_path, views, checkpoint):
+def test_predict_cli_on_image_files_gives_the_api_pose(tmp_path, views, checkpoint):  # noqa: F811
     _, ref, query, _ = views
-    files = _write_files(tmp_path, ref, query)
-    doc = predict.run(_argv(files, tmp_path / "out", checkpoint))
+    files = write_files(tmp_path, ref, query)
+    doc = predict.run(predict_argv(files, tmp_path / "out", checkpoint))
     assert (tmp_path / "out" / "pose.png").is_file()
     saved = json.loads((tmp_path / "out" / "pose.json").read_text())
     assert saved["rel_pose"] == doc["rel_pose"]
@@ -122,7 +73,7 @@ class FakeTokensModel(nn.Module):
         return self.predict_from_tokens(query_rgb, self.encode_reference(ref_cond), train=train)
 
 
-def test_tracking_encodes_the_reference_once_and_matches_per_frame_estimates(views):
+def test_tracking_encodes_the_reference_once_and_matches_per_frame_estimates(views):  # noqa: F811
     _, ref, query, other = views
     model = FakeTokensModel()
     variables = model.init(
@@ -141,15 +92,15 @@ def test_tracking_encodes_the_reference_once_and_matches_per_frame_estimates(vie
         assert a.valid == b.valid and a.num_points == b.num_points
 
 
-def test_missing_input_file_is_a_clear_cli_error(tmp_path, views, checkpoint, capsys):
+def test_missing_input_file_is_a_clear_cli_error(tmp_path, views, checkpoint, capsys):  # noqa: F811
     _, ref, query, _ = views
-    files = _write_files(tmp_path, ref, query)
+    files = write_files(tmp_path, ref, query)
     files["query_rgb"] = tmp_path / "nope.png"
-    assert predict.main(_argv(files, tmp_path / "out", checkpoint)) == 2
+    assert predict.main(predict_argv(files, tmp_path / "out", checkpoint)) == 2
     assert f"--query-rgb: file {tmp_path / 'nope.png'} does not exist" in capsys.readouterr().err
 
 
-def test_depth_rgb_size_mismatch_and_tiny_mask_are_clear_errors(views, checkpoint):
+def test_depth_rgb_size_mismatch_and_tiny_mask_are_clear_errors(views, checkpoint):  # noqa: F811
     _, ref, query, _ = views
     estimator = PoseEstimator.from_checkpoint(checkpoint, crop_size=64)
     with pytest.raises(
@@ -167,7 +118,7 @@ def test_depth_rgb_size_mismatch_and_tiny_mask_are_clear_errors(views, checkpoin
         estimator.estimate(_frame(ref, mask=ref.mask.astype(np.uint8)), _frame(query))
 
 
-def test_oracle_estimator_recovers_the_relative_pose(views):
+def test_oracle_estimator_recovers_the_relative_pose(views):  # noqa: F811
     """The API's crop + solver path with the model replaced by the GT ROC (query_poses)."""
     _, ref, query, _ = views
     estimator = PoseEstimator(FakeTokensModel(), None, crop_size=64, predictor=oracle_predictor)

@@ -9,7 +9,8 @@ UNet2DConditionModel / AutoencoderKL structure for SD-1.5 (block_out_channels 32
 
 import numpy as np
 import pytest
-from reference_paths import FIXTURE_DIR, STATE_DICT_TSV
+from helpers.reference_paths import FIXTURE_DIR, STATE_DICT_TSV
+from helpers.tree_asserts import assert_flat_identical
 
 from o2a_jax.convert import formats
 from o2a_jax.convert import sd_layouts as L
@@ -45,13 +46,6 @@ def _views(shapes):
     return {k: np.broadcast_to(np.float32(0), s) for k, s in shapes.items()}
 
 
-def _identical(a, b):
-    assert sorted(a) == sorted(b)
-    for k in a:
-        assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
-        assert a[k].tobytes() == b[k].tobytes(), k
-
-
 # --- CompVis <-> One2Any -------------------------------------------------------------------------
 
 
@@ -83,7 +77,7 @@ def test_compvis_file_converts_to_the_fixture_bit_exact(tmp_path, fixture_sd_par
     path = tmp_path / "sd15.safetensors"
     formats.save_state_dict(path, {**ignored, **compvis})
     back = L.compvis_to_one2any(formats.load_state_dict(path))
-    _identical(back, fixture_sd_part)
+    assert_flat_identical(back, fixture_sd_part)
 
 
 def test_compvis_unknown_keys_are_all_listed_unless_ignored(fixture_sd_part):
@@ -283,7 +277,7 @@ def test_diffusers_files_convert_to_the_fixture_bit_exact(tmp_path, fixture_sd_p
         formats.load_state_dict(tmp_path / "unet.safetensors"),
         cfg,
     )
-    _identical(L.compvis_to_one2any(compvis), fixture_sd_part)
+    assert_flat_identical(L.compvis_to_one2any(compvis), fixture_sd_part)
 
 
 def test_legacy_diffusers_vae_attention_names_are_accepted(fixture_sd_part):
@@ -297,7 +291,9 @@ def test_legacy_diffusers_vae_attention_names_are_accepted(fixture_sd_part):
     ):
         for p in ("weight", "bias"):
             vae[f"{prefix}{old}.{p}"] = vae.pop(f"{prefix}{new}.{p}")
-    _identical(L.compvis_to_one2any(L.diffusers_to_compvis(vae, unet, cfg)), fixture_sd_part)
+    assert_flat_identical(
+        L.compvis_to_one2any(L.diffusers_to_compvis(vae, unet, cfg)), fixture_sd_part
+    )
     vae[prefix + "to_q.weight"] = vae[prefix + "query.weight"]
     with pytest.raises(L.LayoutError, match="also given as"):
         L.diffusers_to_compvis(vae, unet, cfg)

@@ -15,7 +15,8 @@ from concurrent.futures import ThreadPoolExecutor
 import cv2
 import numpy as np
 import pytest
-from test_readers import K_BOP, _box_mask, _depth_png, _rot, _write_fp
+from helpers.dataset_folders import K_BOP, box_mask, depth_png, rot, write_fp
+from helpers.sources import BreaksAt
 
 from o2a_jax.cli import shards as shards_cli
 from o2a_jax.data.readers.ply import write_ply
@@ -60,11 +61,11 @@ def _write_bop_scene(sdir, frames):
     each translation's depth is the median depth PNG value (mm) in its mask box."""
     for sub in ("rgb", "depth", "mask_visib"):
         (sdir / sub).mkdir(parents=True)
-    cams, gts, infos, depth = {}, {}, {}, _depth_png(700)
+    cams, gts, infos, depth = {}, {}, {}, depth_png(700)
     for im, objs in frames.items():
         cams[str(im)] = {"cam_K": K_BOP, "depth_scale": 1.0}
         gts[str(im)] = [
-            {"obj_id": o, "cam_R_m2c": _rot(*r).reshape(-1).tolist(),
+            {"obj_id": o, "cam_R_m2c": rot(*r).reshape(-1).tolist(),
              "cam_t_m2c": [0.0, 0.0, float(np.median(depth[b[0]:b[2], b[1]:b[3]]))]}
             for o, b, r in objs
         ]  # fmt: skip
@@ -76,7 +77,7 @@ def _write_bop_scene(sdir, frames):
         cv2.imwrite(str(sdir / "rgb" / f"{im:06d}.png"), rgb)
         cv2.imwrite(str(sdir / "depth" / f"{im:06d}.png"), depth)
         for k, (_, box, _) in enumerate(objs):
-            cv2.imwrite(str(sdir / "mask_visib" / f"{im:06d}_{k:06d}.png"), _box_mask(*box))
+            cv2.imwrite(str(sdir / "mask_visib" / f"{im:06d}_{k:06d}.png"), box_mask(*box))
     for name, value in (("scene_camera", cams), ("scene_gt", gts), ("scene_gt_info", infos),
                         ("scene_meta", {})):  # fmt: skip
         (sdir / f"{name}.json").write_text(json.dumps(value))
@@ -108,7 +109,7 @@ def _write_oo3d(root):
 def _write_foundationpose(root):
     """FoundationPose renders (EVALUATION 10.2): 2 GSO scenes x 2 sub-scenes x 2 frames x 2
     objects, the box occluded in each frame's reference view."""
-    _write_fp(root)
+    write_fp(root)
     gso = root / "gso"
     shutil.copytree(gso / "scene_0" / "0" / "000000", gso / "scene_0" / "0" / "000001")
     shutil.copytree(gso / "scene_0" / "0", gso / "scene_0" / "1")
@@ -170,36 +171,17 @@ def test_two_ranges_side_by_side_equal_one_process_bitwise(folders, tmp_path, la
     assert _output(tmp_path) == reference
 
 
-class _BreaksAt:
-    """A source whose pair `at` first calls `action(at)`: an injected failure or a SIGKILL."""
-
-    def __init__(self, source, at, action):
-        self.source, self.at, self.action = source, at, action
-
-    def __len__(self):
-        return len(self.source)
-
-    def __getitem__(self, i):
-        if i == self.at:
-            self.action(i)
-        return self.source[i]
-
-
 def _fail(i):
     raise RuntimeError(f"injected failure at pair {i}")
-
-
-def _sigkill(i):
-    os.kill(os.getpid(), signal.SIGKILL)
 
 
 _KILL_SCRIPT = """
 import sys
 from o2a_jax.cli import shards as shards_cli
-from test_shards_convert import _BreaksAt, _sigkill
+from helpers.sources import BreaksAt, sigkill
 
 open_source = shards_cli.open_source
-shards_cli.open_source = lambda cfg: _BreaksAt(open_source(cfg), int(sys.argv[1]), _sigkill)
+shards_cli.open_source = lambda cfg: BreaksAt(open_source(cfg), int(sys.argv[1]), sigkill)
 sys.exit(shards_cli.main(sys.argv[2:]))
 """
 
@@ -230,7 +212,7 @@ def test_a_failure_in_one_range_resumes_with_the_other_range_untouched(
 ):
     root, reference = folders["foundationpose"]
     real = shards_cli.open_source
-    monkeypatch.setattr(shards_cli, "open_source", lambda cfg: _BreaksAt(real(cfg), 13, _fail))
+    monkeypatch.setattr(shards_cli, "open_source", lambda cfg: BreaksAt(real(cfg), 13, _fail))
     with pytest.raises(RuntimeError, match="injected failure at pair 13"):
         shards_cli.main(_argv("foundationpose", root, tmp_path, "--shards", "2:4"))
     monkeypatch.undo()

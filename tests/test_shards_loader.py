@@ -6,54 +6,22 @@ import struct
 
 import numpy as np
 import pytest
-from test_readers import _write_bop
+from helpers.dataset_folders import write_bop
+from helpers.records import CROP, NSYM, real_record, tiny_record
+from helpers.sources import ListSource
 
 from o2a_jax.cli import shards as shards_cli
 from o2a_jax.data import shards
 from o2a_jax.data.augment import Augmenter
 from o2a_jax.data.config import AugmentConfig
 from o2a_jax.data.loader import PairLoader
-from o2a_jax.data.pairs import ObjectInfo, View, make_pair_record
 from o2a_jax.data.record import PAIR_FIELDS, validate_pair_record
 from o2a_jax.data.shards import ShardedPairSource, ShardFormatError, ShardReader, ShardWriter
-from o2a_jax.data.skips import ANNOTATION_INVALID, SampleSkipped
-
-CROP, NSYM = 24, 3
-
-
-def _views(seed):
-    rng = np.random.default_rng(seed)
-    K = np.array([[120.0, 0.0, 30.0], [0.0, 118.0, 26.0], [0.0, 0.0, 1.0]])
-    rows, cols = np.mgrid[0:50, 60:120][0], np.mgrid[0:50, 0:60][1]
-    views = []
-    for v in range(2):
-        mask = np.zeros((50, 60), bool)
-        y, x = rng.integers(2, 15, 2)
-        mask[y : y + 25 + 5 * v, x : x + 30] = True
-        depth = (0.6 + 0.002 * cols + 0.001 * rows + 0.01 * v).astype(np.float32)
-        depth[rng.random((50, 60)) < 0.05] = 0.0
-        pose = np.eye(4)
-        pose[:3, 3] = [0.01 * v, 0.0, 0.6]
-        shade = (2 * cols + 3 * rows)[..., None] + np.array([0, 40, 90]) + 30 * v
-        rgb = (shade % 256).astype(np.uint8)  # smooth, so the JPEG test is meaningful
-        views.append(View(rgb=rgb, depth=depth, mask=mask, K=K, pose=pose))
-    return views
-
-
-def _real_record(seed):
-    ref, query = _views(seed)
-    info = {
-        "diameter": 50.0,
-        "symmetries_discrete": [[1, 0, 0, 0, 0, -1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1]],
-    }
-    return make_pair_record(
-        ref, query, ObjectInfo(seed, 0.05, info), crop_size=CROP, max_symmetries=NSYM,
-        roc_rule="clip", min_query_pixels=10,
-    )  # fmt: skip
+from o2a_jax.data.skips import ANNOTATION_INVALID
 
 
 def test_shard_round_trip_is_exact_for_png(tmp_path):
-    records = [_real_record(s) for s in range(3)]
+    records = [real_record(s) for s in range(3)]
     path = tmp_path / "a.o2ashard"
     with ShardWriter(path, crop_size=CROP, max_symmetries=NSYM) as writer:
         for r in records:
@@ -67,7 +35,7 @@ def test_shard_round_trip_is_exact_for_png(tmp_path):
 
 
 def test_shard_jpeg_rgb_is_close_and_other_fields_exact(tmp_path):
-    record = _real_record(5)
+    record = real_record(5)
     path = tmp_path / "j.o2ashard"
     with ShardWriter(path, crop_size=CROP, max_symmetries=NSYM, rgb_codec="jpeg") as writer:
         writer.add(record)
@@ -79,7 +47,7 @@ def test_shard_jpeg_rgb_is_close_and_other_fields_exact(tmp_path):
 def test_shard_of_another_version_raises_naming_path_and_versions(tmp_path):
     path = tmp_path / "old.o2ashard"
     with ShardWriter(path, crop_size=CROP, max_symmetries=NSYM) as writer:
-        writer.add(_real_record(1))
+        writer.add(real_record(1))
     data = bytearray(path.read_bytes())
     data[8:12] = struct.pack("<I", shards.FORMAT_VERSION + 1)
     path.write_bytes(bytes(data))
@@ -113,7 +81,7 @@ def test_masked_map_decode_is_bitwise_for_every_float32_and_checks_its_length():
 
 
 def test_shard_rejects_nonzero_points_outside_mask(tmp_path):
-    record = dict(_real_record(2))
+    record = dict(real_record(2))
     points = record["query_points"].copy()
     points[~record["query_mask"]] = 1.0
     record["query_points"] = points
@@ -122,25 +90,10 @@ def test_shard_rejects_nonzero_points_outside_mask(tmp_path):
             writer.add(record)
 
 
-class _ListSource:
-    """Records by index; indices in `bad` raise SampleSkipped."""
-
-    def __init__(self, records, bad=()):
-        self.records, self.bad = records, set(bad)
-
-    def __len__(self):
-        return len(self.records)
-
-    def __getitem__(self, i):
-        if i in self.bad:
-            raise SampleSkipped(ANNOTATION_INVALID, f"pair {i}")
-        return self.records[i]
-
-
 def test_write_shards_counts_skips_and_keeps_order(tmp_path):
-    records = [_real_record(s) for s in range(5)]
+    records = [real_record(s) for s in range(5)]
     manifest = shards.write_shards(
-        _ListSource(records, bad={2}), tmp_path, 2, crop_size=CROP, max_symmetries=NSYM
+        ListSource(records, bad={2}), tmp_path, 2, crop_size=CROP, max_symmetries=NSYM
     )
     assert manifest["records"] == 4 and manifest["skips"] == {ANNOTATION_INVALID: 1}
     assert [s["records"] for s in manifest["shards"]] == [2, 2]
@@ -150,13 +103,13 @@ def test_write_shards_counts_skips_and_keeps_order(tmp_path):
 
 
 def test_shards_of_two_sources_share_a_folder_and_never_overwrite(tmp_path):
-    first = [_real_record(s) for s in range(3)]
-    second = [_real_record(s) for s in range(10, 12)]
+    first = [real_record(s) for s in range(3)]
+    second = [real_record(s) for s in range(10, 12)]
     kw = dict(crop_size=CROP, max_symmetries=NSYM)
-    shards.write_shards(_ListSource(first), tmp_path, 2, prefix="oo3d", **kw)
-    shards.write_shards(_ListSource(second), tmp_path, 1, prefix="gso", **kw)
+    shards.write_shards(ListSource(first), tmp_path, 2, prefix="oo3d", **kw)
+    shards.write_shards(ListSource(second), tmp_path, 1, prefix="gso", **kw)
     with pytest.raises(shards.ShardFormatError, match="prefix 'gso' exist already"):
-        shards.write_shards(_ListSource(second), tmp_path, 1, prefix="gso", **kw)
+        shards.write_shards(ListSource(second), tmp_path, 1, prefix="gso", **kw)
     source = ShardedPairSource(tmp_path)
     assert source.counts == {"gso": 2, "oo3d": 3}  # file-name order
     assert sorted(int(source[i]["obj_id"]) for i in range(len(source))) == [0, 1, 2, 10, 11]
@@ -164,7 +117,7 @@ def test_shards_of_two_sources_share_a_folder_and_never_overwrite(tmp_path):
 
 
 def test_shards_cli_writes_a_bop_reader(tmp_path):
-    root = _write_bop(tmp_path / "lm")
+    root = write_bop(tmp_path / "lm")
     out = tmp_path / "shards"
     sets = ["crop_size=16", "max_symmetries=64", "roc_rule=clip", "min_query_pixels=10"]
     argv = ["write", "--source", "bop", "--root", str(root), "--split", "test"]
@@ -180,24 +133,12 @@ def test_shards_cli_writes_a_bop_reader(tmp_path):
 
 
 # ------------------------------------------------------------------------------ loader
-def _tiny_record(i):
-    rng = np.random.default_rng(i)
-    mask = rng.random((4, 4)) < 0.5
-    rec = {}
-    for name, spec in PAIR_FIELDS.items():
-        shape = tuple({"H": 4, "W": 4, "S": 2}.get(d, d) for d in spec.shape)
-        rec[name] = rng.random(shape).astype(spec.dtype)
-    rec["query_mask"] = rec["ref_mask"] = mask
-    rec["obj_id"] = np.asarray(i, np.int32)
-    return rec
-
-
 def _ids(batch):
     return batch["obj_id"].tolist()
 
 
 def test_two_processes_four_devices_cover_every_pair_once_per_epoch():
-    source = _ListSource([_tiny_record(i) for i in range(42)])
+    source = ListSource([tiny_record(i) for i in range(42)])
     seen = {0: [], 1: []}
     for p in (0, 1):
         with PairLoader(source, global_batch_size=8, process_index=p, process_count=2, seed=7,
@@ -220,8 +161,8 @@ def _loader(source, **kw):
 
 
 def test_resume_after_k_batches_yields_the_same_next_batch_bitwise():
-    records = [_real_record(s) for s in range(10)]
-    source = _ListSource(records, bad={4})
+    records = [real_record(s) for s in range(10)]
+    source = ListSource(records, bad={4})
     with _loader(source) as full:
         reference = [next(full) for _ in range(7)]  # crosses the epoch boundary (2 per epoch)
     for k in (1, 3, 5):
@@ -238,7 +179,7 @@ def test_resume_after_k_batches_yields_the_same_next_batch_bitwise():
 
 
 def test_skipped_samples_are_replaced_and_counted():
-    source = _ListSource([_tiny_record(i) for i in range(12)], bad={3, 7})
+    source = ListSource([tiny_record(i) for i in range(12)], bad={3, 7})
     with PairLoader(source, global_batch_size=4, shuffle=False, prefetch=0, num_epochs=1) as ld:
         batches = [_ids(b) for b in ld]
         assert batches == [[0, 1, 2, 4], [4, 5, 6, 8], [8, 9, 10, 11]]
@@ -247,7 +188,7 @@ def test_skipped_samples_are_replaced_and_counted():
 
 
 def test_restore_rejects_a_different_order():
-    source = _ListSource([_tiny_record(i) for i in range(8)])
+    source = ListSource([tiny_record(i) for i in range(8)])
     with PairLoader(source, global_batch_size=4, seed=1, prefetch=0) as a:
         state = a.state()
     with PairLoader(source, global_batch_size=4, seed=2, prefetch=0) as b:
@@ -256,7 +197,7 @@ def test_restore_rejects_a_different_order():
 
 
 def test_epochs_reshuffle_and_settings_are_validated():
-    source = _ListSource([_tiny_record(i) for i in range(8)])
+    source = ListSource([tiny_record(i) for i in range(8)])
     with PairLoader(source, global_batch_size=8, seed=0, prefetch=1, num_epochs=2) as ld:
         epochs = [_ids(b) for b in ld]
     assert sorted(epochs[0]) == sorted(epochs[1]) == list(range(8)) and epochs[0] != epochs[1]
@@ -275,7 +216,7 @@ def test_close_does_not_hang_when_the_prefetch_queue_is_full_at_the_end():
     import threading
 
     loader = PairLoader(
-        _ListSource([_tiny_record(i) for i in range(6)]),
+        ListSource([tiny_record(i) for i in range(6)]),
         global_batch_size=1, seed=0, prefetch=1, num_epochs=1,
     )  # fmt: skip
     next(loader)

@@ -18,6 +18,8 @@ import shutil
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers.eval_helpers import evaluate_folder, small_experiment
+from helpers.metric_refs import add_ref, adds_ref
 
 from o2a_jax.data.readers.ply import read_ply
 from o2a_jax.data.synthetic.bop_export import write_bop_dataset
@@ -25,7 +27,6 @@ from o2a_jax.data.synthetic.generator import SyntheticPairSource
 from o2a_jax.eval.protocols import get_protocol
 from o2a_jax.eval.sources import open_dataset_source
 from o2a_jax.geometry.symmetry import symmetry_transforms
-from tests.eval_helpers import add_ref, adds_ref, evaluate_folder, small_experiment
 
 OBJECT = 4  # a lathe (solid of revolution) whose axis is off the model origin
 TURN_DEG = 90.0

@@ -6,7 +6,7 @@ import jax
 import numpy as np
 import pytest
 import torch
-from reference_paths import FIXTURE_DIR
+from helpers.reference_paths import FIXTURE_DIR
 
 from o2a_jax.convert.torch_layout import flax_to_torch_state_dict
 from o2a_jax.models.config import tiny

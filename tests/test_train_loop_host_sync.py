@@ -11,21 +11,17 @@ step is real compute, a widened FakeOne2Any, not a sleeping callback.)
 
 from __future__ import annotations
 
-import queue
-import threading
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from array_source import ArraySource
-from fake_model import FakeOne2Any
+from helpers.array_source import ArraySource
+from helpers.fake_model import FakeOne2Any
+from helpers.loop_spies import DispatchSpy, spy_reads
 
 from configs.tiny import get_config
-from o2a_jax.checkpoint import Checkpointer
 from o2a_jax.config import apply_overrides
-from o2a_jax.train import host_reads
-from o2a_jax.train import loop as loop_module
 from o2a_jax.train.loop import train
 
 
@@ -34,103 +30,14 @@ def _config(*overrides):
     return apply_overrides(get_config(), base + list(overrides))
 
 
-class _Timed:
-    """The compiled step, its dispatches reported to a _DispatchSpy (the rest delegated)."""
-
-    def __init__(self, compiled, spy):
-        self._compiled, self._spy = compiled, spy
-
-    def __call__(self, state, batch, rng):
-        self._spy.dispatching()
-        state, metrics = self._compiled(state, batch, rng)
-        self._spy.watch(metrics["loss"])
-        return state, metrics
-
-    def __getattr__(self, name):
-        return getattr(self._compiled, name)
-
-
-class _DispatchSpy:
-    """Wraps the loop's compiled step: counts dispatches and records, per step, the host time
-    of the dispatch and (from a watcher thread) the time the step's loss became ready."""
-
-    def __init__(self, monkeypatch):
-        self.count = 0
-        self.dispatched: list[float] = []
-        self.ready: list[float] = []
-        self._outputs: queue.Queue = queue.Queue()
-        self._watcher = threading.Thread(target=self._watch, daemon=True)
-        self._watcher.start()
-        real = loop_module.compile_step
-
-        def compile_step(*args):
-            compiled, seconds = real(*args)
-            return _Timed(compiled, self), seconds
-
-        monkeypatch.setattr(loop_module, "compile_step", compile_step)
-
-    def dispatching(self):
-        self.dispatched.append(time.perf_counter())
-        self.count += 1
-
-    def watch(self, loss):
-        self._outputs.put(loss)
-
-    def _watch(self):
-        while (loss := self._outputs.get()) is not None:
-            jax.block_until_ready(loss)
-            self.ready.append(time.perf_counter())
-
-    def finish(self):
-        self._outputs.put(None)
-        self._watcher.join(timeout=60)
-
-
-_CONVERSIONS = ("__array__", "__float__", "__int__", "__bool__", "__index__", "item", "tolist")
-
-
-def _spy_reads(monkeypatch, spy):
-    """Record the device->host reads as (steps dispatched so far, label): each
-    `host_reads.fetch` call ("fetch"), each `host_reads.on_host` call ("host", a CPU value),
-    and each other `jax.device_get` or conversion of a jax.Array (np.asarray, float, int,
-    bool, .item(), .tolist()): "save" inside `Checkpointer.save`, else "other"."""
-    reads, where = [], ["other"]
-    contexts = ("fetch", "host", "save")
-
-    def spied(label, call):
-        def wrapped(*args, **kwargs):
-            outer = where[0]
-            if label in contexts:
-                if label != "save" or outer != "save":
-                    reads.append((spy.count, label))
-                where[0] = label
-            elif outer in ("other", "save"):
-                reads.append((spy.count, outer))
-            try:
-                return call(*args, **kwargs)
-            finally:
-                where[0] = outer
-
-        return wrapped
-
-    monkeypatch.setattr(host_reads, "fetch", spied("fetch", host_reads.fetch))
-    monkeypatch.setattr(host_reads, "on_host", spied("host", host_reads.on_host))
-    monkeypatch.setattr(jax, "device_get", spied("read", jax.device_get))
-    monkeypatch.setattr(Checkpointer, "save", spied("save", Checkpointer.save))
-    array_type = type(jnp.zeros(()))
-    for name in _CONVERSIONS:
-        monkeypatch.setattr(array_type, name, spied("read", getattr(array_type, name)))
-    return reads
-
-
 def test_host_reads_happen_at_log_and_checkpoint_steps_only(tmp_path, monkeypatch):
     # 10 steps, a log line every 4 and a checkpoint every 6: reads after steps 4, 6, 8, 10 only.
-    # Covered: host_reads.fetch, jax.device_get and the jax.Array conversions in _CONVERSIONS
-    # from Python (transfer guards do not fire for CPU arrays); not covered: reads made in C++
-    # (orbax's copies of the state, inside Checkpointer.save)
+    # Covered: host_reads.fetch, jax.device_get and the jax.Array conversions in
+    # loop_spies.CONVERSIONS from Python (transfer guards do not fire for CPU arrays); not
+    # covered: reads made in C++ (orbax's copies of the state, inside Checkpointer.save)
     cfg = _config("train.steps=10", "train.log_every=4", "train.checkpoint_every=6")
-    spy = _DispatchSpy(monkeypatch)
-    reads = _spy_reads(monkeypatch, spy)
+    spy = DispatchSpy(monkeypatch)
+    reads = spy_reads(monkeypatch, spy)
     summary = train(cfg, tmp_path / "run", source=ArraySource(cfg), model=FakeOne2Any())
     spy.finish()
     assert summary["final_step"] == 10 and spy.count == 10
@@ -178,7 +85,7 @@ def test_host_dispatches_the_next_step_before_the_current_one_ends(tmp_path, mon
     # before the end (log and checkpoint at step 8), so only the run-ahead bound waits
     cfg = _config("train.steps=8", "train.log_every=8", "train.checkpoint_every=8")
     model = _slow_stand_in(cfg)
-    spy = _DispatchSpy(monkeypatch)
+    spy = DispatchSpy(monkeypatch)
     train(cfg, tmp_path / "run", source=ArraySource(cfg), model=model)
     spy.finish()
     dispatched, ready = np.array(spy.dispatched), np.array(spy.ready)

@@ -7,8 +7,8 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
-from array_source import ArraySource
-from fake_model import FakeOne2Any
+from helpers.array_source import ArraySource
+from helpers.fake_model import FakeOne2Any
 
 from configs.tiny import get_config
 from o2a_jax.config import apply_overrides
@@ -17,9 +17,7 @@ from o2a_jax.train import loop as loop_module
 from o2a_jax.train.loop import train
 
 
-def test_the_loop_checks_query_latents_with_the_runs_state_before_any_step(
-    tmp_path, monkeypatch
-):
+def test_the_loop_checks_query_latents_with_the_runs_state_before_any_step(tmp_path, monkeypatch):
     cfg = apply_overrides(
         get_config(), ["data.prefetch=0", "train.steps=3", "train.async_checkpoint=false"]
     )

@@ -15,8 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from array_source import ArraySource
-from fake_model import FakeOne2Any
+from helpers.array_source import ArraySource
+from helpers.fake_model import FakeOne2Any
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 

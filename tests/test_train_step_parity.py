@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 import pytest
-from reference_paths import FIXTURE_DIR
+from helpers.reference_paths import FIXTURE_DIR
 
 from o2a_jax import compare
 from o2a_jax.geometry.symmetry import symmetry_transforms

@@ -14,10 +14,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from array_source import ArraySource
-from fake_model import FakeOne2Any
-from loop_config import loop_test_config
-from test_train_loop_host_sync import _DispatchSpy, _spy_reads
+from helpers.array_source import ArraySource
+from helpers.fake_model import FakeOne2Any
+from helpers.loop_config import loop_test_config
+from helpers.loop_spies import DispatchSpy, spy_reads
 
 from configs.sd15_official import get_config as sd15_official_config
 from o2a_jax.checkpoint import restore_variables
@@ -31,8 +31,6 @@ from o2a_jax.train.losses import roc_loss
 
 BATCH = 8
 HELDOUT = '[{"source": "synthetic", "split": "heldout", "max_pairs": 20}]'  # 2 batches + 4
-
-
 
 
 def _train(cfg, workdir):
@@ -140,8 +138,8 @@ def test_validation_reads_the_host_once_per_validation_step(tmp_path, monkeypatc
         "train.validation_every=5",
         f"data.validation={HELDOUT}",
     )
-    spy = _DispatchSpy(monkeypatch)
-    reads = _spy_reads(monkeypatch, spy)
+    spy = DispatchSpy(monkeypatch)
+    reads = spy_reads(monkeypatch, spy)
     summary = _train(cfg, tmp_path / "run")
     spy.finish()
     assert summary["final_step"] == 10 and spy.count == 10

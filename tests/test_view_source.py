@@ -14,7 +14,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from test_readers import PAIR_KW, _write_bop
+from helpers.dataset_folders import PAIR_KW, write_bop
 
 from o2a_jax.data.config import DataConfig
 from o2a_jax.data.pairs import make_pair_record
@@ -35,7 +35,7 @@ def _assert_same_record(got, want):
 
 @pytest.fixture
 def bop_reader(tmp_path):
-    return BopReader(_write_bop(tmp_path / "lm", broken_frame=False), "test", settings=PAIR_KW)
+    return BopReader(write_bop(tmp_path / "lm", broken_frame=False), "test", settings=PAIR_KW)
 
 
 def test_bop_eval_source_wraps_the_training_views(bop_reader):

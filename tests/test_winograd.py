@@ -16,8 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers.reference_paths import FIXTURE_DIR
 from jax import lax
-from reference_paths import FIXTURE_DIR
 
 from o2a_jax import compare
 from o2a_jax.convert.formats import load_state_dict

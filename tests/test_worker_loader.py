@@ -15,11 +15,12 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-from test_shards_loader import _real_record, _tiny_record
+from helpers.records import CROP, NSYM, real_record, tiny_record
+from helpers.reference_paths import TESTS
+from helpers.sources import ListSource, broken_at
 
 from o2a_jax.config import ConfigError
 from o2a_jax.data.augment import Augmenter
@@ -27,54 +28,8 @@ from o2a_jax.data.config import AugmentConfig, DataConfig
 from o2a_jax.data.loader import PairLoader, loader_from_config
 from o2a_jax.data.record import PAIR_FIELDS
 from o2a_jax.data.shards import ShardedPairSource, ShardReader, write_shards
-from o2a_jax.data.skips import ANNOTATION_INVALID, SampleSkipped, SkipCounter
+from o2a_jax.data.skips import ANNOTATION_INVALID, SkipCounter
 from o2a_jax.data.worker_loader import ProcessPairLoader, _portable
-
-CROP, NSYM = 24, 3
-TESTS = Path(__file__).resolve().parent
-
-
-class _SkippingShards:
-    """A ShardedPairSource whose indices in `bad` raise SampleSkipped (sent to the workers by
-    pickle: the shard readers re-open their files there)."""
-
-    def __init__(self, root, bad):
-        self.shards, self.bad = ShardedPairSource(root), frozenset(bad)
-        self.skips = SkipCounter({"indexed_away": 1})
-
-    def __len__(self):
-        return len(self.shards)
-
-    def __getitem__(self, i):
-        if i in self.bad:
-            raise SampleSkipped(ANNOTATION_INVALID, f"pair {i}")
-        return self.shards[i]
-
-
-class _BrokenAt:
-    """Tiny records; index `broken` raises a ValueError naming it."""
-
-    def __init__(self, n, broken):
-        self.n, self.broken = n, broken
-
-    def __len__(self):
-        return self.n
-
-    def __getitem__(self, i):
-        if i == self.broken:
-            raise ValueError(f"record {i} of broken.o2ashard: payload truncated")
-        return _tiny_record(i)
-
-
-class _Records:
-    def __init__(self, records):
-        self.records = records
-
-    def __len__(self):
-        return len(self.records)
-
-    def __getitem__(self, i):
-        return self.records[i]
 
 
 def _grain_children():
@@ -92,9 +47,9 @@ def _assert_same(got, want):
 @pytest.fixture(scope="module")
 def shard_source(tmp_path_factory):
     root = tmp_path_factory.mktemp("worker_shards")
-    write_shards(_Records([_real_record(s) for s in range(10)]), root, 3, crop_size=CROP,
+    write_shards(ListSource([real_record(s) for s in range(10)]), root, 3, crop_size=CROP,
                  max_symmetries=NSYM)  # fmt: skip
-    return _SkippingShards(root, bad={4})
+    return ListSource(ShardedPairSource(root), bad={4}, skips=SkipCounter({"indexed_away": 1}))
 
 
 def _kw(**extra):
@@ -142,7 +97,7 @@ def test_workers_yield_the_thread_loaders_batches_bitwise_and_states_cross_over(
 
 def test_a_worker_error_is_raised_here_with_the_record_named_and_the_workers_end():
     loader = ProcessPairLoader(
-        _BrokenAt(12, broken=6), global_batch_size=4, shuffle=False, worker_processes=2
+        broken_at(12, broken=6), global_batch_size=4, shuffle=False, worker_processes=2
     )
     assert next(loader)["obj_id"].tolist() == [0, 1, 2, 3]
     with pytest.raises(ValueError, match="record 6 of broken.o2ashard: payload truncated") as err:
@@ -155,10 +110,10 @@ def test_a_worker_error_is_raised_here_with_the_record_named_and_the_workers_end
 _KILLED_CHILD = """
 import sys, time
 sys.path.insert(0, {tests!r})
-from test_worker_loader import _BrokenAt
+from helpers.sources import broken_at
 from o2a_jax.data.worker_loader import ProcessPairLoader
 if __name__ == "__main__":
-    loader = ProcessPairLoader(_BrokenAt(40, broken=-1), global_batch_size=2, worker_processes=1)
+    loader = ProcessPairLoader(broken_at(40, broken=-1), global_batch_size=2, worker_processes=1)
     next(loader)
     import multiprocessing
     print(" ".join(str(p.pid) for p in multiprocessing.active_children()), flush=True)
@@ -196,7 +151,7 @@ def test_workers_exit_when_the_main_process_is_sigkilled(tmp_path):
 
 # ------------------------------------------------------------------ no worker processes started
 def test_shard_readers_travel_by_path_and_unknown_reader_state_is_refused(shard_source):
-    reader = shard_source.shards.shards[0]
+    reader = shard_source.records.shards[0]
     copy = pickle.loads(pickle.dumps(reader))
     assert copy.path == reader.path and copy._mm is not reader._mm
     _assert_same(copy[1], reader[1])
@@ -225,17 +180,17 @@ def test_an_error_that_cannot_be_pickled_travels_as_its_type_and_message():
 
 
 def test_a_source_that_cannot_be_pickled_is_refused_by_name():
-    class Locked(_Records):
+    class Locked(ListSource):
         pass
 
-    source = Locked([_tiny_record(i) for i in range(4)])
+    source = Locked([tiny_record(i) for i in range(4)])
     source.lock = threading.Lock()
     with pytest.raises(TypeError, match="the source Locked .* cannot be sent to worker processes"):
         ProcessPairLoader(source, global_batch_size=2, worker_processes=1)
 
 
 def test_config_keys_choose_the_loader():
-    source = _Records([_tiny_record(i) for i in range(8)])
+    source = ListSource([tiny_record(i) for i in range(8)])
     cfg = DataConfig(worker_processes=2, prefetch=1)
     loader = loader_from_config(cfg, source, global_batch_size=4)
     assert type(loader) is ProcessPairLoader and loader.worker_processes == 2

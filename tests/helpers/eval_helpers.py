@@ -1,6 +1,6 @@
 """Shared pieces of the evaluation / inference tests: a small experiment config, a tiny-model
 checkpoint without compiling an init, a dataset folder evaluated end to end (and the Real275 test
-folder), float64 reference implementations of the metrics."""
+folder), the oracle-predicted pose outputs of a batch."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import json
 from pathlib import Path
 
 import numpy as np
-from test_readers import _write_real275
 
 from configs.tiny import get_config as tiny_config
+from helpers.dataset_folders import write_real275
 from o2a_jax.config import to_dict
 from o2a_jax.convert.checkpoint import save_converted
 from o2a_jax.eval import reports
@@ -61,9 +61,9 @@ REAL275_INFO = {"bottle_a": {"diameter": 200.0}, "mug_b": {"diameter": 120.0}}
 
 
 def real275_folder(tmp_path: Path, info: bool = True) -> Path:
-    """The Real275 test folder (test_readers._write_real275) under `tmp_path`, with
+    """The Real275 test folder (test_readers.write_real275) under `tmp_path`, with
     REAL275_INFO as its models_info.json unless `info` is False."""
-    root, _ = _write_real275(tmp_path / "real275")
+    root, _ = write_real275(tmp_path / "real275")
     if info:
         (root / "obj_models" / "real_test" / "models_info.json").write_text(
             json.dumps(REAL275_INFO)
@@ -83,38 +83,3 @@ def reference_pose_outputs(batch) -> dict[str, np.ndarray]:
         "num_points": np.full(b, 100),
         "valid": np.ones(b, bool),
     }
-
-
-# --------------------------------------------------------------- float64 reference metrics
-def transform(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
-    pose = np.asarray(pose, np.float64)
-    return points @ pose[:3, :3].T + pose[:3, 3]
-
-
-def add_ref(pred, gt, points) -> float:
-    return float(np.linalg.norm(transform(pred, points) - transform(gt, points), axis=1).mean())
-
-
-def adds_ref(pred, gt, points) -> float:
-    """For each GT-posed point the nearest estimate-posed point (BOP adi)."""
-    a, b = transform(gt, points), transform(pred, points)
-    d = np.linalg.norm(a[:, None] - b[None], axis=-1)
-    return float(d.min(axis=1).mean())
-
-
-def vocap_ref(errors, tau: float = 0.1) -> float:
-    """Exact area of the VOCap step curve (k/n on (e_(k-1), e_(k)], m/n after e_(m)) / tau."""
-    e = np.sort(np.asarray(errors, np.float64))
-    n = e.size
-    area, prev, m = 0.0, 0.0, 0
-    for k, value in enumerate(e, start=1):
-        if value >= tau:
-            break
-        area += k / n * (value - prev)
-        prev, m = value, k
-    return (area + m / n * (tau - prev)) / tau
-
-
-def rotation_deg_ref(pred, gt) -> float:
-    r = np.asarray(pred)[:3, :3] @ np.asarray(gt)[:3, :3].T
-    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1))))

@@ -5,7 +5,7 @@ train.py). Writes, into WORKDIR: the usual run files, `indices_<process>.json` (
 this process read) and, on process 0, `final.npz` (flattened params, batch_stats, opt_state,
 step of the final state).
 
-usage: python tests/fake_train.py WORKDIR [--steps N] [--bn per_device|global]
+usage: python tests/helpers/fake_train.py WORKDIR [--steps N] [--bn per_device|global]
          [--coordinator HOST:PORT --num-processes N --process-id I] [--resume]
          [--cache DIR]
 """
@@ -17,8 +17,9 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+# run as a script: the tests folder (for `helpers`) and the repository root on the path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 
 class RecordingSource:
@@ -85,9 +86,9 @@ def main() -> int:
     import dataclasses
 
     import numpy as np
-    from fake_model import FakeOne2Any
 
     from configs.tiny import get_config
+    from helpers.fake_model import FakeOne2Any
     from o2a_jax.config import apply_overrides
     from o2a_jax.data.source_factory import open_source
     from o2a_jax.train import sharding

@@ -1,13 +1,15 @@
 """Where the official reference data live for tests: `tests/data/` in the repository, so a
 clone alone runs the suite. `parity_tiny_a/` is a forward of the official code (its README says
 what it is); `one2any_torch_state_dict.tsv` lists every entry of the official full-size state
-dict (key, shape, dtype, trainable)."""
+dict (key, shape, dtype, trainable). REPO is the repository root, TESTS its tests folder."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-DATA_DIR = Path(__file__).resolve().parent / "data"
+REPO = Path(__file__).resolve().parents[2]
+TESTS = REPO / "tests"
+DATA_DIR = TESTS / "data"
 FIXTURE_DIR = DATA_DIR / "parity_tiny_a"
 STATE_DICT_TSV = DATA_DIR / "one2any_torch_state_dict.tsv"
 for _required in (FIXTURE_DIR / "state_dict.npz", STATE_DICT_TSV):

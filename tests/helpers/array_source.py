@@ -6,7 +6,7 @@ time or count the loop's own work use it.
 
 from __future__ import annotations
 
-from fake_model import random_batch
+from helpers.fake_model import random_batch
 
 
 class ArraySource:

@@ -1,0 +1,1 @@
+"""Shared test helpers: fake models and sources, dataset-folder writers, reference paths."""
