@@ -3,9 +3,9 @@
 With no arguments it trains configs/tiny on the embedded synthetic pairs into ./workdir/tiny.
 """
 
-from o2a_jax.cli.train import _parser, entry_point, main
+from o2a_jax.cli.train import entry_point, main
 
-__all__ = ["_parser", "entry_point", "main"]
+__all__ = ["entry_point", "main"]
 
 if __name__ == "__main__":
     entry_point()

@@ -17,6 +17,7 @@ from helpers.conv_reference import direct_correlation
 from jax import lax
 
 from o2a_jax.nn import conv as conv_module
+from o2a_jax.nn.kernel_policy import ConvPolicy, CpuConvRules
 
 RNG = np.random.default_rng(5)
 
@@ -72,9 +73,13 @@ def test_strided_im2col_matches_float64(size, stride, pads, chunk_bytes, plan):
     k = RNG.standard_normal((3, 3, 64, 24)).astype(np.float32)
     ho, wo = conv_module.conv_output_size(x.shape, k.shape, stride, pads)
     assert conv_module.strided_row_blocks(ho, wo, 3, 64, chunk_bytes) == plan
-    got = jax.jit(lambda x, k: conv_module._strided_im2col_conv(x, k, stride, pads, chunk_bytes))(
-        x, k
+    chunk = CpuConvRules().strided_chunk_bytes if chunk_bytes is None else chunk_bytes
+    rules = CpuConvRules(
+        winograd=False, im2col_max_rows=0, strided_im2col_min_batch=1, strided_chunk_bytes=chunk
     )
+    policy = ConvPolicy("cpu_tuned", rules)
+    assert conv_module.conv_algorithm(x, k, stride, pads, policy=policy) == "strided_im2col"
+    got = jax.jit(lambda x, k: conv_module.conv2d_nhwc(x, k, stride, pads, policy=policy))(x, k)
     want = direct_correlation(x, k, stride, pads)
     assert got.shape == want.shape
     assert _rel_l2(got, want) < 1e-6
@@ -100,7 +105,8 @@ def test_conv2d_nhwc_paths_match_xla_values_and_gradients(
         direct_correlation(x, k, stride, pads),
         atol=2e-5,
     )
-    cot = jnp.asarray(RNG.standard_normal(conv_module._xla_conv(x, k, stride, pads).shape))
+    ho, wo = conv_module.conv_output_size(x.shape, k.shape, stride, pads)
+    cot = jnp.asarray(RNG.standard_normal((x.shape[0], ho, wo, k.shape[3])))
 
     def vjp(conv):
         _, pullback = jax.vjp(lambda x, k: conv(x, k, stride, pads), x, k)

@@ -515,10 +515,14 @@ class _CountingRasterizer(NumpyRasterizer):
 class _OverflowingGenerator(SyntheticPairSource):
     """Every object carries OVER_100's 126 symmetry transforms."""
 
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.infos: dict[int, ObjectInfo] = {}  # one per object, as the generator keeps them
+
     def object_info(self, obj_id: int) -> ObjectInfo:
-        if obj_id not in self._infos:
-            self._infos[obj_id] = ObjectInfo(obj_id, self.object(obj_id).diameter_m, OVER_100)
-        return self._infos[obj_id]
+        if obj_id not in self.infos:
+            self.infos[obj_id] = ObjectInfo(obj_id, self.object(obj_id).diameter_m, OVER_100)
+        return self.infos[obj_id]
 
 
 def _overflowing_generator(split: str) -> _OverflowingGenerator:

@@ -426,9 +426,10 @@ def test_linemod_protocol_on_a_bop_folder_with_the_oracle_quotes_the_paper(tmp_p
 
 def test_progress_bar_shows_count_rate_eta_and_counters():
     stream = io.StringIO()
-    bar = ProgressBar(11, stream=stream, min_interval=0.0, log_interval=0.0)
+    now = [100.0]
+    bar = ProgressBar(11, stream=stream, min_interval=0.0, log_interval=0.0, clock=lambda: now[0])
     bar.update(1)
-    bar._first = (bar._first[0] - 2.0, bar._first[1])  # 2 s ago: 4 more pairs -> 2 pairs/s
+    now[0] += 2.0  # 2 s later: 4 more pairs -> 2 pairs/s
     bar.update(4, invalid=1, skipped=2)
     line = stream.getvalue().splitlines()[-1]
     assert line.startswith("[###########-------------] 5/11 pairs")

@@ -1,5 +1,5 @@
 """Real275 folders (NOCS layout, docs/evaluation.md §10.4-10.5, written by hand in
-tests/test_readers._write_real275) through the evaluation (issue 25 point 7).
+tests/helpers/dataset_folders.write_real275) through the evaluation (issue 25 point 7).
 
 Protects: a pair-list line that cannot be parsed is a failure row counted in index_skips (its
 query's ids where readable), never a vanished pair, and one without a listed model name is

@@ -183,7 +183,7 @@ def _fp_cases(root):
 
 def test_foundationpose_occlusion_filter_against_the_official_loader(tmp_path):
     reader = FoundationPoseReader(_fp_cases(tmp_path / "fp"), settings=PAIR_KW)
-    names = [p.name for p in reader._pairs]
+    names = [p.name for p in reader.pairs]
     assert names == ["box", "mug", "can", "can_lid", "cup", "jar"]
     trained, skipped = [], {}
     for j, name in enumerate(names):

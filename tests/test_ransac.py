@@ -145,15 +145,13 @@ def test_padding_with_garbage_gives_the_same_fit_as_the_compact_cloud():
 
 def test_hypothesis_samples_are_distinct_valid_points_drawn_uniformly():
     valid = jnp.asarray(np.arange(50) % 5 != 0)  # 40 valid points
-    draw = jax.jit(lambda key, n: ransac._sample_ranks(key, n, 4000, 5, replace=False))
-    ranks = np.asarray(draw(jax.random.key(0), jnp.sum(valid)))
-    assert ranks.min() >= 0 and ranks.max() < 40
-    assert all(len(set(row)) == 5 for row in ranks)
-    counts = np.bincount(ranks.ravel(), minlength=40)
+    draw = jax.jit(lambda key, v: ransac.sample_hypothesis_indices(key, v, 4000, 5))
+    idx = np.asarray(draw(jax.random.key(0), valid))
+    assert idx.shape == (4000, 5) and np.asarray(valid)[idx].all()
+    assert all(len(set(row)) == 5 for row in idx)
+    counts = np.bincount(idx.ravel(), minlength=50)[np.asarray(valid)]
     expected = 4000 * 5 / 40
     assert np.abs(counts - expected).max() < 5 * np.sqrt(expected)  # ~5 sigma
-    idx = np.asarray(jax.jit(ransac._ranks_to_indices)(valid, jnp.asarray(ranks)))
-    np.testing.assert_array_equal(idx, np.flatnonzero(np.asarray(valid))[ranks])
 
 
 def test_absolute_threshold_inliers_and_similarity_fit():
@@ -196,8 +194,8 @@ def test_batched_matches_per_sample_calls_and_works_under_jit():
         np.testing.assert_allclose(np.asarray(batched.pose[b]), poses[b], atol=1e-5)
     vectorized = ransac.batched_ransac_umeyama(keys, src, tgt, valid, vectorize=True)
     np.testing.assert_allclose(np.asarray(vectorized.pose), np.asarray(batched.pose), atol=1e-6)
-    split = ransac._batch_keys(jax.random.key(3), 3)
-    np.testing.assert_array_equal(jax.random.key_data(split), jax.random.key_data(keys))
+    one_key = jax.jit(ransac.batched_ransac_umeyama)(jax.random.key(3), src, tgt, valid)
+    np.testing.assert_array_equal(np.asarray(one_key.pose), np.asarray(batched.pose))  # split
 
 
 def test_bad_arguments_raise_naming_them():

@@ -223,7 +223,7 @@ def test_bop_corrupt_image_and_wrong_depth_size_raise_skip(bop_root):
 def test_bop_random_pairing_filters_and_pair_list(bop_root, tmp_path):
     a = BopReader(bop_root, "test", pairing="random_in_scene", seed=3, settings=PAIR_KW)
     b = BopReader(bop_root, "test", pairing="random_in_scene", seed=3, settings=PAIR_KW)
-    assert a._pairs == b._pairs and len(a) == 6
+    assert a.pairs == b.pairs and len(a) == 6
     for j in range(len(a)):
         ref, query = a.pair_instances(j)
         assert ref.scene_dir == query.scene_dir and ref.obj_id == query.obj_id
@@ -267,11 +267,11 @@ def test_registry_names_the_readers_that_config_and_open_reader_use(bop_root):
 def test_foundationpose_camera_pose_flip_masks_and_occlusion(tmp_path):
     root, cams, ob = write_fp(tmp_path / "fp")
     reader = FoundationPoseReader(root, settings=PAIR_KW)
-    assert [p.name for p in reader._pairs] == ["box", "mug"] and reader.object_names == [
+    assert [p.name for p in reader.pairs] == ["box", "mug"] and reader.object_names == [
         "box",
         "mug",
     ]
-    frame = reader._pairs[1].frame_dir
+    frame = reader.pairs[1].frame_dir
     view = reader.view(frame, "RenderProduct_Replicator_01", "mug", ob)
     f = W * 20.0 / 30.0
     np.testing.assert_allclose(view.K, [[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]])
@@ -306,7 +306,7 @@ def test_foundationpose_object_missing_from_the_segmentation_mapping_is_a_named_
     # no guessed empty mask: the view names the mapping file and the object
     root, _, ob = write_fp(tmp_path / "fp")
     reader = FoundationPoseReader(root, settings=PAIR_KW)
-    frame = reader._pairs[1].frame_dir
+    frame = reader.pairs[1].frame_dir
     product = "RenderProduct_Replicator"
     seg_dir = frame / product / "instance_segmentation"
     seg_map = seg_dir / "instance_segmentation_mapping_000000.json"

@@ -66,18 +66,18 @@ def test_masked_map_decode_is_bitwise_for_every_float32_and_checks_its_length():
     subnormals, random words; a payload of the wrong length is refused."""
     import zlib
 
-    from o2a_jax.data.shards.format import _masked_values
+    from o2a_jax.data.shards.format import decode_masked_f32z
 
     rng = np.random.default_rng(0)
     words = rng.integers(0, 2**32, 999, dtype=np.uint64).astype("<u4")
     words[:6] = [0x7FC00001, 0xFF800000, 0x7F800000, 0x80000000, 0x00000001, 0x807FFFFF]
     planes = words.view(np.uint8).reshape(-1, 4).T  # byte j of every value, as the writer does
     payload = zlib.compress(np.ascontiguousarray(planes).tobytes(), 1)
-    got = _masked_values(payload, len(words))
+    got = decode_masked_f32z(payload, len(words))
     assert got.dtype == np.dtype("<f4")
     np.testing.assert_array_equal(got.view("<u4"), words)
     with pytest.raises(ShardFormatError, match="3996 bytes for 1000 values"):
-        _masked_values(payload, 1000)
+        decode_masked_f32z(payload, 1000)
 
 
 def test_shard_rejects_nonzero_points_outside_mask(tmp_path):

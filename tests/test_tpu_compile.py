@@ -45,7 +45,7 @@ def _recording_convs(calls: list):
 
 
 def _pads(padding):
-    return conv_module._pairs(padding)
+    return conv_module.padding_pairs(padding)
 
 
 @pytest.mark.slow

@@ -1,6 +1,5 @@
 """train.py flags: --help lists every option; config errors fail before compiling, naming keys."""
 
-import importlib.util
 import os
 import re
 import subprocess
@@ -8,6 +7,8 @@ import sys
 from pathlib import Path
 
 import pytest
+
+from o2a_jax.cli.train import build_parser
 
 REPO = Path(__file__).resolve().parents[1]
 OPTIONS = (
@@ -48,12 +49,9 @@ def test_help_documents_every_option():
     assert out.returncode == 0
     for option in OPTIONS:
         assert re.search(rf"^\s+{re.escape(option)}\b", out.stdout, re.M), option
-    spec = importlib.util.spec_from_file_location("train_cli", REPO / "train.py")
-    train_cli = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(train_cli)  # defines the parser; main() is not run
     parser_options = {
         flag
-        for action in train_cli._parser()._actions
+        for action in build_parser()._actions
         for flag in action.option_strings
         if flag.startswith("--") and flag != "--help"
     }

@@ -120,15 +120,17 @@ def test_agreement_interval_is_about_five_seconds_of_steps(seconds_per_step, ste
 
 
 def test_one_process_acts_on_sigterm_at_the_next_step_without_a_collective():
+    before = signal.getsignal(signal.SIGTERM)
     stop = StopSignals(max_seconds=0.0, run_ahead=2)
     try:
+        assert signal.getsignal(signal.SIGTERM) != before  # installed on construction
         stop.start(0)
         assert stop.check(1, sync_step=False) is None
         os.kill(os.getpid(), signal.SIGTERM)
         assert stop.check(2, sync_step=False) == "SIGTERM"
     finally:
         stop.restore()
-    assert signal.getsignal(signal.SIGTERM) != stop._handle
+    assert signal.getsignal(signal.SIGTERM) == before
 
 
 def test_one_process_stops_when_the_budget_is_spent():

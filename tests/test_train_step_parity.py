@@ -78,7 +78,7 @@ def test_the_jax_step_and_the_choice_compile_once_for_all_steps(runs):
     """The initial state is placed as the step returns it, so steps 2 and 3 reuse step 1's
     program (a new input placement would compile the whole train step again)."""
     config = load_model_config(CONFIG)
-    _, _, step, choices = ts._jax_step_fns(config, runs["cfg"])
+    _, _, step, choices = ts.jax_step_fns(config, runs["cfg"])
     assert step._cache_size() == 1 and choices._cache_size() == 1
 
 

@@ -173,10 +173,16 @@ def test_bad_arguments_raise_before_tracing(x_shape, k_shape, padding, tile, mat
     ],
 )
 def test_conv2d_picks_winograd_by_the_documented_rule(x_shape, cout, stride, want, dtype):
-    ho, wo = (x_shape[1] - 1) // stride + 1, (x_shape[2] - 1) // stride + 1
     x = jax.ShapeDtypeStruct(x_shape, dtype)
     kernel = jax.ShapeDtypeStruct((3, 3, x_shape[3], cout), dtype)
-    assert conv_module._winograd_tile(x, kernel, stride, ho, wo, CpuConvRules()) == want
+    assert _winograd_tile(x, kernel, stride, ((1, 1), (1, 1)), CpuConvRules()) == want
+
+
+def _winograd_tile(x, kernel, stride, pads, rules):
+    """The Winograd tile (2, 4) `conv_algorithm` picks under "cpu_tuned" `rules`, 0 for none."""
+    policy = ConvPolicy("cpu_tuned", rules)
+    algorithm = conv_module.conv_algorithm(x, kernel, stride, pads, policy=policy)
+    return int(algorithm[-1]) if algorithm.startswith("winograd") else 0
 
 
 @pytest.mark.parametrize("enabled", [True, False])
@@ -187,7 +193,7 @@ def test_conv2d_switch_both_paths_match_float64(enabled):
     pads = ((1, 1), (1, 1))
     x = RNG.standard_normal((2, 16, 17, 8)).astype(np.float32)
     k = (RNG.standard_normal((3, 3, 8, 6)) / 8).astype(np.float32)
-    assert conv_module._winograd_tile(x, k, 1, 16, 17, rules) == (2 if enabled else 0)
+    assert _winograd_tile(x, k, 1, pads, rules) == (2 if enabled else 0)
     got = jax.jit(lambda x, k: conv_module.conv2d_nhwc(x, k, 1, pads, policy=policy))(x, k)
     assert _rel_l2(got, _direct(x, k, pads)) <= F32_BOUND[2]
 
@@ -235,7 +241,7 @@ def test_conv2d_winograd_path_uses_xla_convolution_gradients():
     x = RNG.standard_normal((2, 10, 9, 6)).astype(np.float32)
     k = (RNG.standard_normal((3, 3, 6, 4)) / 4).astype(np.float32)
     cot = RNG.standard_normal((2, 10, 9, 4)).astype(np.float32)
-    assert conv_module._winograd_tile(x, k, 1, 10, 9, rules) == 2
+    assert _winograd_tile(x, k, 1, pads, rules) == 2
 
     def grads(fn):
         return jax.jit(jax.grad(lambda x, k: jnp.sum(fn(x, k) * cot), argnums=(0, 1)))(x, k)

@@ -29,7 +29,7 @@ from o2a_jax.data.loader import PairLoader, loader_from_config
 from o2a_jax.data.record import PAIR_FIELDS
 from o2a_jax.data.shards import ShardedPairSource, ShardReader, write_shards
 from o2a_jax.data.skips import ANNOTATION_INVALID, SkipCounter
-from o2a_jax.data.worker_loader import ProcessPairLoader, _portable
+from o2a_jax.data.worker_loader import ProcessPairLoader, portable_error
 
 
 def _grain_children():
@@ -152,8 +152,9 @@ def test_workers_exit_when_the_main_process_is_sigkilled(tmp_path):
 # ------------------------------------------------------------------ no worker processes started
 def test_shard_readers_travel_by_path_and_unknown_reader_state_is_refused(shard_source):
     reader = shard_source.records.shards[0]
-    copy = pickle.loads(pickle.dumps(reader))
-    assert copy.path == reader.path and copy._mm is not reader._mm
+    sent = pickle.dumps(reader)
+    copy = pickle.loads(sent)
+    assert copy.path == reader.path and len(sent) < 512 < reader.path.stat().st_size  # the path
     _assert_same(copy[1], reader[1])
     counter = pickle.loads(pickle.dumps(SkipCounter({"a": 2})))
     assert counter.as_dict() == {"a": 2}
@@ -171,12 +172,12 @@ class _TwoArgError(Exception):
 def test_an_error_that_cannot_be_pickled_travels_as_its_type_and_message():
     err = _TwoArgError("a.json", 3)
     err.add_note("PairLoader: source index 3 (epoch 0, position 5)")
-    sent = _portable(err)
+    sent = portable_error(err)
     assert type(sent) is RuntimeError
     note = "PairLoader: source index 3 (epoch 0, position 5)"
     assert str(sent) == f"_TwoArgError: a.json:3: bad\n{note}"
     plain = ValueError("x")
-    assert _portable(plain) is plain
+    assert portable_error(plain) is plain
 
 
 def test_a_source_that_cannot_be_pickled_is_refused_by_name():

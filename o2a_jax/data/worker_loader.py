@@ -56,11 +56,11 @@ class _BatchAt:
             records, skipped = self.batcher.make_batch(epoch, batch)
             ref = self.writer.put(records)
         except Exception as err:
-            raise _portable(err) from None
+            raise portable_error(err) from None
         return (epoch, batch), ref, skipped
 
 
-def _portable(err: Exception) -> Exception:
+def portable_error(err: Exception) -> Exception:
     """`err` if it survives pickling (its notes included), else a RuntimeError saying it all."""
     try:
         pickle.loads(pickle.dumps(err))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Callable
 from typing import TextIO
 
 
@@ -21,7 +22,8 @@ class ProgressBar:
     use the time since the first update (so the first call's compile time is excluded from the
     rate once later items arrive). Redraws at most every `min_interval` seconds; on a
     non-terminal stream (a log file) it writes one line per redraw, at most every
-    `log_interval` seconds, instead of rewriting in place.
+    `log_interval` seconds, instead of rewriting in place. `clock`: seconds, monotonic (a fake
+    one in tests).
     """
 
     def __init__(
@@ -34,6 +36,7 @@ class ProgressBar:
         min_interval: float = 0.5,
         log_interval: float = 10.0,
         enabled: bool = True,
+        clock: Callable[[], float] = time.perf_counter,
     ) -> None:
         self.total = total
         self.unit = unit
@@ -42,8 +45,9 @@ class ProgressBar:
         self.min_interval = min_interval
         self.enabled = enabled
         self.count = 0
+        self._now = clock
         self.counters: dict[str, int] = {}
-        self._start = time.perf_counter()
+        self._start = self._now()
         self._first: tuple[float, int] | None = None
         self._last_draw = 0.0
         self._drawn: tuple[int, dict[str, int]] | None = None
@@ -56,7 +60,7 @@ class ProgressBar:
         if self._first is None:
             return 0.0
         t0, n0 = self._first
-        dt = time.perf_counter() - t0
+        dt = self._now() - t0
         return (self.count - n0) / dt if dt > 0 and self.count > n0 else 0.0
 
     def line(self) -> str:
@@ -71,11 +75,11 @@ class ProgressBar:
             bar, done, eta = "", f"{self.count} {self.unit}", "?"
         parts = [bar + done, f"{rate:.1f} {self.unit}/s", f"ETA {eta}"]
         parts += [f"{k} {v}" for k, v in self.counters.items()]
-        parts.append(f"elapsed {_clock(time.perf_counter() - self._start)}")
+        parts.append(f"elapsed {_clock(self._now() - self._start)}")
         return " | ".join(parts)
 
     def update(self, n: int = 1, **counters: int) -> None:
-        now = time.perf_counter()
+        now = self._now()
         if self._first is None:
             self._first = (now, self.count + n)
         self.count += n

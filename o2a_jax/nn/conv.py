@@ -54,7 +54,8 @@ INFERENCE_KERNELS = "inference_kernels"
 OUT_MAJOR_AXES = {2: (1, 0), 4: (3, 0, 1, 2)}
 
 
-def _pairs(padding: Padding) -> tuple[tuple[int, int], tuple[int, int]]:
+def padding_pairs(padding: Padding) -> tuple[tuple[int, int], tuple[int, int]]:
+    """`Conv2d.padding` (an int, or ((top, bottom), (left, right))) as explicit pairs."""
     if isinstance(padding, int):
         return ((padding, padding), (padding, padding))
     return (tuple(padding[0]), tuple(padding[1]))
@@ -382,7 +383,7 @@ class Conv2d(_Weighted):
             x.astype(self.dtype),
             kernel.astype(self.dtype),
             self.stride,
-            _pairs(self.padding),
+            padding_pairs(self.padding),
             layout,
             self.conv_policy,
         )

@@ -87,7 +87,7 @@ def official_train_config(batch_size: int, decay_steps: int, steps: int) -> Trai
 
 
 @functools.lru_cache(maxsize=4)
-def _jax_step_fns(config: ModelConfig, train_cfg: TrainConfig):
+def jax_step_fns(config: ModelConfig, train_cfg: TrainConfig):
     """(TrainSetup, mesh, jitted step, jitted choices) for one config pair, the step from
     `train.setup` on a one-device mesh: cached, so repeated comparisons in one process compile
     once. The step returns (state, loss, grads, lr of the update)."""
@@ -120,7 +120,7 @@ def run_jax_steps(
     """This project's step `steps` times on one device. Per step: loss, lr, choices, the
     gradients and the state after the update as official-key torch-layout arrays."""
     variables = torch_state_dict_to_flax(state_dict, config)
-    built, mesh, step, choices = _jax_step_fns(config, train_cfg)
+    built, mesh, step, choices = jax_step_fns(config, train_cfg)
     # Placed as the step returns it: with the default single-device placement the second call
     # would see new input shardings and compile again.
     state = place_state(variables, built.optimizer, built.shardings)

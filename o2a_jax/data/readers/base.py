@@ -84,6 +84,12 @@ class PairReader(ViewSource):
             raise SampleSkipped(reason, problem + " (--accept-unit-mismatch reads it)")
         return depth_png
 
+    @property
+    def pairs(self) -> tuple:
+        """The indexed pairs in order, each the reader's own key (a BOP (ref, query) pair of
+        instances, a FoundationPose frame and object, ...)."""
+        return tuple(self._pairs)
+
     def __len__(self) -> int:
         return len(self._pairs)
 

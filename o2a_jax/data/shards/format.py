@@ -105,7 +105,7 @@ def _encode_field(name, value, codec, record, jpeg_quality) -> bytes:
     return zlib.compress(raw, 1) if codec == "zraw" else raw
 
 
-def _masked_values(data: bytes | memoryview, count: int) -> np.ndarray:
+def decode_masked_f32z(data: bytes | memoryview, count: int) -> np.ndarray:
     """(count,) float32 of a `masked_f32z` payload: inflate into a buffer of the known size (no
     regrowth), then join the 4 byte planes with shifts on contiguous uint32 rows (a uint8
     transpose is ~5x slower)."""
@@ -169,7 +169,7 @@ def decode_record(
             mask_name = _MASK_OF[name]
             if mask_name not in pixels:
                 pixels[mask_name] = np.flatnonzero(out[mask_name])
-            values = _masked_values(data, 3 * len(pixels[mask_name])).reshape(-1, 3)
+            values = decode_masked_f32z(data, 3 * len(pixels[mask_name])).reshape(-1, 3)
             full = np.zeros((shape[0] * shape[1], 3), np.float32)
             full.view("V12")[pixels[mask_name], 0] = values.view("V12")[:, 0]  # whole rows
             out[name] = full.reshape(shape)
