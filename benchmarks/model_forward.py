@@ -224,7 +224,7 @@ def huge_pages_ab(args: argparse.Namespace) -> None:
     print(json.dumps(summary))
 
 
-FIXTURE_DIR = os.path.join(os.path.dirname(__file__), "..", "tests", "data", "parity_tiny_a")
+FIXTURE_DIR = os.path.join(os.path.dirname(__file__), "..", "tests", "fixtures", "parity_tiny_a")
 
 
 class _Ready:

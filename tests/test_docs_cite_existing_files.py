@@ -13,7 +13,8 @@ import os
 import re
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from helpers.reference_paths import REPO
+
 DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md")), REPO / "benchmarks/README.md"]
 TOP_FOLDERS = ("o2a_jax/", "configs/", "benchmarks/", "docs/", "tests/", ".ci/")
 TOP_FILES = ("train.py", "eval.py", "pyproject.toml", "README.md")

@@ -14,11 +14,10 @@ import importlib.util
 import logging
 import sys
 import tomllib
-from pathlib import Path
 
 import pytest
+from helpers.reference_paths import REPO
 
-REPO = Path(__file__).resolve().parents[1]
 COMMANDS = ("o2a-train", "o2a-eval", "o2a-predict", "o2a-convert", "o2a-shards", "o2a-compare")
 SCRIPTS = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
 

@@ -30,7 +30,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from helpers.reference_paths import REPO
+
 PACKAGE = REPO / "o2a_jax"
 LAYERS = {
     name: int(level)

@@ -16,11 +16,11 @@ import os
 import re
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 from helpers.metric_refs import add_ref, adds_ref, rotation_deg_ref, transform, vocap_ref
+from helpers.reference_paths import REPO
 
 from o2a_jax.config import from_dict
 from o2a_jax.data.synthetic.generator import SyntheticPairSource
@@ -28,7 +28,6 @@ from o2a_jax.eval import reports
 from o2a_jax.eval.synthetic_source import MODEL_POINTS
 from o2a_jax.experiment import ExperimentConfig
 
-REPO = Path(__file__).resolve().parents[1]
 BOP_CSV = "o2a_synthetic-heldout.csv"  # METHOD_DATASET-SPLIT.csv of the default run
 STEPS = 3
 MAX_PAIRS = 8

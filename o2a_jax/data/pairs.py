@@ -22,7 +22,7 @@ Only object pixels matter, so the work is confined to each view's mask box: dept
 validated on the whole frame, but back-projection (K shifted to the box origin), ROC and the ROC
 rule run on the box of the input mask, S on the reference cloud only, and crops gather from the
 box arrays (`CropWindow.apply(origin=...)`). The record equals the full-frame computation
-(tests/test_crop_pairs.py compares them); symmetries are cached on the `ObjectInfo`.
+(tests/data/test_crop_pairs.py compares them); symmetries are cached on the `ObjectInfo`.
 """
 
 from __future__ import annotations

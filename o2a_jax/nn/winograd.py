@@ -34,7 +34,7 @@ float32 against XLA's convolution at the One2Any shapes (Cin 128-512; XLA's own 
 float64 is ~2-4e-7): F(2x2) 5-8e-7, F(4x4) 1.5-3e-6 (its transforms have entries up to 8).
 With bfloat16 operands the transformed tiles are what is rounded to bf16, so the error against
 the exact correlation of the bf16 inputs is ~4e-3 for F(2x2) and ~1.7e-2 for F(4x4), where a
-direct bf16-operand convolution is exact up to float32 summation (tests/test_winograd.py).
+direct bf16-operand convolution is exact up to float32 summation (tests/nn/test_winograd.py).
 
 Everything is static-shape jnp/lax, hence jit-able and differentiable (the map is linear in x
 and in kernel; autodiff gives the transposed transforms, run as the same chunked loop).

@@ -1,5 +1,5 @@
-"""Inputs of the inference tests: the `views` fixture (a held-out synthetic reference and
-queries), a random tiny-model `checkpoint` fixture, and the predict CLI's files and arguments."""
+"""The predict CLI's input files and arguments for the inference tests (DEPTH_SCALE: mm per
+depth PNG unit)."""
 
 from __future__ import annotations
 
@@ -8,28 +8,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pytest
-
-from helpers.eval_helpers import small_experiment, write_random_checkpoint
-from o2a_jax.data.synthetic.generator import SyntheticPairSource
 
 DEPTH_SCALE = 0.1  # mm per PNG unit, as YCB-V
-
-
-@pytest.fixture(scope="module")
-def views():
-    """Reference and two query views of one held-out synthetic object (+ GT poses)."""
-    cfg = small_experiment(num_heldout_pairs=4)
-    source = SyntheticPairSource(cfg.data.synthetic, "heldout")
-    first = source.generate(0)
-    return cfg, first.ref.view, first.query.view, source.generate(1)
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory, views):
-    """A random tiny-model checkpoint of the `views` experiment."""
-    cfg = views[0]
-    return write_random_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny", cfg.model)
 
 
 def write_files(tmp: Path, ref, query) -> dict[str, Path]:

@@ -12,13 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers.metric_refs import rotation_deg_ref
-from helpers.predict_inputs import (  # noqa: F401 (checkpoint, views: fixtures)
-    DEPTH_SCALE,
-    checkpoint,
-    predict_argv,
-    views,
-    write_files,
-)
+from helpers.predict_inputs import DEPTH_SCALE, predict_argv, write_files
 
 from o2a_jax.inference import predict
 from o2a_jax.inference.estimator import Frame, PoseEstimator
@@ -34,7 +28,7 @@ def _frame(view, depth=None, mask=None) -> Frame:
     )
 
 
-def test_predict_cli_on_image_files_gives_the_api_pose(tmp_path, views, checkpoint):  # noqa: F811
+def test_predict_cli_on_image_files_gives_the_api_pose(tmp_path, views, checkpoint):
     _, ref, query, _ = views
     files = write_files(tmp_path, ref, query)
     doc = predict.run(predict_argv(files, tmp_path / "out", checkpoint))
@@ -73,7 +67,7 @@ class FakeTokensModel(nn.Module):
         return self.predict_from_tokens(query_rgb, self.encode_reference(ref_cond), train=train)
 
 
-def test_tracking_encodes_the_reference_once_and_matches_per_frame_estimates(views):  # noqa: F811
+def test_tracking_encodes_the_reference_once_and_matches_per_frame_estimates(views):
     _, ref, query, other = views
     model = FakeTokensModel()
     variables = model.init(
@@ -92,7 +86,7 @@ def test_tracking_encodes_the_reference_once_and_matches_per_frame_estimates(vie
         assert a.valid == b.valid and a.num_points == b.num_points
 
 
-def test_missing_input_file_is_a_clear_cli_error(tmp_path, views, checkpoint, capsys):  # noqa: F811
+def test_missing_input_file_is_a_clear_cli_error(tmp_path, views, checkpoint, capsys):
     _, ref, query, _ = views
     files = write_files(tmp_path, ref, query)
     files["query_rgb"] = tmp_path / "nope.png"
@@ -100,7 +94,7 @@ def test_missing_input_file_is_a_clear_cli_error(tmp_path, views, checkpoint, ca
     assert f"--query-rgb: file {tmp_path / 'nope.png'} does not exist" in capsys.readouterr().err
 
 
-def test_depth_rgb_size_mismatch_and_tiny_mask_are_clear_errors(views, checkpoint):  # noqa: F811
+def test_depth_rgb_size_mismatch_and_tiny_mask_are_clear_errors(views, checkpoint):
     _, ref, query, _ = views
     estimator = PoseEstimator.from_checkpoint(checkpoint, crop_size=64)
     with pytest.raises(
@@ -118,7 +112,7 @@ def test_depth_rgb_size_mismatch_and_tiny_mask_are_clear_errors(views, checkpoin
         estimator.estimate(_frame(ref, mask=ref.mask.astype(np.uint8)), _frame(query))
 
 
-def test_oracle_estimator_recovers_the_relative_pose(views):  # noqa: F811
+def test_oracle_estimator_recovers_the_relative_pose(views):
     """The API's crop + solver path with the model replaced by the GT ROC (query_poses)."""
     _, ref, query, _ = views
     estimator = PoseEstimator(FakeTokensModel(), None, crop_size=64, predictor=oracle_predictor)

@@ -198,7 +198,7 @@ def test_conv2d_switch_both_paths_match_float64(enabled):
     assert _rel_l2(got, _direct(x, k, pads)) <= F32_BOUND[2]
 
 
-# tests/test_parity.py bounds (~4-8x the fixture's float64-vs-float32 differences).
+# tests/parity/test_parity.py bounds (~4-8x the fixture's float64-vs-float32 differences).
 PARITY_BOUNDS = {
     "vae_latents": 2e-5,
     "unet_hier_0": 2e-4,

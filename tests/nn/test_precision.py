@@ -5,7 +5,7 @@ gives the float64 result rounded to bf16); Conv2d / Linear accumulate in float32
 input activation's dtype; with bfloat16 activations the model keeps its intermediate maps in
 bf16 while its outputs stay float32, and the official fixture's ROC map stays within 2e-2
 relative L2 of torch's float32 (measured 1.43e-2; bf16 operands with float32 activations:
-0.98e-2, tests/test_parity.py); float32 activations are the default.
+0.98e-2, tests/parity/test_parity.py); float32 activations are the default.
 """
 
 from __future__ import annotations

@@ -1,12 +1,10 @@
 """benchmarks/common.py: every benchmark describes its machine under the same keys."""
 
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from helpers.benchmark_module import load_benchmark
 
-import common  # noqa: E402
+common = load_benchmark("common")
 
 KEYS = ["platform", "cpu_model", "cpu_count", "python", "numpy", "jax", "device", "load_avg"]
 

@@ -4,13 +4,12 @@ import os
 import re
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
+from helpers.reference_paths import REPO
 
 from o2a_jax.cli.train import build_parser
 
-REPO = Path(__file__).resolve().parents[1]
 OPTIONS = (
     "--config",
     "--set",

@@ -128,7 +128,7 @@ def test_an_unreadable_validation_source_is_refused_before_the_first_step(tmp_pa
 
 
 def test_validation_reads_the_host_once_per_validation_step(tmp_path, monkeypatch):
-    # as tests/test_train_loop_host_sync.py (10 steps, log every 4, checkpoint every 6), with
+    # as tests/train/test_train_loop_host_sync.py (10 steps, log every 4, checkpoint every 6), with
     # a validation every 5 steps: its one fetch after steps 5 and 10, nothing else added
     cfg = loop_test_config(
         tmp_path / "cache",

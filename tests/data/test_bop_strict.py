@@ -1,5 +1,5 @@
 """The BOP reader refuses to guess (a BOP-toolkit-layout folder written by hand in
-tests/test_readers.py, then damaged here one field at a time).
+tests/helpers/dataset_folders.py, then damaged here one field at a time).
 
 Protects: a frame without `depth_scale` is a counted skip naming scene_camera.json and the
 field (no 1.0 default); an image annotated in scene_gt.json without a camera entry is counted,

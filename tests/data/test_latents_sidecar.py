@@ -1,6 +1,6 @@
 """Query-latent sidecars without a model (o2a_jax.data.shards.latents): an independent float64
 pooling "encoder" stands in for the VAE, so the format, the resume and the refusals are checked
-in milliseconds. The VAE itself: tests/test_latents_model.py."""
+in milliseconds. The VAE itself: tests/data/test_latents_model.py."""
 
 import numpy as np
 import pytest

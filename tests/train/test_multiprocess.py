@@ -9,12 +9,11 @@ import os
 import socket
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers.reference_paths import TESTS
 
-TESTS = Path(__file__).resolve().parent
 STEPS = 3
 
 

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from helpers.eval_helpers import small_experiment, write_config_json, write_random_checkpoint
 from helpers.metric_refs import add_ref, adds_ref, rotation_deg_ref, vocap_ref
+from helpers.reference_paths import REPO
 
 from o2a_jax.checkpoint import Checkpointer
 from o2a_jax.config import to_dict
@@ -34,7 +35,6 @@ from o2a_jax.inference.solver import SolverSettings
 from o2a_jax.models.config import tiny
 from o2a_jax.models.structure import host_init
 
-REPO = Path(__file__).resolve().parents[1]
 SYNTHETIC_BOP_CSV = "o2a_synthetic-heldout.csv"  # METHOD_DATASET-SPLIT.csv of the default run
 EXPECTED_FILES = (
     [reports.RESULTS_JSON, reports.REPORT_MD, SYNTHETIC_BOP_CSV]

@@ -11,13 +11,12 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
 from flax import traverse_util
-from helpers.reference_paths import FIXTURE_DIR
+from helpers.reference_paths import FIXTURE_DIR, REPO
 
 from o2a_jax.checkpoint import Checkpointer
 from o2a_jax.convert import formats, pipeline, sd_layouts
@@ -34,7 +33,6 @@ from o2a_jax.train.setup import setup
 from o2a_jax.train.sharding import make_mesh
 from o2a_jax.train.state import initial_state
 
-REPO = Path(__file__).resolve().parents[1]
 FIXTURE = FIXTURE_DIR
 SD_TOP = ("vae", "unet")
 NON_SD = ("ref_encoder", "fusion", "decoder", "roc_head")

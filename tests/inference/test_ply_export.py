@@ -18,13 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers.predict_inputs import (  # noqa: F401 (checkpoint, views: fixtures)
-    DEPTH_SCALE,
-    checkpoint,
-    predict_argv,
-    views,
-    write_files,
-)
+from helpers.predict_inputs import DEPTH_SCALE, predict_argv, write_files
 
 from o2a_jax.data.readers.ply import write_ply
 from o2a_jax.inference import predict
@@ -119,7 +113,7 @@ def test_bad_predictions_and_shapes_are_refused_with_the_field_named(tmp_path):
         write_ply(tmp_path / "c.ply", roc[mask], colors=rgb[mask].astype(np.float32))
 
 
-def test_predict_export_ply_writes_the_reported_prediction(tmp_path, views, checkpoint):  # noqa: F811
+def test_predict_export_ply_writes_the_reported_prediction(tmp_path, views, checkpoint):
     _, ref, query, _ = views
     files = write_files(tmp_path, ref, query)
     argv = predict_argv(files, tmp_path / "out", checkpoint) + [
