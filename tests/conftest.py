@@ -1,7 +1,10 @@
-"""Test set-up: CPU only, 8 simulated devices, before JAX is imported anywhere; files with a
-`slow` test first under xdist; XLA without most optimizations for the files named below."""
+"""Test set-up: CPU only, 8 simulated devices, before JAX is imported anywhere; one persistent
+compilation cache for the run's processes; the costliest files first under xdist; XLA without
+most optimizations for the files named below."""
 
 import os
+import shutil
+import tempfile
 
 import pytest
 
@@ -18,17 +21,63 @@ os.environ.setdefault("ALLOW_MULTIPLE_LIBTPU_LOAD", "1")
 
 def pytest_configure(config):
     """Under xdist, files are handed out in collection order (not by test count), so that the
-    order below holds."""
+    order below holds. The run's compilation cache is made here, before xdist starts its
+    workers, which inherit it through the environment."""
     if hasattr(config.option, "loadscopereorder"):
         config.option.loadscopereorder = False
+    _share_compilation_cache(config)
+
+
+def _share_compilation_cache(config) -> None:
+    """One persistent XLA compilation cache for this run: a program that one test file (or
+    xdist worker, or subprocess) compiled is loaded by the next file that builds the same
+    program (the cache key is the HLO module with its compile options, so an unoptimized
+    program never serves an optimized one). A fresh folder per run, removed at its end; a
+    `JAX_COMPILATION_CACHE_DIR` the user set is left as it is."""
+    if os.environ.get("PYTEST_XDIST_WORKER") or "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        return
+    folder = tempfile.mkdtemp(prefix="o2a-jax-test-xla-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = folder
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+    # A size limit turns on JAX's file lock around reads and writes (filelock, a torch
+    # dependency of the dev extra): processes never read an entry another is still writing.
+    os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(8 * 2**30))
+    config.add_cleanup(lambda: shutil.rmtree(folder, ignore_errors=True))
+
+
+# CPU seconds of each file of over ~15 s, each run alone in its own process on the 2-core CI
+# host (2026-12-25, one pytest process per file, sequentially). Only the order of the files
+# depends on these figures, never a result; a file missing here counts as short (a file with a
+# `slow` test as SLOW_FILE_S).
+FILE_CPU_S = {
+    "test_winograd.py": 203, "test_checkpoint_resume.py": 201, "test_train_step_parity.py": 200,
+    "test_parity.py": 181, "test_tpu_compile.py": 180, "test_latents_model.py": 123,
+    "test_train_then_eval.py": 101, "test_parallel_step.py": 95, "test_eval_protocols.py": 82,
+    "test_eval.py": 81, "test_multiprocess.py": 68, "test_model_shapes.py": 67,
+    "test_validation_loss.py": 66, "test_predict.py": 66, "test_dinov2_train.py": 52,
+    "test_dinov2_model.py": 51, "test_ply_export.py": 50, "test_precision.py": 49,
+    "test_mesh_2d.py": 48, "test_torch_port.py": 46, "test_train_loop_step_log.py": 44,
+    "test_init_from.py": 41, "test_train_loop_host_sync.py": 31, "test_train_cli.py": 29,
+    "test_optim.py": 28, "test_train_loop_latents.py": 28, "test_latents_tpu_compile.py": 27,
+    "test_ransac.py": 27, "test_kernel_policy.py": 27, "test_inference_layout.py": 26,
+    "test_worker_loader.py": 25, "test_losses.py": 23, "test_nn_layers.py": 23,
+    "test_keep_epochs.py": 22, "test_dataset_registry.py": 20, "test_pose_step.py": 20,
+    "test_inference_session.py": 19, "test_convert_pipeline.py": 18, "test_tless.py": 17,
+}  # fmt: skip
+SLOW_FILE_S = 60
 
 
 def pytest_collection_modifyitems(items):
-    """Files holding a `slow` test first, each file's tests kept together and in order: with
-    `-n 2 --dist loadfile` the long files start early on both workers and the short ones fill
-    in at the end, instead of a long file starting last on one worker while the other idles."""
+    """The costliest files first (FILE_CPU_S), each file's tests kept together and in order:
+    `-n 2 --dist loadfile` hands the files out in this order to whichever worker is free, so
+    the long files run early on both workers and the short ones fill in at the end (longest
+    first), instead of a long file starting last on one worker while the other idles."""
     slow_files = {item.path for item in items if item.get_closest_marker("slow")}
-    items.sort(key=lambda item: item.path not in slow_files)
+
+    def cost(item) -> int:
+        return FILE_CPU_S.get(item.path.name, SLOW_FILE_S if item.path in slow_files else 0)
+
+    items.sort(key=lambda item: -cost(item))
 
 
 # Files compiled with `jax_disable_most_optimizations` (a quarter to a third less XLA compile
