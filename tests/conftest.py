@@ -1,10 +1,7 @@
-"""Test set-up: CPU only, 8 simulated devices, before JAX is imported anywhere; one persistent
-compilation cache for the run's processes; the costliest files first under xdist; XLA without
-most optimizations for the files named below."""
+"""Test set-up: CPU only, 8 simulated devices, before JAX is imported anywhere; the costliest
+files first under xdist; XLA without most optimizations for the files named below."""
 
 import os
-import shutil
-import tempfile
 
 import pytest
 
@@ -21,28 +18,9 @@ os.environ.setdefault("ALLOW_MULTIPLE_LIBTPU_LOAD", "1")
 
 def pytest_configure(config):
     """Under xdist, files are handed out in collection order (not by test count), so that the
-    order below holds. The run's compilation cache is made here, before xdist starts its
-    workers, which inherit it through the environment."""
+    order below holds."""
     if hasattr(config.option, "loadscopereorder"):
         config.option.loadscopereorder = False
-    _share_compilation_cache(config)
-
-
-def _share_compilation_cache(config) -> None:
-    """One persistent XLA compilation cache for this run: a program that one test file (or
-    xdist worker, or subprocess) compiled is loaded by the next file that builds the same
-    program (the cache key is the HLO module with its compile options, so an unoptimized
-    program never serves an optimized one). A fresh folder per run, removed at its end; a
-    `JAX_COMPILATION_CACHE_DIR` the user set is left as it is."""
-    if os.environ.get("PYTEST_XDIST_WORKER") or "JAX_COMPILATION_CACHE_DIR" in os.environ:
-        return
-    folder = tempfile.mkdtemp(prefix="o2a-jax-test-xla-cache-")
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = folder
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
-    # A size limit turns on JAX's file lock around reads and writes (filelock, a torch
-    # dependency of the dev extra): processes never read an entry another is still writing.
-    os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(8 * 2**30))
-    config.add_cleanup(lambda: shutil.rmtree(folder, ignore_errors=True))
 
 
 # CPU seconds of each file of over ~15 s, each run alone in its own process on the 2-core CI
