@@ -161,12 +161,14 @@ class Checkpointer:
           abstract_state: the state PyTree as jax.ShapeDtypeStruct leaves carrying the target
             shardings (from `jax.eval_shape` and the current mesh).
         Raises:
-          CheckpointError if there is no checkpoint, or the saved data state was written by a
-          different number of processes; orbax errors (structure / shape mismatch) propagate.
+          CheckpointError if there is no checkpoint, a leaf of `abstract_state` is missing from
+          it or saved with another shape (checked on the saved metadata before any array is
+          read), or the saved data state was written by a different number of processes.
         """
         step = self.latest_step() if step is None else step
         if step is None:
             raise CheckpointError(f"no complete checkpoint under {self.directory}")
+        _check_saved_shapes(self.directory / str(step) / STATE, abstract_state)
         out = self._manager.restore(
             step,
             args=ocp.args.Composite(
@@ -193,6 +195,39 @@ class Checkpointer:
     def close(self) -> None:
         self._manager.wait_until_finished()
         self._manager.close()
+
+
+def _leaf_name(path: tuple) -> str:
+    """A PyTree path as "a/b/0/c", the same for a state and its saved metadata (dict keys,
+    attribute names and sequence indices all become plain names)."""
+    parts = (getattr(k, "key", getattr(k, "name", getattr(k, "idx", k))) for k in path)
+    return "/".join(str(part) for part in parts)
+
+
+def _check_saved_shapes(state_dir: Path, abstract_state: Any, shown: int = 5) -> None:
+    """CheckpointError naming the leaves of `abstract_state` that the PyTree saved in
+    `state_dir` lacks or holds with another shape (orbax itself fails mid-read on them)."""
+    handler = ocp.PyTreeCheckpointHandler()
+    try:
+        saved = handler.metadata(state_dir)
+    finally:
+        handler.close()
+    saved_flat, _ = jax.tree_util.tree_flatten_with_path(getattr(saved, "tree", saved))
+    saved_shapes = {_leaf_name(path): tuple(leaf.shape) for path, leaf in saved_flat}
+    problems = []
+    for path, leaf in jax.tree_util.tree_flatten_with_path(abstract_state)[0]:
+        name = _leaf_name(path)
+        if name not in saved_shapes:
+            problems.append(f"{name}: not saved")
+        elif saved_shapes[name] != tuple(leaf.shape):
+            problems.append(f"{name}: saved {saved_shapes[name]}, expected {tuple(leaf.shape)}")
+    if problems:
+        more = f" (and {len(problems) - shown} more)" if len(problems) > shown else ""
+        raise CheckpointError(
+            f"checkpoint {state_dir}: {len(problems)} leaves do not match this run's state: "
+            + "; ".join(problems[:shown])
+            + more
+        )
 
 
 @dataclass(frozen=True)
@@ -231,6 +266,30 @@ def _complete_step(folder: Path, step: int | None) -> int:
     return max(steps) if step is None else step
 
 
+def _restore_params(state_dir: Path) -> dict[str, Any]:
+    """{"train": {"params", "batch_stats"}} of a saved run tree, on this process's first device;
+    the optimizer moments are never read (a partial restore)."""
+    handler = ocp.PyTreeCheckpointHandler()
+    try:
+        saved = handler.metadata(state_dir)
+        saved = getattr(saved, "tree", saved)[TRAIN]
+        wanted = {TRAIN: {k: saved[k] for k in ("params", "batch_stats") if saved.get(k)}}
+        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        target = jax.tree.map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), wanted
+        )
+        return handler.restore(
+            state_dir,
+            args=ocp.args.PyTreeRestore(
+                item=target,
+                restore_args=jax.tree.map(lambda _: ocp.ArrayRestoreArgs(sharding=device), target),
+                partial_restore=True,
+            ),
+        )
+    finally:
+        handler.close()
+
+
 def restore_variables(path: str | Path, step: int | None = None) -> SavedVariables:
     """Params and batch_stats of `step` (default: the latest complete one) of the run at `path`
     (`checkpoints_dir`), on this process's first device whatever mesh saved them.
@@ -243,31 +302,18 @@ def restore_variables(path: str | Path, step: int | None = None) -> SavedVariabl
         raise CheckpointError(f"checkpoint: {path} holds no {CHECKPOINTS_DIR}/ folder")
     step = _complete_step(folder, step)
     step_dir = folder.absolute() / str(step)
-    # Each item read by its own handler: a CheckpointManager restore of some items logs every
-    # item it was not asked for ('data') as "found but could not be restored".
-    with ocp.Checkpointer(ocp.PyTreeCheckpointHandler()) as reader:
-        saved = reader.metadata(step_dir / STATE)
-        saved = getattr(saved, "item_metadata", saved)
-        saved = getattr(saved, "tree", saved)[TRAIN]
-        wanted = {TRAIN: {k: saved[k] for k in ("params", "batch_stats") if saved.get(k)}}
-        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-        target = jax.tree.map(
-            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), wanted
-        )
-        state = reader.restore(
-            step_dir / STATE,
-            args=ocp.args.PyTreeRestore(
-                item=target,
-                restore_args=jax.tree.map(lambda _: ocp.ArrayRestoreArgs(sharding=device), target),
-                partial_restore=True,
-            ),
-        )
-    with ocp.Checkpointer(ocp.JsonCheckpointHandler()) as reader:
-        config = reader.restore(step_dir / CONFIG, args=ocp.args.JsonRestore())
-    out = {STATE: state, CONFIG: config}
-    train_state = out[STATE][TRAIN]
+    # Each item read by its own handler, without a Checkpointer: a CheckpointManager restore of
+    # some items logs every item it was not asked for ('data') as "found but could not be
+    # restored", and a Checkpointer looks for step metadata inside the item's folder.
+    state = _restore_params(step_dir / STATE)
+    json_handler = ocp.JsonCheckpointHandler()
+    try:
+        config = json_handler.restore(step_dir / CONFIG, args=ocp.args.JsonRestore())
+    finally:
+        json_handler.close()
+    train_state = state[TRAIN]
     variables = {
         "params": jax.tree.map(np.asarray, train_state["params"]),
         "batch_stats": jax.tree.map(np.asarray, train_state.get("batch_stats") or {}),
     }
-    return SavedVariables(variables, dict(out[CONFIG]), int(step), folder / str(step))
+    return SavedVariables(variables, dict(config), int(step), folder / str(step))

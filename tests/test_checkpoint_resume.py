@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -171,11 +172,17 @@ def test_restore_failures_raise_and_never_reinitialise(tmp_path):
     ck.save(1, {"train": state, "rng": jax.random.PRNGKey(1)}, {}, {})
     wrong = abstract_train_state(init, mesh)
     kernel = wrong.params["decoder"]["kernel"]
+    wrong_shape = kernel.shape[:-1] + (kernel.shape[-1] + 1,)
     wrong.params["decoder"]["kernel"] = jax.ShapeDtypeStruct(
-        kernel.shape[:-1] + (kernel.shape[-1] + 1,), kernel.dtype, sharding=kernel.sharding
+        wrong_shape, kernel.dtype, sharding=kernel.sharding
     )
-    with pytest.raises(ValueError):
+    # refused on the saved metadata, naming the leaf, before orbax reads any array
+    expected = f"train/params/decoder/kernel: saved {kernel.shape}, expected {wrong_shape}"
+    with pytest.raises(CheckpointError, match=re.escape(expected)):
         ck.restore({"train": wrong, "rng": jax.ShapeDtypeStruct((2,), np.uint32)})
+    key = jax.ShapeDtypeStruct((2,), np.uint32)
+    with pytest.raises(CheckpointError, match="1 leaves do not match.*: extra: not saved"):
+        ck.restore({"train": abstract_train_state(init, mesh), "rng": key, "extra": key})
     ck.close()
 
 

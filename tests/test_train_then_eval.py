@@ -1,6 +1,7 @@
 """train.py then eval.py, as a user runs them: a 3-step tiny training run, evaluated on the
-held-out synthetic objects; every output file exists and every summary number of results.json
-and report.md is recomputed in float64 numpy from the per-pair results.
+held-out synthetic objects; every output file exists, every summary number of results.json
+and report.md is recomputed in float64 numpy from the per-pair results, and neither command
+logs a warning or an error (a healthy run gives the user nothing to act on).
 
 One of the slowest tests of the suite (two subprocesses, each compiling the tiny model); it is
 the only one running the two command lines back to back. The model has no UNet attention
@@ -56,6 +57,14 @@ def _python(
     )
     assert out.returncode == 0, f"{script} failed:\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
     return out
+
+
+NOISE = re.compile(r"\b(WARNING|ERROR|CRITICAL)\b|^[EWF]\d{4} ")  # logging and absl/C++ lines
+
+
+def _noisy_lines(stderr: str) -> list[str]:
+    """The warning and error lines of a command's stderr (logging's and absl's C++ format)."""
+    return [line for line in stderr.splitlines() if NOISE.search(line)]
 
 
 def _table_reference(pairs: list[dict]) -> dict[str, dict[str, float]]:
@@ -141,7 +150,8 @@ def test_train_py_checkpoint_evaluated_by_eval_py_writes_every_file_and_numbers_
     }
     sets = [arg for k, v in overrides.items() for arg in ("--set", f"{k}={v}")]
     # trained on 2 devices (ZeRO-split optimizer state in the checkpoint), evaluated on 1
-    _python("train.py", ["--workdir", str(work), *sets], timeout=900, devices=2)
+    trained = _python("train.py", ["--workdir", str(work), *sets], timeout=900, devices=2)
+    assert _noisy_lines(trained.stderr) == []
     logged = [json.loads(line) for line in (work / "metrics.jsonl").read_text().splitlines()]
     steps = [r for r in logged if "loss" in r]
     assert [r["step"] for r in steps] == [1, 2, 3]
@@ -150,7 +160,10 @@ def test_train_py_checkpoint_evaluated_by_eval_py_writes_every_file_and_numbers_
 
     out = tmp_path / "eval"
     args = ["--checkpoint", str(work), "--workdir", str(out), "--max-pairs", str(MAX_PAIRS)]
-    printed = _python("eval.py", args, timeout=900).stdout
+    evaluated = _python("eval.py", args, timeout=900)
+    # e.g. orbax's "Metadata file does not exist" / "found but could not be restored"
+    assert _noisy_lines(evaluated.stderr) == []
+    printed = evaluated.stdout
 
     written = sorted(p for p in out.rglob("*") if p.is_file())
     assert f"reports written to {out}: {len(written)} files" in printed

@@ -155,6 +155,4 @@ def official_order_key(key: str) -> tuple[tuple[int, int], ...]:
     """Sort key that reproduces the official state-dict order (KeyError on unknown names)."""
     head, *rest = key.split(".")
     ranks = _DINOV2_RANK if head == "dino" else _RANK
-    return ((1, _RANK[head]),) + tuple(
-        (0, int(t)) if t.isdigit() else (1, ranks[t]) for t in rest
-    )
+    return ((1, _RANK[head]),) + tuple((0, int(t)) if t.isdigit() else (1, ranks[t]) for t in rest)
