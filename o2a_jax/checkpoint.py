@@ -197,22 +197,26 @@ class Checkpointer:
         self._manager.close()
 
 
-def _leaf_name(path: tuple) -> str:
-    """A PyTree path as "a/b/0/c", the same for a state and its saved metadata (dict keys,
-    attribute names and sequence indices all become plain names)."""
-    parts = (getattr(k, "key", getattr(k, "name", getattr(k, "idx", k))) for k in path)
-    return "/".join(str(part) for part in parts)
-
-
-def _check_saved_shapes(state_dir: Path, abstract_state: Any, shown: int = 5) -> None:
-    """CheckpointError naming the leaves of `abstract_state` that the PyTree saved in
-    `state_dir` lacks or holds with another shape (orbax itself fails mid-read on them)."""
+def _saved_tree(state_dir: Path) -> Any:
+    """The PyTree of array metadata (shape, dtype) saved in `state_dir`; no array is read."""
     handler = ocp.PyTreeCheckpointHandler()
     try:
         saved = handler.metadata(state_dir)
     finally:
         handler.close()
-    saved_flat, _ = jax.tree_util.tree_flatten_with_path(getattr(saved, "tree", saved))
+    return getattr(saved, "tree", saved)
+
+
+def _leaf_name(path: tuple) -> str:
+    """A PyTree path as "a/b/0/c", the same for a state and its saved metadata (dict keys,
+    attribute names and sequence indices all become plain names)."""
+    return jax.tree_util.keystr(path, simple=True, separator="/")
+
+
+def _check_saved_shapes(state_dir: Path, abstract_state: Any, shown: int = 5) -> None:
+    """CheckpointError naming the leaves of `abstract_state` that the PyTree saved in
+    `state_dir` lacks or holds with another shape (orbax itself fails mid-read on them)."""
+    saved_flat, _ = jax.tree_util.tree_flatten_with_path(_saved_tree(state_dir))
     saved_shapes = {_leaf_name(path): tuple(leaf.shape) for path, leaf in saved_flat}
     problems = []
     for path, leaf in jax.tree_util.tree_flatten_with_path(abstract_state)[0]:
@@ -269,15 +273,12 @@ def _complete_step(folder: Path, step: int | None) -> int:
 def _restore_params(state_dir: Path) -> dict[str, Any]:
     """{"train": {"params", "batch_stats"}} of a saved run tree, on this process's first device;
     the optimizer moments are never read (a partial restore)."""
+    saved = _saved_tree(state_dir)[TRAIN]
+    wanted = {TRAIN: {k: saved[k] for k in ("params", "batch_stats") if saved.get(k)}}
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), wanted)
     handler = ocp.PyTreeCheckpointHandler()
     try:
-        saved = handler.metadata(state_dir)
-        saved = getattr(saved, "tree", saved)[TRAIN]
-        wanted = {TRAIN: {k: saved[k] for k in ("params", "batch_stats") if saved.get(k)}}
-        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-        target = jax.tree.map(
-            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), wanted
-        )
         return handler.restore(
             state_dir,
             args=ocp.args.PyTreeRestore(
